@@ -1,0 +1,104 @@
+"""dm_control suite tasks behind the lab's `Env` interface.
+
+Flat observation (the suite's dict concatenated in order), action repeat (2 by default, as in
+the paper), and the actuators' ctrlrange widened so that the executed action's hard bound is
+[-action_bound, action_bound] = [-2, 2] (paper appendix A).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from dm_control import suite
+
+from rwm_lab.envs import check_finite
+
+
+def flatten_observation(obs: dict) -> np.ndarray:
+    """dm_control's OrderedDict of arrays -> one float32 vector."""
+    return np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in obs.values()]).astype(
+        np.float32
+    )
+
+
+class DMCEnv:
+    """A dm_control suite task with flat observations and action repeat."""
+
+    def __init__(
+        self,
+        domain: str,
+        task: str,
+        action_repeat: int = 2,
+        action_bound: float = 2.0,
+        seed: int = 0,
+        obs_mode: str = "features",
+    ):
+        if obs_mode not in ("features", "state"):
+            raise ValueError(f"obs_mode must be 'features' or 'state', got {obs_mode!r}")
+        self.obs_mode = obs_mode
+        self.name = f"{domain}-{task}"
+        self.domain, self.task = domain, task
+        self.action_repeat = action_repeat
+        self.action_bound = action_bound
+        self._seed = seed
+        self._env = suite.load(domain, task, task_kwargs={"random": seed})
+        self._widen_ctrlrange()
+        spec = self._env.action_spec()
+        self.action_dim = int(spec.shape[0])
+        self.obs_dim = int(
+            sum(int(np.prod(s.shape)) for s in self._env.observation_spec().values())
+        )
+        if obs_mode == "state":
+            self.obs_dim = int(self.model.nq + self.model.nv)
+        self.control_dt = float(self._env.control_timestep()) * action_repeat
+        phys = self._env.physics
+        self.actuator_names = tuple(
+            phys.model.id2name(i, "actuator") for i in range(phys.model.nu)
+        )
+        self.episode_steps = int(round(self._env._step_limit)) // action_repeat  # agent steps
+
+    def _widen_ctrlrange(self) -> None:
+        model = self._env.physics.model
+        model.actuator_ctrlrange[:] = (-self.action_bound, self.action_bound)
+        model.actuator_ctrllimited[:] = 1
+
+    @property
+    def physics(self):
+        """The dm_control Physics (named accessors such as `torso_height()`)."""
+        return self._env.physics
+
+    @property
+    def model(self):
+        return self._env.physics.model.ptr
+
+    @property
+    def data(self):
+        return self._env.physics.data.ptr
+
+    @property
+    def sim_time(self) -> float:
+        return float(self._env.physics.data.time)
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        """Start an episode; a seed reseeds the task's initial-state randomness."""
+        if seed is not None:
+            self._env.task._random = np.random.RandomState(seed)
+        ts = self._env.reset()
+        return check_finite(self._observe(ts), self.name)
+
+    def _observe(self, ts) -> np.ndarray:
+        if self.obs_mode == "state":
+            d = self.data
+            return np.concatenate([d.qpos, d.qvel]).astype(np.float32)
+        return flatten_observation(ts.observation)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, dict]:
+        """Apply `action` for `action_repeat` control steps; reward is summed over them."""
+        action = np.clip(np.asarray(action, dtype=np.float64), -self.action_bound, self.action_bound)
+        reward = 0.0
+        for _ in range(self.action_repeat):
+            ts = self._env.step(action)
+            reward += float(ts.reward or 0.0)
+            if ts.last():
+                break
+        obs = check_finite(self._observe(ts), self.name)
+        return obs, reward, bool(ts.last()), {}
