@@ -8,9 +8,12 @@ the paper), and the actuators' ctrlrange widened so that the executed action's h
 from __future__ import annotations
 
 import numpy as np
-from dm_control import suite
+from typing import Callable
 
-from rwm_lab.envs import check_finite
+from dm_control import suite
+from dm_control.rl.control import PhysicsError
+
+from rwm_lab.envs import SimulationDiverged, check_finite
 
 
 def flatten_observation(obs: dict) -> np.ndarray:
@@ -31,10 +34,14 @@ class DMCEnv:
         action_bound: float = 2.0,
         seed: int = 0,
         obs_mode: str = "features",
+        initial_state: Callable[["DMCEnv", int], None] | None = None,
     ):
         if obs_mode not in ("features", "state"):
             raise ValueError(f"obs_mode must be 'features' or 'state', got {obs_mode!r}")
         self.obs_mode = obs_mode
+        self.initial_state = initial_state
+        """Optional hook (env, seed) that overwrites the task's random initial state."""
+        self._episode_seed = seed
         self.name = f"{domain}-{task}"
         self.domain, self.task = domain, task
         self.action_repeat = action_repeat
@@ -82,7 +89,13 @@ class DMCEnv:
         """Start an episode; a seed reseeds the task's initial-state randomness."""
         if seed is not None:
             self._env.task._random = np.random.RandomState(seed)
+            self._episode_seed = seed
+        else:
+            self._episode_seed += 1
         ts = self._env.reset()
+        if self.initial_state is not None:
+            self.initial_state(self, self._episode_seed)  # sets the state in a reset_context
+            ts = ts._replace(observation=self._env.task.get_observation(self._env.physics))
         return check_finite(self._observe(ts), self.name)
 
     def _observe(self, ts) -> np.ndarray:
@@ -96,7 +109,10 @@ class DMCEnv:
         action = np.clip(np.asarray(action, dtype=np.float64), -self.action_bound, self.action_bound)
         reward = 0.0
         for _ in range(self.action_repeat):
-            ts = self._env.step(action)
+            try:
+                ts = self._env.step(action)
+            except PhysicsError as exc:
+                raise SimulationDiverged(f"{self.name}: {exc}") from exc
             reward += float(ts.reward or 0.0)
             if ts.last():
                 break

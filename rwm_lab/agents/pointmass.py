@@ -1,0 +1,96 @@
+"""The point mass's agent: a PD reaching controller as pi0 and a linear forward model F.
+
+`z = s` (no encoder). F is `z' = A z + B a + c`, fitted by least squares to the PD
+controller's unperturbed trajectories with exploration noise on the action (so that B is
+identifiable). The fit is deterministic and takes well under a second.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import torch
+from torch import nn
+
+from rwm_lab.agents.base import freeze
+from rwm_lab.envs.pointmass import GEAR, PointMassReach
+
+
+def pd_action(obs: np.ndarray | torch.Tensor, kp: float, kd: float):
+    """Observation (pos, vel, goal - pos) -> action driving the puck to the goal."""
+    return (kp * obs[..., 4:6] - kd * obs[..., 2:4]) / GEAR
+
+
+def collect_transitions(
+    kp: float, kd: float, steps: int, noise: float, seed: int, **env_kwargs
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unperturbed PD rollouts with Gaussian action noise -> (z, a, z') arrays."""
+    env = PointMassReach(seed=seed, **env_kwargs)
+    rng = np.random.default_rng(seed)
+    obs = env.reset()
+    zs, acts, nexts = [], [], []
+    for _ in range(steps):
+        a = pd_action(obs, kp, kd) + noise * rng.standard_normal(2)
+        nxt, _, done, info = env.step(a)
+        zs.append(obs)
+        acts.append(a)
+        nexts.append(info.get("model_obs", nxt))
+        obs = env.reset() if done else nxt
+    return np.array(zs), np.array(acts), np.array(nexts)
+
+
+@functools.lru_cache(maxsize=8)
+def fit_linear_dynamics(
+    kp: float, kd: float, steps: int, seed: int, trial_steps: int, target_radius: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares (A, B, c) of z' = A z + B a + c on noisy PD rollouts (cached)."""
+    z, a, z1 = collect_transitions(
+        kp, kd, steps, noise=0.3, seed=seed, trial_steps=trial_steps, target_radius=target_radius
+    )
+    X = np.concatenate([z, a, np.ones((len(z), 1))], axis=1).astype(np.float64)
+    W, *_ = np.linalg.lstsq(X, z1.astype(np.float64), rcond=None)
+    d = z.shape[1]
+    return W[:d].T.copy(), W[d : d + 2].T.copy(), W[-1].copy()
+
+
+class LinearDynamics(nn.Module):
+    """F(z, a) = A z + B a + c."""
+
+    def __init__(self, A: np.ndarray, B: np.ndarray, c: np.ndarray):
+        super().__init__()
+        self.A = nn.Parameter(torch.tensor(A, dtype=torch.float32))
+        self.B = nn.Parameter(torch.tensor(B, dtype=torch.float32))
+        self.c = nn.Parameter(torch.tensor(c, dtype=torch.float32))
+
+    def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return z @ self.A.T + a @ self.B.T + self.c
+
+
+class PointMassAgent:
+    """PD base policy, identity encoder, fitted linear F (all frozen)."""
+
+    def __init__(self, kp: float, kd: float, fit_steps: int, seed: int, trial_steps: int,
+                 target_radius: float):
+        self.kp, self.kd = kp, kd
+        self.latent_dim, self.action_dim = PointMassReach.obs_dim, PointMassReach.action_dim
+        A, B, c = fit_linear_dynamics(kp, kd, fit_steps, seed, trial_steps, target_radius)
+        self.dynamics = LinearDynamics(A, B, c)
+        freeze(self.dynamics)
+
+    @property
+    def action_jacobian(self) -> torch.Tensor:
+        """dF/da (constant for a linear F): lets the session skip autograd."""
+        return self.dynamics.B
+
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        return obs
+
+    def base_action(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return pd_action(obs, self.kp, self.kd)
+
+    def next(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return self.dynamics(z, a)
+
+    def frozen_modules(self) -> list[nn.Module]:
+        return [self.dynamics]

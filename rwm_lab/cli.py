@@ -1,0 +1,210 @@
+"""`rwm-lab`: the lab's command line (argparse; every option has help text)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from rwm_lab.scene import PROJECT_DIR, SceneError, available_scenes, load_scene
+
+DEFAULT_SCENE = "pointmass-aftereffect"
+RECORDINGS_DIR = PROJECT_DIR / "recordings"
+
+
+def _add_scene_args(p: argparse.ArgumentParser, default: str | None = None) -> None:
+    if default is None:
+        p.add_argument("scene", metavar="SCENE", help="scene name (see `rwm-lab scenes`) or "
+                       "path to a scene .toml file")
+    else:
+        p.add_argument("scene", metavar="SCENE", nargs="?", default=default,
+                       help=f"scene name or path to a scene .toml file (default: {default})")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scene value, e.g. --set controller.lr=1e-3 (repeatable; "
+                   "validated like the scene file)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of env, perturbation schedule and controller (default: the scene's)")
+
+
+def _add_run_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--steps", type=int, default=None,
+                   help="agent steps to run (default: the scene's run.steps)")
+    p.add_argument("--controller", choices=("none", "rwm", "jacobian"), default=None,
+                   help="adaptive controller (default: the scene's)")
+    p.add_argument("--perturbation", choices=("scene", "off", "step", "drift", "rotation"),
+                   default="scene", help="perturbation mode; `scene` keeps the scene's schedule")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rwm-lab",
+        description="Reflexive World Models lab: run scenes with RWM on or off, perturb the "
+        "actuators, record, serve a live panel, reproduce the paper's experiments.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    sub.add_parser("scenes", help="list the scenes with a one-line description each",
+                   description="List the scenes shipped in scenes/.")
+
+    p = sub.add_parser("record", help="run a scene headless and write a rerun .rrd recording",
+                       description="Run a scene headless with a progress bar and write an .rrd "
+                       "(open it with `rerun FILE.rrd`). Ctrl-C closes the file cleanly.")
+    _add_scene_args(p)
+    _add_run_args(p)
+    p.add_argument("--out", type=Path, default=None,
+                   help="output .rrd path (default: recordings/<scene>-<time>.rrd)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    p = sub.add_parser("experiment", help="reproduce an experiment and write its figures",
+                       description="pointmass-* scenes: the after-effect protocol with rwm, "
+                       "none and jacobian, a learning-curve PNG and a JSON summary.")
+    _add_scene_args(p, default=DEFAULT_SCENE)
+    p.add_argument("--controllers", default="rwm,none,jacobian",
+                   help="comma-separated controllers to compare (default: rwm,none,jacobian)")
+    p.add_argument("--out-dir", type=Path, default=RECORDINGS_DIR,
+                   help="where the figure and summary go (default: recordings/)")
+
+    p = sub.add_parser("bench", help="measure agent steps per second per controller",
+                       description="Agent steps/s for none vs rwm vs jacobian, side by side in "
+                       "one run, with ratios to none.")
+    p.add_argument("--steps", type=int, default=2000, help="agent steps per measurement")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="interleaved repeats per controller (the best is reported)")
+    p.add_argument("--scenes", default="pointmass-aftereffect,walker-untrained",
+                   help="comma-separated scenes (walker-untrained: the walker wrapper with an "
+                   "untrained network of the walker's sizes)")
+
+    p = sub.add_parser("train", help="train an agent or world model (reproduces checkpoints)",
+                       description="rwm-lab train walker [options]: see `rwm-lab train walker "
+                       "--help`.", add_help=True)
+    p.add_argument("what", choices=("walker",), help="what to train")
+    p.add_argument("args", nargs=argparse.REMAINDER, help="options of that trainer")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) >= 2 and argv[0] == "train":  # the trainers own their options
+        return _train(argv[1], argv[2:])
+    args = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except SceneError as exc:
+        print(f"rwm-lab: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _scenes(args) -> int:
+    for name, path in available_scenes().items():
+        try:
+            desc = load_scene(path).description
+        except SceneError as exc:
+            desc = f"(invalid: {exc})"
+        print(f"{name:28s} {desc}")
+    return 0
+
+
+def _load(args):
+    return load_scene(args.scene, args.overrides)
+
+
+def _record(args) -> int:
+    from tqdm import tqdm
+
+    from rwm_lab.loop import Session
+    from rwm_lab.record import RerunRecorder
+
+    scene = _load(args)
+    session = Session(scene, controller=args.controller, perturbation=args.perturbation,
+                      seed=args.seed)
+    steps = args.steps or scene.run.steps
+    out = args.out or RECORDINGS_DIR / f"{scene.name}-{time.strftime('%Y%m%d-%H%M%S')}.rrd"
+    recorder = RerunRecorder(out, session.scene, session.env.actuator_names)
+    reaches = _ReachFigureSink() if scene.env.kind == "pointmass" else None
+    sinks = [recorder] + ([reaches] if reaches else [])
+    bar = tqdm(total=steps, unit="step", disable=args.no_progress, mininterval=0.5)
+    done, interrupted = 0, False
+    try:
+        for _ in range(steps):
+            record = session.step()
+            for sink in sinks:
+                sink(record)
+            done += 1
+            bar.update(1)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+        recorder.close()
+    if reaches is not None and reaches.collector.errors:
+        png = out.with_suffix(".reaches.png")
+        reaches.write(png, session.controller.name, scene.name)
+        print(f"reach learning curve: {png}")
+    for message in session.messages:
+        print(f"note: {message}", file=sys.stderr)
+    status = "interrupted after" if interrupted else "wrote"
+    print(f"{status} {done} steps to {out}")
+    return 130 if interrupted else 0
+
+
+class _ReachFigureSink:
+    def __init__(self):
+        from rwm_lab.aftereffect import ReachCollector
+
+        self.collector = ReachCollector()
+
+    def __call__(self, record) -> None:
+        self.collector(record)
+
+    def write(self, path: Path, controller: str, title: str) -> None:
+        from rwm_lab.aftereffect import plot_learning_curves
+
+        plot_learning_curves([self.collector.series(controller)], path, title)
+
+
+def _experiment(args) -> int:
+    from rwm_lab.aftereffect import plot_learning_curves, run_aftereffect, summarise
+
+    scene = _load(args)
+    if scene.env.kind != "pointmass":
+        print(f"rwm-lab: error: experiment for {scene.name!r} is not available yet; accepted: "
+              "point-mass scenes", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    series = [run_aftereffect(scene, c.strip(), seed=args.seed)
+              for c in args.controllers.split(",")]
+    summary = {s.controller: summarise(s) for s in series}
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    png = args.out_dir / f"{scene.name}-learning-curve.png"
+    plot_learning_curves(series, png, f"{scene.name}: baseline -> perturbation -> washout")
+    summary_path = args.out_dir / f"{scene.name}-summary.json"
+    summary_path.write_text(json.dumps(summary, indent=2))
+    keys = list(next(iter(summary.values())))
+    print(f"{'metric':20s}" + "".join(f"{c:>12s}" for c in summary))
+    for k in keys:
+        print(f"{k:20s}" + "".join(f"{summary[c][k]:12.2f}" for c in summary))
+    print(f"figure: {png}\nsummary: {summary_path}\n({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def _bench(args) -> int:
+    from rwm_lab.bench import run_bench
+
+    run_bench([s.strip() for s in args.scenes.split(",")], args.steps, args.repeats)
+    return 0
+
+
+def _train(what: str, rest: list[str]) -> int:
+    if what == "walker":
+        from rwm_lab.agents.train_walker import cli
+
+        return cli(rest)
+    print(f"rwm-lab: error: unknown training target {what!r}; accepted: walker", file=sys.stderr)
+    return 2
+
+
+COMMANDS = {"scenes": _scenes, "record": _record, "experiment": _experiment, "bench": _bench}
+
+if __name__ == "__main__":
+    sys.exit(main())

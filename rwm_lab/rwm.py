@@ -1,0 +1,251 @@
+"""The adaptive controllers: none, RWM's pi_c (paper section 3.3, algorithm 1) and
+Theorem 1's Jacobian law. Pure math: tensors in, tensors out.
+
+Both adaptive controllers see only the latent, the base action and the latent error of the
+frozen world model `F`; neither knows the true perturbation. With `L = ||F(z_t, a0) - z_{t+1}||^2`
+and `g = dL/da0` (through the frozen F, z_{t+1} fixed), RWM updates its parameters by
+back-propagating `-g` from `a_c` (the sign inversion: actions move so that observations match
+predictions): `theta <- theta - lr * (-g) * d a_c / d theta`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import torch
+from torch import nn
+
+Dynamics = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass
+class Transition:
+    z: torch.Tensor
+    """(D,) latent z_t."""
+    a0: torch.Tensor
+    """(A,) base action a0 = pi0(z_t)."""
+    z_next: torch.Tensor
+    """(D,) observed latent z_{t+1} (what F could have predicted; see PointMassReach.step)."""
+    grad: torch.Tensor | None
+    """(A,) g = dL/da0 at this transition, when the controller asked for it."""
+    jacobian: torch.Tensor | None
+    """(D, A) dF/da at (z_t, a0), when the controller asked for it."""
+    error: torch.Tensor
+    """(D,) e_t = z_{t+1} - zhat_{t+1}."""
+    boundary: bool
+    """The episode ended or the goal switched: the next transition does not follow this one."""
+
+
+class Controller(Protocol):
+    name: str
+    needs_grad: bool
+    """Whether the session must compute g = dL/da0 for `update`."""
+    needs_jacobian: bool
+
+    def act(self, z: torch.Tensor) -> torch.Tensor:
+        """(D,) latent -> (A,) correction a_c."""
+        ...
+
+    def update(self, tr: Transition) -> None:
+        """Adapt after a step."""
+        ...
+
+    def reset(self) -> None:
+        """Back to the initial state (weights, a_c = 0)."""
+        ...
+
+
+class NoController:
+    """No Adaptation: a_c = 0."""
+
+    name = "none"
+    needs_grad = False
+    needs_jacobian = False
+
+    def __init__(self, action_dim: int):
+        self._zero = torch.zeros(action_dim)
+
+    def act(self, z: torch.Tensor) -> torch.Tensor:
+        return self._zero
+
+    def update(self, tr: Transition) -> None:
+        pass
+
+    def reset(self) -> None:
+        pass
+
+
+def controller_mlp(latent_dim: int, hidden: tuple[int, ...], action_dim: int, init_gain: float,
+                   generator: torch.Generator) -> nn.Sequential:
+    """ReLU MLP whose last layer is Xavier-initialised with a tiny gain and a zero bias."""
+    layers: list[nn.Module] = []
+    dims = (latent_dim, *hidden)
+    for i, o in zip(dims[:-1], dims[1:]):
+        lin = nn.Linear(i, o)
+        bound = 1 / math.sqrt(i)
+        with torch.no_grad():
+            lin.weight.uniform_(-bound, bound, generator=generator)
+            lin.bias.uniform_(-bound, bound, generator=generator)
+        layers += [lin, nn.ReLU()]
+    last = nn.Linear(dims[-1], action_dim)
+    with torch.no_grad():
+        std = init_gain * math.sqrt(2.0 / (dims[-1] + action_dim))
+        last.weight.normal_(0.0, std, generator=generator)
+        last.bias.zero_()
+    return nn.Sequential(*layers, last)
+
+
+class RWMController:
+    """pi_c: a_c = pi_c(z), updated online with the inverted gradient of the latent error.
+
+    horizon H = 1 is algorithm 1 exactly: each step, `-g_t` is back-propagated from `a_c,t`.
+    For H > 1 the window holds the last H transitions (cut at boundaries): F is rolled H steps
+    from the window's first latent with the recorded base actions, the loss is
+    `sum_i rho^(i-1) ||zhat_{k+i} - z_{k+i}||^2 / H`, its gradient w.r.t. every a0 in the window
+    is taken, and each `-g_k` is back-propagated from `pi_c(z_k)` (recomputed with the current
+    weights) in one batch. `leak > 0` adds `leak * |a_c|^2` to the controller's objective.
+    """
+
+    name = "rwm"
+    needs_jacobian = False
+
+    def __init__(
+        self,
+        latent_dim: int,
+        action_dim: int,
+        dynamics: Dynamics,
+        hidden: tuple[int, ...] = (512, 512),
+        lr: float = 3e-4,
+        optimizer: str = "adam",
+        horizon: int = 1,
+        rho: float = 0.5,
+        leak: float = 0.0,
+        init_gain: float = 1e-3,
+        update_every: int = 1,
+        seed: int = 0,
+    ):
+        gen = torch.Generator().manual_seed(seed)
+        self.net = controller_mlp(latent_dim, hidden, action_dim, init_gain, gen)
+        self._initial = {k: v.clone() for k, v in self.net.state_dict().items()}
+        self.dynamics = dynamics
+        self.optimizer_name, self.lr = optimizer, lr
+        self.horizon, self.rho, self.leak, self.update_every = horizon, rho, leak, update_every
+        self.needs_grad = horizon == 1
+        self._window: deque[Transition] = deque(maxlen=max(horizon, update_every))
+        self._last: tuple[torch.Tensor, torch.Tensor] | None = None  # (z, a_c with graph)
+        self._pending = 0
+        self.opt = self._make_optimizer()
+
+    def _make_optimizer(self) -> torch.optim.Optimizer:
+        if self.optimizer_name == "sgd":
+            return torch.optim.SGD(self.net.parameters(), lr=self.lr)
+        return torch.optim.Adam(self.net.parameters(), lr=self.lr, fused=True)
+
+    def set_lr(self, lr: float) -> None:
+        self.lr = lr
+        for group in self.opt.param_groups:
+            group["lr"] = lr
+
+    def act(self, z: torch.Tensor) -> torch.Tensor:
+        # Keep the graph of this forward: the H = 1 update back-propagates through it, so a
+        # step costs one controller forward, not two.
+        ac = self.net(z)
+        self._last = (z, ac)
+        return ac.detach()
+
+    def update(self, tr: Transition) -> None:
+        self._window.append(tr)
+        self._pending += 1
+        if self._pending >= self.update_every:
+            self._pending = 0
+            if self.horizon == 1 and self.update_every == 1:
+                self._step_last(tr)
+            elif self.horizon == 1:
+                self._step_batch(list(self._window)[-self.update_every:])
+            else:
+                self._step_window()
+        if tr.boundary:
+            self._window.clear()
+            self._pending = 0
+        self._last = None
+
+    def _step_last(self, tr: Transition) -> None:
+        """Algorithm 1: back-propagate -g (+ the leak's gradient) from this step's a_c."""
+        assert self._last is not None, "act() must precede update()"
+        _, ac = self._last
+        self.opt.zero_grad(set_to_none=True)
+        ac.backward(gradient=self._ac_gradient(tr.grad, ac.detach()))
+        self.opt.step()
+
+    def _ac_gradient(self, g: torch.Tensor, ac: torch.Tensor) -> torch.Tensor:
+        return -g + 2.0 * self.leak * ac if self.leak else -g
+
+    def _step_batch(self, trs: list[Transition]) -> None:
+        z = torch.stack([t.z for t in trs])
+        g = torch.stack([t.grad for t in trs])
+        ac = self.net(z)
+        self.opt.zero_grad(set_to_none=True)
+        ac.backward(gradient=self._ac_gradient(g, ac.detach()) / len(trs))
+        self.opt.step()
+
+    def _step_window(self) -> None:
+        trs = list(self._window)[-self.horizon:]
+        a0 = torch.stack([t.a0 for t in trs]).requires_grad_(True)
+        targets = torch.stack([t.z_next for t in trs])
+        with torch.enable_grad():
+            zhat, loss = trs[0].z, 0.0
+            for i in range(len(trs)):
+                zhat = self.dynamics(zhat, a0[i])
+                loss = loss + self.rho**i * ((zhat - targets[i]) ** 2).sum()
+            (g,) = torch.autograd.grad(loss / len(trs), a0)
+        z = torch.stack([t.z for t in trs])
+        ac = self.net(z)
+        self.opt.zero_grad(set_to_none=True)
+        ac.backward(gradient=self._ac_gradient(g, ac.detach()))
+        self.opt.step()
+
+    def reset(self) -> None:
+        self.net.load_state_dict(self._initial)
+        self.opt = self._make_optimizer()
+        self._window.clear()
+        self._last = None
+        self._pending = 0
+
+
+class JacobianController:
+    """Theorem 1's law a_c = -eta (dF/da)^T e, with eta = eta_frac / ||dF/da||_2^2.
+
+    The theorem needs eta < 1/L^2 (L bounds ||dF/da||); the bound is taken at each step from
+    the current Jacobian. `integral` accumulates the law over steps, `a_c <- (1 - leak) a_c -
+    eta J^T e` (a discrete gradient flow on ||e||^2 that cancels a persistent perturbation);
+    `proportional` applies it to the last error only (partial compensation, no memory).
+    """
+
+    name = "jacobian"
+    needs_grad = False
+    needs_jacobian = True
+
+    def __init__(self, action_dim: int, eta: float = 0.5, mode: str = "integral",
+                 leak: float = 0.01):
+        self.eta_frac, self.mode, self.leak = eta, mode, leak
+        self.ac = torch.zeros(action_dim)
+
+    def act(self, z: torch.Tensor) -> torch.Tensor:
+        return self.ac
+
+    def update(self, tr: Transition) -> None:
+        J = tr.jacobian
+        norm2 = float(torch.linalg.matrix_norm(J, ord=2)) ** 2
+        step = -(self.eta_frac / max(norm2, 1e-12)) * (J.T @ tr.error)
+        if self.mode == "integral":
+            self.ac = (1.0 - self.leak) * self.ac + step
+        else:
+            self.ac = step
+        if tr.boundary and self.mode == "proportional":
+            self.ac = torch.zeros_like(self.ac)
+
+    def reset(self) -> None:
+        self.ac = torch.zeros_like(self.ac)

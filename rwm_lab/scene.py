@@ -1,0 +1,374 @@
+"""Scene files -> typed, frozen configuration. The one place that validates user input.
+
+A scene is a TOML file in `scenes/` (or any path) with the sections `[env]`, `[agent]`,
+`[controller]`, `[perturbation]` and `[run]`; each loads into the frozen dataclass of the same
+name below. `--set section.key=value` overrides from the CLI go through the same checks, so a
+bad value gets the same message wherever it comes from: the file, the key, the value, and what
+is accepted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, get_args, get_origin
+
+SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
+PROJECT_DIR = SCENES_DIR.parent
+
+
+class SceneError(ValueError):
+    """A scene could not be found or did not validate."""
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    kind: Literal["pointmass", "dmc"] = "pointmass"
+    """Which environment: the lab's point-mass reaching task or a dm_control suite task."""
+    domain: str = "walker"
+    """dm_control domain (kind = "dmc")."""
+    task: str = "walk"
+    """dm_control task (kind = "dmc")."""
+    action_repeat: int = 2
+    """Control steps per agent step (dm_control tasks; the paper uses 2)."""
+    action_bound: float = 2.0
+    """Hard bound on each executed action component (the paper's [-2, 2])."""
+    obs_mode: Literal["features", "state"] = "features"
+    """dm_control observation: the suite's features, or the raw state (qpos, qvel)."""
+    trial_steps: int = 160
+    """Point mass: agent steps per trial (half out to the target, half back to the centre)."""
+    target_radius: float = 0.1
+    """Point mass: distance of the 8 targets from the centre, metres."""
+    episode_steps: int = 0
+    """Agent steps per episode; 0 keeps the task's own (500 for dm_control, 8 trials here)."""
+
+    def check(self) -> None:
+        _at_least(self, "action_repeat", 1)
+        _at_least(self, "trial_steps", 10)
+        _positive(self, "action_bound")
+        _positive(self, "target_radius")
+        _at_least(self, "episode_steps", 0)
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    kind: Literal["pd", "tdmpc2", "lqr"] = "pd"
+    """Base policy and world model: PD reaching controller with a linear F fitted to its
+    rollouts, a TD-MPC2 checkpoint, or an LQR stand controller with a fitted world model."""
+    checkpoint: str = ""
+    """Checkpoint path (relative to the project) for `tdmpc2`, or the world model for `lqr`."""
+    kp: float = 60.0
+    """Point mass PD: stiffness, N/m."""
+    kd: float = 14.0
+    """Point mass PD: damping, N s/m."""
+    fit_steps: int = 6000
+    """Point mass: agent steps of unperturbed rollouts (with exploration noise) used to fit F."""
+
+    def check(self) -> None:
+        _positive(self, "kp")
+        _at_least(self, "kd", 0.0)
+        _at_least(self, "fit_steps", 200)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    name: Literal["none", "rwm", "jacobian"] = "rwm"
+    """Adaptive controller: none (No Adaptation), rwm (the paper's pi_c) or jacobian
+    (Theorem 1's law a_c = -eta (dF/da)^T e)."""
+    hidden: tuple[int, ...] = (512, 512)
+    """RWM: hidden layer widths of pi_c (the paper: 2 x 512, ReLU)."""
+    lr: float = 3e-4
+    """RWM: learning rate (the paper: 3e-4)."""
+    optimizer: Literal["adam", "sgd"] = "adam"
+    """RWM: Adam as in the paper, or plain SGD (steps proportional to the error)."""
+    horizon: int = 1
+    """RWM: window H of recent transitions; F is rolled H steps from z_{t-H+1} with the
+    recorded a0 and every step's error is pushed back into its own a_c (the paper: 3)."""
+    rho: float = 0.5
+    """RWM: weight rho^i of the i-th step of the window."""
+    leak: float = 0.0
+    """RWM: weight of `leak * |a_c|^2` added to the controller's objective; pulls a_c to 0."""
+    init_gain: float = 1e-3
+    """RWM: Xavier gain of the last layer (near zero, so a_c starts at ~0)."""
+    update_every: int = 1
+    """RWM: update every N agent steps (on the last N transitions)."""
+    eta: float = 0.5
+    """Jacobian: step size as a fraction of Theorem 1's bound 1 / ||dF/da||^2 (must be < 1)."""
+    jacobian_mode: Literal["proportional", "integral"] = "integral"
+    """Jacobian: a_c = -eta J^T e from the last error only, or accumulated over steps."""
+    jacobian_leak: float = 0.01
+    """Jacobian (integral): fraction of a_c forgotten per step, keeps it bounded."""
+
+    def check(self) -> None:
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ValueError(f"hidden={list(self.hidden)}: accepted: a non-empty list of ints >= 1")
+        _positive(self, "lr")
+        _at_least(self, "horizon", 1)
+        _in_range(self, "rho", 0.0, 1.0)
+        _at_least(self, "leak", 0.0)
+        _positive(self, "init_gain")
+        _at_least(self, "update_every", 1)
+        _in_range(self, "eta", 1e-6, 0.999)
+        _in_range(self, "jacobian_leak", 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class PerturbationConfig:
+    mode: Literal["off", "step", "drift", "rotation"] = "off"
+    """off; step: per-actuator gains 1+p, p ~ U[gain_low, gain_high] drawn per ON period;
+    drift: low-pass filtered noise plus a sinusoid on the gains; rotation: the 2-D action
+    rotated by rotation_deg while ON (point mass)."""
+    gain_low: float = -0.5
+    """Step: lower end of p (the gain factor is 1 + p)."""
+    gain_high: float = 0.5
+    """Step: upper end of p."""
+    actuators: tuple[str, ...] = ()
+    """Actuators the gains act on (names); empty = all."""
+    offset_steps: int = 0
+    """Agent steps OFF before the first ON period."""
+    on_steps: int = 2500
+    """Agent steps per ON period (lower end if on_steps_max is set)."""
+    on_steps_max: int = 0
+    """If > on_steps, each ON period's length is drawn uniformly from [on_steps, on_steps_max]."""
+    off_steps: int = 0
+    """Agent steps per OFF period; 0 = as long as the ON period before it."""
+    cycles: int = 0
+    """Number of ON periods; 0 = repeat forever."""
+    rotation_deg: float = 45.0
+    """Rotation: angle applied while ON, degrees (counter-clockwise)."""
+    drift_sigma: float = 0.3
+    """Drift: stationary standard deviation of the filtered noise on p."""
+    drift_tau_steps: float = 500.0
+    """Drift: time constant of the noise's low-pass filter, agent steps."""
+    drift_sin_amp: float = 0.2
+    """Drift: amplitude of the sinusoid on p."""
+    drift_sin_period_steps: float = 4000.0
+    """Drift: period of the sinusoid, agent steps."""
+    gain_min: float = 0.05
+    """Gains are kept at or above this factor (never zero or negative unless mode allows)."""
+
+    def check(self) -> None:
+        if self.gain_low > self.gain_high:
+            raise ValueError(
+                f"gain_low={self.gain_low} > gain_high={self.gain_high}: accepted: gain_low <= gain_high"
+            )
+        _in_range(self, "gain_low", -1.0, 10.0)
+        _in_range(self, "gain_high", -1.0, 10.0)
+        _at_least(self, "offset_steps", 0)
+        _at_least(self, "on_steps", 1)
+        _at_least(self, "on_steps_max", 0)
+        _at_least(self, "off_steps", 0)
+        _at_least(self, "cycles", 0)
+        _in_range(self, "rotation_deg", -180.0, 180.0)
+        _at_least(self, "drift_sigma", 0.0)
+        _positive(self, "drift_tau_steps")
+        _at_least(self, "drift_sin_amp", 0.0)
+        _positive(self, "drift_sin_period_steps")
+        _in_range(self, "gain_min", 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    steps: int = 10000
+    """Default number of agent steps for `record` and `experiment`."""
+    seed: int = 0
+    """Seed of the environment, the perturbation schedule and the controller's init."""
+    density_pair: tuple[int, int] = (0, 1)
+    """Observation indices of the trajectory-density heatmap's axes."""
+    density_bins: int = 48
+    """Bins per axis of the trajectory-density heatmap."""
+    density_extent: tuple[float, float, float, float] = (-1.0, 1.0, -1.0, 1.0)
+    """Heatmap range (x_min, x_max, y_min, y_max) of the two components."""
+    density_every: int = 500
+    """Agent steps between heatmap updates in recordings."""
+
+    def check(self) -> None:
+        _at_least(self, "steps", 1)
+        if self.density_pair[0] == self.density_pair[1] or min(self.density_pair) < 0:
+            raise ValueError(
+                f"density_pair={list(self.density_pair)}: accepted: two different indices >= 0"
+            )
+        _at_least(self, "density_bins", 4)
+        _at_least(self, "density_every", 1)
+        x0, x1, y0, y1 = self.density_extent
+        if not (x0 < x1 and y0 < y1):
+            raise ValueError(
+                f"density_extent={list(self.density_extent)}: accepted: [x_min, x_max, y_min, y_max] "
+                "with min < max"
+            )
+
+
+@dataclass(frozen=True)
+class Scene:
+    name: str
+    description: str
+    path: Path
+    env: EnvConfig = field(default_factory=EnvConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    def checkpoint_path(self) -> Path:
+        """The agent's checkpoint, resolved against the project directory."""
+        p = Path(self.agent.checkpoint)
+        return p if p.is_absolute() else PROJECT_DIR / p
+
+    def replace(self, section: str, **changes) -> Scene:
+        """A copy with fields of one section changed (validated again)."""
+        sub = dataclasses.replace(getattr(self, section), **changes)
+        _check(sub, section, self.path)
+        return dataclasses.replace(self, **{section: sub})
+
+
+SECTIONS: dict[str, type] = {
+    "env": EnvConfig,
+    "agent": AgentConfig,
+    "controller": ControllerConfig,
+    "perturbation": PerturbationConfig,
+    "run": RunConfig,
+}
+
+
+def available_scenes() -> dict[str, Path]:
+    """Scene name -> file, for the files shipped in `scenes/`."""
+    return {p.stem: p for p in sorted(SCENES_DIR.glob("*.toml"))}
+
+
+def resolve_scene_path(scene: str | Path) -> Path:
+    """A scene name or a path to a scene file -> the file, or a SceneError listing the names."""
+    p = Path(scene)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise SceneError(f"scene file {str(p)!r} does not exist")
+        return p
+    scenes = available_scenes()
+    if str(scene) not in scenes:
+        raise SceneError(
+            f"unknown scene {str(scene)!r}; available scenes: {', '.join(scenes)} "
+            "(or pass a path to a .toml scene file)"
+        )
+    return scenes[str(scene)]
+
+
+def load_scene(scene: str | Path, overrides: typing.Sequence[str] = ()) -> Scene:
+    """Load and validate a scene by name or path; `overrides` are "section.key=value" strings."""
+    path = resolve_scene_path(scene)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(f"{path}: not valid TOML: {exc}") from None
+    for item in overrides:
+        section, key, value = _parse_override(item, path)
+        data.setdefault(section, {})[key] = value
+    return scene_from_dict(data, path)
+
+
+def scene_from_dict(data: dict, path: Path) -> Scene:
+    """Validate a parsed scene table into a Scene."""
+    known = set(SECTIONS) | {"name", "description"}
+    for key in data:
+        if key not in known:
+            raise SceneError(f"{path}: unknown key {key!r}; accepted: {', '.join(sorted(known))}")
+    sections = {}
+    for section, cls in SECTIONS.items():
+        table = data.get(section, {})
+        if not isinstance(table, dict):
+            raise SceneError(f"{path}: [{section}] must be a table, got {table!r}")
+        sections[section] = _build(cls, table, section, path)
+    name = data.get("name", path.stem)
+    description = data.get("description", "")
+    if not isinstance(name, str) or not isinstance(description, str):
+        raise SceneError(f"{path}: 'name' and 'description' must be strings")
+    return Scene(name=name, description=description, path=path, **sections)
+
+
+def _parse_override(item: str, path: Path) -> tuple[str, str, object]:
+    if "=" not in item or "." not in item.split("=", 1)[0]:
+        raise SceneError(
+            f"--set {item!r}: accepted form is section.key=value, e.g. controller.lr=1e-3 "
+            f"(sections: {', '.join(SECTIONS)})"
+        )
+    lhs, raw = item.split("=", 1)
+    section, key = lhs.strip().split(".", 1)
+    if section not in SECTIONS:
+        raise SceneError(f"--set {item!r}: unknown section {section!r}; accepted: {', '.join(SECTIONS)}")
+    try:  # a TOML value (number, bool, array, quoted string) or else a bare string
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return section, key, value
+
+
+def _build(cls: type, table: dict, section: str, path: Path):
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    kwargs = {}
+    for key, value in table.items():
+        if key not in names:
+            raise SceneError(
+                f"{path}: [{section}] unknown key {key!r}; accepted keys: {', '.join(names)}"
+            )
+        kwargs[key] = _coerce(value, hints[key], f"{path}: [{section}] {key}")
+    obj = cls(**kwargs)
+    _check(obj, section, path)
+    return obj
+
+
+def _check(obj, section: str, path: Path) -> None:
+    try:
+        obj.check()
+    except ValueError as exc:
+        raise SceneError(f"{path}: [{section}] {exc}") from None
+
+
+def _coerce(value, hint, where: str):
+    """Check `value` against a field's type hint; ints are accepted where floats are."""
+    origin = get_origin(hint)
+    if origin is Literal:
+        choices = get_args(hint)
+        if value not in choices:
+            raise SceneError(f"{where} = {value!r}; accepted: {', '.join(map(repr, choices))}")
+        return value
+    if origin is tuple:
+        args = get_args(hint)
+        if not isinstance(value, list | tuple):
+            raise SceneError(f"{where} = {value!r}; accepted: a list of {_type_name(args[0])}")
+        if args[-1] is not Ellipsis and len(value) != len(args):
+            raise SceneError(f"{where} = {value!r}; accepted: a list of {len(args)} values")
+        item = args[0]
+        return tuple(_coerce(v, item, where) for v in value)
+    if origin in (typing.Union, types.UnionType):
+        raise TypeError(f"unsupported field type {hint}")
+    if hint is float and isinstance(value, int | float) and not isinstance(value, bool):
+        return float(value)
+    if hint in (int, str, bool) and isinstance(value, hint) and not (
+        hint is int and isinstance(value, bool)
+    ):
+        return value
+    raise SceneError(f"{where} = {value!r}; accepted: {_type_name(hint)}")
+
+
+def _type_name(hint) -> str:
+    return {int: "an integer", float: "a number", str: "a string", bool: "true or false"}.get(
+        hint, str(hint)
+    )
+
+
+def _positive(obj, name: str) -> None:
+    if not getattr(obj, name) > 0:
+        raise ValueError(f"{name}={getattr(obj, name)!r}: accepted: a number > 0")
+
+
+def _at_least(obj, name: str, low: float) -> None:
+    if not getattr(obj, name) >= low:
+        raise ValueError(f"{name}={getattr(obj, name)!r}: accepted: a number >= {low}")
+
+
+def _in_range(obj, name: str, low: float, high: float) -> None:
+    if not low <= getattr(obj, name) <= high:
+        raise ValueError(f"{name}={getattr(obj, name)!r}: accepted: a number in [{low}, {high}]")
