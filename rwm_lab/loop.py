@@ -86,9 +86,16 @@ def build_agent(scene: Scene, env):
         return PointMassAgent(cfg.kp, cfg.kd, cfg.fit_steps, scene.run.seed,
                               scene.env.trial_steps, scene.env.target_radius)
     if cfg.kind == "tdmpc2":
+        path = load_checked_path(scene)
         from rwm_lab.agents.tdmpc2 import TDMPC2Agent
 
-        return TDMPC2Agent.load(load_checked_path(scene))
+        try:
+            return TDMPC2Agent.load(path)
+        except Exception as exc:  # any failure to parse the file is the checkpoint's fault
+            raise CheckpointError(
+                f"scene {scene.name!r}: checkpoint {str(path)!r} cannot be read "
+                f"({type(exc).__name__}: {exc}); re-export it or point agent.checkpoint elsewhere"
+            ) from exc
     from rwm_lab.agents.lqr import load_lqr_agent
 
     return load_lqr_agent(scene, env)
@@ -124,7 +131,7 @@ class Session:
     """Runs one scene step by step. Not thread-safe: other threads use `submit`."""
 
     def __init__(self, scene: Scene, controller: str | None = None,
-                 perturbation: str | None = None, seed: int | None = None):
+                 perturbation: str | None = None, seed: int | None = None, agent=None):
         torch.set_flush_denormal(True)  # Adam's moments decay into denormals when the error is ~0
         torch.set_num_threads(1)  # per-step networks are tiny: more threads only add contention
         if seed is not None:
@@ -135,7 +142,7 @@ class Session:
         self.seed = scene.run.seed
         torch.manual_seed(self.seed)
         self.env = build_env(scene, self.seed)
-        self.agent = build_agent(scene, self.env)
+        self.agent = agent if agent is not None else build_agent(scene, self.env)
         self.perturbation = Perturbation(scene.perturbation, self.env.actuator_names, self.seed)
         self._controllers: dict[str, Controller] = {}
         self.controller = self._get_controller(controller or scene.controller.name)
@@ -152,12 +159,15 @@ class Session:
         self._maybe_begin_reach()
 
     # ---- commands (thread-safe entry point) ------------------------------------------------
-    def submit(self, name: str, **kwargs) -> None:
+    def submit(self, command: str, /, **kwargs) -> None:
         """Queue a command for the loop; raises ValueError at once if it cannot be valid."""
-        if name not in COMMANDS:
-            raise ValueError(f"unknown command {name!r}; accepted: {', '.join(COMMANDS)}")
-        COMMANDS[name].validate(self, **kwargs)
-        self._commands.put((name, kwargs))
+        if command not in COMMANDS:
+            raise ValueError(f"unknown command {command!r}; accepted: {', '.join(COMMANDS)}")
+        try:
+            COMMANDS[command].validate(self, **kwargs)
+        except TypeError as exc:  # wrong or missing keyword
+            raise ValueError(f"{command}: {exc}") from None
+        self._commands.put((command, kwargs))
 
     def apply_commands(self) -> None:
         """Apply queued commands; a failing command is reported in `messages`, never raised."""
@@ -361,8 +371,11 @@ def _check_number(key: str, low: float, high: float):
 
 
 def _check_gains(session, gains=None) -> None:
-    g = np.asarray(gains, dtype=np.float64)
     n = len(session.env.actuator_names)
+    try:
+        g = np.asarray(gains, dtype=np.float64)
+    except (TypeError, ValueError):
+        g = np.zeros(0)
     if g.shape != (n,) or not np.all(np.isfinite(g)) or g.min() < 0 or g.max() > 5:
         raise ValueError(f"gains={gains!r}; accepted: {n} gain factors in [0, 5]")
 

@@ -60,6 +60,7 @@ class Perturbation:
         self._manual: PerturbationState | None = None
         self._cycles: list[tuple[int, int, int]] = []  # (on_start, on_end, off_end)
         self._drift = np.zeros(n)
+        self._drift_smooth = np.zeros(n)
         self._drift_step = -1
         self._drift_rng = np.random.default_rng([seed, 7919])
 
@@ -99,16 +100,22 @@ class Perturbation:
         return np.where(self.mask, np.maximum(1.0 + p, self.config.gain_min), 1.0)
 
     def _drift_at(self, step: int) -> np.ndarray:
-        """Ornstein-Uhlenbeck noise (advanced once per step, in order) plus a sinusoid."""
+        """Noise low-pass filtered twice (advanced once per step, in order) plus a sinusoid.
+
+        Two cascaded first-order filters with time constant tau: the gain changes smoothly
+        (no step-to-step jumps); scaled so its stationary std is `drift_sigma`.
+        """
         cfg = self.config
         a = np.exp(-1.0 / cfg.drift_tau_steps)
+        scale = (1 + a) / np.sqrt(1 + a * a)  # var of the second stage is (1+a^2)/(1+a)^2
         while self._drift_step < step:
             noise = self._drift_rng.standard_normal(len(self.mask))
-            self._drift = a * self._drift + np.sqrt(1 - a * a) * cfg.drift_sigma * noise
+            self._drift = a * self._drift + np.sqrt(1 - a * a) * noise
+            self._drift_smooth = a * self._drift_smooth + (1 - a) * self._drift
             self._drift_step += 1
         phase = np.arange(len(self.mask)) * (2 * np.pi / max(len(self.mask), 1))
         sin = cfg.drift_sin_amp * np.sin(2 * np.pi * step / cfg.drift_sin_period_steps + phase)
-        return self._gains_from(self._drift + sin)
+        return self._gains_from(cfg.drift_sigma * scale * self._drift_smooth + sin)
 
     def state(self, step: int) -> PerturbationState:
         """The perturbation in force at agent step `step` (call with increasing steps)."""

@@ -1,0 +1,57 @@
+"""`rwm-lab bench`: agent steps per second per controller, side by side in one run.
+
+Controllers are measured in interleaved rounds (none, rwm, ..., none, rwm, ...) so that the
+machine's drift affects them alike; the best round of each is reported with its ratio to none.
+"""
+
+from __future__ import annotations
+
+import time
+
+from rwm_lab.loop import Session
+from rwm_lab.scene import load_scene
+
+VARIANTS = {
+    "none": ("none", []),
+    "rwm (paper: 2x512 Adam, H=1)": ("rwm", ["controller.hidden=[512, 512]",
+                                             "controller.optimizer=adam", "controller.horizon=1"]),
+    "rwm (2x64 SGD leak)": ("rwm", ["controller.hidden=[64, 64]", "controller.optimizer=sgd",
+                                    "controller.lr=0.3", "controller.leak=0.03"]),
+    "jacobian": ("jacobian", []),
+}
+
+
+def _session(scene_name: str, controller: str, overrides: list[str]) -> Session:
+    if scene_name == "walker-untrained":
+        from rwm_lab.agents.tdmpc2 import TDMPC2Agent, TDMPC2Config, world_model_kwargs
+        from rwm_lab.world_model import WorldModel
+
+        scene = load_scene("walker-step", overrides)
+        cfg = TDMPC2Config()
+        agent = TDMPC2Agent(WorldModel(24, 6, **world_model_kwargs(cfg)), cfg)
+        return Session(scene, controller=controller, agent=agent)
+    return Session(load_scene(scene_name, overrides), controller=controller)
+
+
+def steps_per_second(session: Session, steps: int) -> float:
+    for _ in range(50):  # warm-up: first calls allocate
+        session.step()
+    t = time.perf_counter()
+    for _ in range(steps):
+        session.step()
+    return steps / (time.perf_counter() - t)
+
+
+def run_bench(scenes: list[str], steps: int, repeats: int) -> dict[str, dict[str, float]]:
+    results: dict[str, dict[str, float]] = {}
+    for scene_name in scenes:
+        sessions = {name: _session(scene_name, c, ov) for name, (c, ov) in VARIANTS.items()}
+        best = {name: 0.0 for name in VARIANTS}
+        for _ in range(repeats):
+            for name, s in sessions.items():
+                best[name] = max(best[name], steps_per_second(s, steps))
+        results[scene_name] = best
+        print(f"\n{scene_name}: agent steps/s (best of {repeats} interleaved rounds of {steps})")
+        for name, sps in best.items():
+            print(f"  {name:32s} {sps:9.1f} steps/s   {best['none'] / sps:5.2f}x the time of none")
+    return results

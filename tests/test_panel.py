@@ -1,0 +1,345 @@
+"""The live panel without a browser: MuJoCo -> viser geometry, the paced loop, the app's wiring."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+import viser
+
+from rwm_lab.panel.app import LabApp, Rolling, clamp, speed_from_slider
+from rwm_lab.panel.geometry import (
+    BodyNodes,
+    GEOM_KINDS,
+    capsule_mesh,
+    compose,
+    geom_specs,
+    mesh_arrays,
+)
+from rwm_lab.panel.runner import LabRunner
+from rwm_lab.scene import load_scene
+
+ALL_GEOMS = """
+<mujoco>
+  <asset><mesh name="tet" vertex="0 0 0  0.1 0 0  0 0.1 0  0 0 0.1"/></asset>
+  <worldbody>
+    <geom name="floor" type="plane" size="1 1 0.1"/>
+    <body name="a" pos="0.1 0.2 0.3" euler="10 20 30">
+      <freejoint/>
+      <geom type="box" size="0.1 0.2 0.05" rgba="1 0 0 1"/>
+      <geom type="sphere" size="0.05" pos="0.2 0 0"/>
+      <body name="b" pos="0 0 0.4">
+        <joint type="hinge" axis="0 1 0"/>
+        <geom type="capsule" fromto="0 0 0 0.3 0 0.1" size="0.03"/>
+        <geom type="cylinder" size="0.04 0.1" pos="0 0.1 0" euler="90 0 0"/>
+        <geom type="ellipsoid" size="0.05 0.1 0.02" rgba="0 1 0 0.5"/>
+        <geom type="mesh" mesh="tet" pos="0 -0.1 0"/>
+        <geom type="sphere" size="0.02" group="3"/>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+HANDLE_TYPES = {
+    "plane": viser.GridHandle, "sphere": viser.IcosphereHandle,
+    "ellipsoid": viser.IcosphereHandle, "box": viser.BoxHandle,
+    "cylinder": viser.CylinderHandle, "capsule": viser.MeshHandle, "mesh": viser.MeshHandle,
+}
+
+
+def _model(name: str) -> mujoco.MjModel:
+    if name == "all-geoms":
+        return mujoco.MjModel.from_xml_string(ALL_GEOMS)
+    if name == "pointmass":
+        from rwm_lab.envs.pointmass import PointMassReach
+
+        return PointMassReach().model
+    from rwm_lab.envs.dmc import DMCEnv
+
+    return DMCEnv(*name.split("-")).model
+
+
+@pytest.fixture(scope="module")
+def server():
+    s = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    yield s
+    s.stop()
+
+
+@pytest.mark.parametrize("name", ["all-geoms", "pointmass", "walker-walk", "humanoid-stand"])
+def test_every_geom_becomes_a_node_posed_like_mujoco(server, name):
+    model = _model(name)
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(0)
+    data.qpos[:] = model.qpos0 + rng.normal(0, 0.3, model.nq)
+    mujoco.mj_normalizeQuat(model, data.qpos)
+    mujoco.mj_forward(model, data)
+
+    specs = geom_specs(model)
+    drawable = [g for g in range(model.ngeom) if model.geom_group[g] < 3]
+    assert [s.geom_id for s in specs] == drawable
+    nodes = BodyNodes(server.scene, model, f"/test-{name}", specs)
+    nodes.update(data)
+    try:
+        for s in specs:
+            assert isinstance(nodes.geoms[s.geom_id], HANDLE_TYPES[s.kind]), s.kind
+        for b, frame in nodes.frames.items():
+            np.testing.assert_allclose(frame.position, data.xpos[b])
+            np.testing.assert_allclose(frame.wxyz, data.xquat[b])
+        for s in specs:  # body frame pose composed with the geom's local pose = MuJoCo's geom pose
+            handle = nodes.geoms[s.geom_id]
+            if s.body_id == 0:
+                pos, quat = handle.position, handle.wxyz
+            else:
+                f = nodes.frames[s.body_id]
+                pos, quat = compose(f.position, f.wxyz, handle.position, handle.wxyz)
+            np.testing.assert_allclose(pos, data.geom_xpos[s.geom_id], atol=1e-9)
+            mat = np.zeros(9)
+            mujoco.mju_quat2Mat(mat, quat)
+            np.testing.assert_allclose(mat, data.geom_xmat[s.geom_id], atol=1e-9)
+    finally:
+        nodes.remove()
+
+
+def test_all_geom_kinds_are_covered():
+    kinds = {s.kind for s in geom_specs(_model("all-geoms"))}
+    assert kinds == set(GEOM_KINDS.values())
+
+
+def test_geom_sizes_and_colours():
+    model = _model("all-geoms")
+    specs = {s.kind: s for s in geom_specs(model)}
+    box = specs["box"]
+    np.testing.assert_allclose(box.rgba, [1, 0, 0, 1])
+    assert box.size.tolist() == pytest.approx([0.1, 0.2, 0.05])
+    assert specs["ellipsoid"].rgba[3] == pytest.approx(0.5)
+    assert specs["capsule"].size[0] == pytest.approx(0.03)
+    assert specs["capsule"].size[1] == pytest.approx(np.linalg.norm([0.3, 0, 0.1]) / 2)
+
+
+def test_capsule_mesh_lies_on_the_capsule_and_faces_outward():
+    r, h = 0.05, 0.2
+    v, f = capsule_mesh(r, h, segments=12, rings=3)
+    axis = np.clip(v[:, 2], -h, h)
+    dist = np.linalg.norm(v - np.stack([0 * axis, 0 * axis, axis], 1), axis=1)
+    np.testing.assert_allclose(dist, r, rtol=1e-5)
+    tri = v[f]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    centre = tri.mean(1)
+    outward = centre - np.stack([0 * centre[:, 2], 0 * centre[:, 2],
+                                 np.clip(centre[:, 2], -h, h)], 1)
+    area = np.linalg.norm(normal, axis=1)
+    keep = area > 1e-12  # the poles' degenerate triangles have no direction
+    assert np.all(np.einsum("ij,ij->i", normal[keep], outward[keep]) > 0)
+    assert f.max() < len(v) and f.dtype == np.uint32
+
+
+def test_mesh_arrays_read_the_compiled_mesh():
+    model = _model("all-geoms")
+    v, f = mesh_arrays(model, 0)
+    assert v.shape == (4, 3) and f.shape == (4, 3)
+
+
+# ---- the loop thread ------------------------------------------------------------------------------
+def _scene(**kw):
+    overrides = ["agent.fit_steps=1000", "controller.hidden=[64, 64]"]
+    overrides += [f"{k}={v}" for k, v in kw.items()]
+    return load_scene("pointmass-aftereffect", overrides)
+
+
+@pytest.fixture(scope="module")
+def session_factory():
+    from rwm_lab.loop import Session
+
+    return lambda **kw: Session(_scene(**kw))
+
+
+def _wait(cond, timeout=10.0):
+    t0 = time.perf_counter()
+    while not cond():
+        if time.perf_counter() - t0 > timeout:
+            raise AssertionError("condition not met in time")
+        time.sleep(0.005)
+
+
+def test_commands_are_validated_at_once_and_applied_by_the_loop(session_factory):
+    session = session_factory()
+    runner = LabRunner(session, playing=False).start()
+    try:
+        with pytest.raises(ValueError):
+            runner.submit("set_controller", name="pid")
+        with pytest.raises(ValueError):
+            runner.submit("set_lr", lr=float("nan"))
+        with pytest.raises(ValueError):
+            runner.submit("no_such_command")
+        runner.submit("set_controller", name="none")
+        runner.submit("inject_perturbation", magnitude=30.0)
+        _wait(lambda: session.controller.name == "none" and session.perturbation.manual)
+        assert session.step_count == 0  # applied while paused, between steps
+        applied_in = []
+        runner.call(lambda r: applied_in.append(__import__("threading").current_thread().name))
+        _wait(lambda: applied_in)
+        assert applied_in == ["rwm-lab-loop"]
+    finally:
+        runner.stop()
+
+
+def test_single_step_advances_exactly_one_step(session_factory):
+    runner = LabRunner(session_factory(), playing=False).start()
+    try:
+        for n in (1, 2, 3):
+            runner.single_step()
+            _wait(lambda: runner.session.step_count == n)
+        time.sleep(0.05)
+        assert runner.session.step_count == 3 and not runner.playing
+    finally:
+        runner.stop()
+
+
+def test_paced_loop_never_runs_ahead_of_real_time(session_factory):
+    session = session_factory()
+    frames = []
+    runner = LabRunner(session, on_frame=lambda r, recs: frames.append(len(recs)), speed=2.0)
+    t0 = time.perf_counter()
+    runner.start()
+    time.sleep(0.5)
+    runner.stop()
+    elapsed = time.perf_counter() - t0
+    assert session.step_count <= 2.0 * elapsed / session.env.control_dt + 2
+    assert session.step_count > 0 and sum(frames) <= session.step_count
+    assert len(frames) >= 5  # ~30 frames/s
+
+
+def test_the_loop_survives_a_failing_action(session_factory):
+    runner = LabRunner(session_factory(), speed=math.inf).start()
+    try:
+        runner.call(lambda r: 1 / 0)
+        _wait(lambda: any("ZeroDivisionError" in m for m in runner.messages))
+        assert runner.running and not runner.playing  # paused, not dead
+        def broken_sink(record):
+            raise OSError("disk full")
+        runner.sinks.append(broken_sink)
+        runner.play()
+        n = runner.session.step_count
+        _wait(lambda: runner.session.step_count > n + 10)
+        assert broken_sink not in runner.sinks
+        assert any("stopped: disk full" in m for m in runner.messages)
+    finally:
+        runner.stop()
+
+
+def test_rolling_window_and_clamping():
+    r = Rolling(3, 1)
+    for i in range(5):
+        r.append([i])
+    assert r.view()[:, 0].tolist() == [2, 3, 4]
+    assert clamp(5.0, 0.0, 1.0, "m")[0] == 1.0 and "clamped" in clamp(5.0, 0.0, 1.0, "m")[1]
+    assert clamp("x", 0.0, 1.0, "m") == (0.0, "m='x' is not a number; set to 0 (accepted: [0, 1])")
+    assert clamp(float("nan"), 1e-6, 1e-1, "lr")[0] == 1e-6
+    assert clamp(0.5, 0.0, 1.0, "m") == (0.5, None)
+    assert math.isinf(speed_from_slider(10.0)) and speed_from_slider(0.01) == pytest.approx(0.1)
+
+
+# ---- the app, driven from Python ------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("panel")
+    good = tmp / "pointmass-small.toml"
+    text = Path(_scene().path).read_text()
+    good.write_text(text.replace("fit_steps = 6000", "fit_steps = 1000")
+                    .replace('name = "pointmass-aftereffect"', 'name = "pointmass-small"')
+                    .replace("target_radius = 0.1", "target_radius = 0.08"))
+    bad = tmp / "broken.toml"
+    bad.write_text('name = "broken"\n[env]\nkind = "dmc"\n[agent]\nkind = "tdmpc2"\n'
+                   'checkpoint = "no/such/file.safetensors"\n')
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    server.scene.configure_environment_map(hdri=None)
+    scene = _scene()
+    app = LabApp(server, scene, recordings_dir=tmp / "recordings",
+                 scene_sources={scene.name: scene.path, "pointmass-small": good, "broken": bad})
+    app.start()
+    yield app
+    app.stop()
+
+
+def test_panel_actions_reach_the_session(lab):
+    lab._set_controller("none")
+    _wait(lambda: lab.session.controller.name == "none")
+    assert lab.rwm_cb.value is False and lab.controller_dd.value == "none"
+    lab.magnitude.value = 500.0  # out of range for a rotation: clamped, with a message
+    lab.mode_dd.value = "rotation"
+    lab._inject()
+    _wait(lambda: lab.session.perturbation.manual)
+    assert lab.magnitude.value == 180.0
+    assert any("clamped to 180" in m for m in lab.runner.messages)
+    lab._submit("remove_perturbation")
+    _wait(lambda: not lab.session.perturbation.manual)
+    lab.lr.value = 5.0
+    lab._set_lr()
+    assert lab.lr.value == pytest.approx(0.1)
+    lab._set_controller("rwm")
+    _wait(lambda: lab.session.controller.name == "rwm")
+
+
+def test_gain_sliders_set_manual_gains(lab):
+    lab._gain_sliders[0].value = 1.5
+    lab._set_gains()
+    _wait(lambda: lab.session.perturbation.manual
+          and lab.session.perturbation.state(0).gains[0] == pytest.approx(1.5))
+    lab._submit("remove_perturbation")
+    _wait(lambda: not lab.session.perturbation.manual)
+
+
+def test_drift_speed_rescales_the_drift(lab):
+    base = lab.session.scene.perturbation.drift_tau_steps
+    lab.drift_speed.value = 4.0
+    lab._set_drift_speed()
+    _wait(lambda: lab.session.perturbation.config.drift_tau_steps == pytest.approx(base / 4))
+
+
+def test_status_and_plots_stream(lab):
+    lab.runner.play()
+    n = lab.session.step_count
+    _wait(lambda: lab.session.step_count > n + 20)
+    assert "fps" in lab.status.content and "sim speed" in lab.status.content
+    x = lab.plots["reward"].data[0]
+    _wait(lambda: lab.plots["reward"].data[0][-1] > x[-1])
+    assert len(lab.plots["latent_error"].data[0]) <= lab.window
+
+
+def test_recording_writes_a_file(lab):
+    lab.runner.call(lambda _: lab._start_recording())
+    _wait(lambda: lab.recording is not None)
+    path = lab.recording.path
+    assert path.parent == lab.recordings_dir and path.name.startswith("pointmass-aftereffect-")
+    n = lab.session.step_count
+    _wait(lambda: lab.session.step_count > n + 300)
+    lab.runner.call(lambda _: lab._stop_recording("stopped"))
+    _wait(lambda: lab.recording is None)
+    assert path.stat().st_size > 0 and path.name in lab._recording_text()
+
+
+def test_a_scene_that_fails_keeps_the_old_one_running(lab):
+    old = lab.session
+    lab.switch_scene("broken")
+    _wait(lambda: any("'broken' failed to load" in m for m in lab.runner.messages))
+    assert lab.session is old and lab.scene_dd.value == old.scene.name
+    n = old.step_count
+    _wait(lambda: old.step_count > n + 5)
+
+
+def test_switching_scene_rebuilds_the_loop_and_the_3d_scene(lab):
+    old_session, old_root = lab.session, lab.nodes.root_name
+    lab.switch_scene("pointmass-small")
+    _wait(lambda: lab.session is not old_session, timeout=30)
+    assert lab.nodes.root_name != old_root and lab.scene_dd.value == "pointmass-small"
+    np.testing.assert_allclose(np.linalg.norm(lab.session.env.targets, axis=1), 0.08)
+    n = lab.session.step_count
+    _wait(lambda: lab.session.step_count > n + 5)
+    lab.switch_scene("pointmass-aftereffect")
+    _wait(lambda: lab.session.scene.name == "pointmass-aftereffect", timeout=30)

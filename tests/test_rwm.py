@@ -1,0 +1,116 @@
+"""The controllers on a linear plant z' = A z + B G a with a weakened actuator gain G = 0.5."""
+
+import numpy as np
+import pytest
+import torch
+
+from rwm_lab.rwm import JacobianController, RWMController, Transition
+
+
+def linear_plant(seed: int = 0):
+    """A 2-D oscillator (the reference drive) plus a 2-D controlled state."""
+    rng = np.random.default_rng(seed)
+    th = 2 * np.pi / 50
+    A = np.zeros((4, 4))
+    A[:2, :2] = [[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]]
+    A[2:, 2:] = 0.8 * np.eye(2)
+    B = np.zeros((4, 2))
+    B[2:, :] = rng.normal(size=(2, 2)) * 0.5 + np.eye(2)
+    K = np.concatenate([np.eye(2), -0.3 * np.eye(2)], axis=1)  # a0 = drive - feedback
+    return (torch.tensor(A, dtype=torch.float32), torch.tensor(B, dtype=torch.float32),
+            torch.tensor(K, dtype=torch.float32))
+
+
+def run_linear(controller, steps: int, flip: bool = False, gain: float = 0.5, seed: int = 0):
+    """Latent error ||z' - F(z, a0)||^2 per step under gain G; `flip` inverts RWM's sign."""
+    A, B, K = linear_plant(seed)
+    F = lambda z, a: z @ A.T + a @ B.T  # noqa: E731 - the frozen forward model
+    z = torch.tensor([1.0, 0.0, 0.0, 0.0])
+    errors = []
+    for _ in range(steps):
+        a0 = K @ z
+        ac = controller.act(z)
+        z_next = A @ z + B @ (gain * (a0 + ac))
+        a = a0.clone().requires_grad_(True)
+        zhat = F(z, a)
+        loss = ((zhat - z_next) ** 2).sum()
+        (g,) = torch.autograd.grad(loss, a)
+        e = (z_next - zhat).detach()
+        controller.update(Transition(z, a0, z_next, -g if flip else g, B, e, False))
+        errors.append(float((e**2).mean()))
+        z = z_next
+    return np.array(errors)
+
+
+def start_end(errors: np.ndarray, n: int = 100) -> tuple[float, float]:
+    return errors[:n].mean(), errors[-n:].mean()
+
+
+def make_rwm(horizon=1, optimizer="sgd", lr=0.3, hidden=(64, 64), **kw):
+    A, B, _ = linear_plant()
+    F = lambda z, a: z @ A.T + a @ B.T  # noqa: E731
+    return RWMController(4, 2, F, hidden=hidden, lr=lr, optimizer=optimizer, horizon=horizon,
+                         seed=0, **kw)
+
+
+def test_rwm_drives_latent_error_down_on_weakened_plant():
+    start, end = start_end(run_linear(make_rwm(), 3000))
+    assert end < 0.05 * start, (start, end)
+
+
+def test_rwm_with_flipped_sign_does_not():
+    start, end = start_end(run_linear(make_rwm(), 3000, flip=True))
+    assert not end < 0.05 * start, (start, end)
+
+
+def test_rwm_paper_setting_adapts():
+    """Adam 3e-4 as in the paper: it adapts, but its steps do not shrink with the error, so it
+    hovers at a few percent of the start instead of converging (see README)."""
+    start, end = start_end(run_linear(make_rwm(optimizer="adam", lr=3e-4, hidden=(512, 512)), 3000))
+    assert end < 0.15 * start, (start, end)
+
+
+def test_rwm_horizon_three_also_adapts():
+    """H = 3 with Adam 3e-4 (the paper's appendix A). Plain SGD at H = 3 diverges at the step
+    size that suits H = 1: the window pushes three steps' errors into each a_c."""
+    start, end = start_end(run_linear(make_rwm(horizon=3, optimizer="adam", lr=3e-4), 3000))
+    assert end < 0.1 * start, (start, end)
+
+
+@pytest.mark.parametrize("mode,bound", [("integral", 0.1), ("proportional", 0.3)])
+def test_jacobian_law_reduces_error(mode, bound):
+    """Theorem 1's law: the integral form nearly cancels the gain, the proportional one only
+    partly (it has no memory of the perturbation)."""
+    errors = run_linear(JacobianController(2, eta=0.5, mode=mode, leak=0.0), 1000)
+    assert errors[-100:].mean() < bound * errors[0], (errors[0], errors[-100:].mean())
+
+
+def test_reset_restores_initial_weights():
+    c = make_rwm()
+    before = [p.detach().clone() for p in c.net.parameters()]
+    run_linear(c, 200)
+    assert any(not torch.equal(b, p) for b, p in zip(before, c.net.parameters()))
+    c.reset()
+    assert all(torch.equal(b, p) for b, p in zip(before, c.net.parameters()))
+
+
+def test_last_layer_starts_near_zero():
+    c = make_rwm()
+    ac = c.act(torch.randn(4))
+    assert float(ac.abs().max()) < 1e-2
+
+
+@pytest.mark.parametrize("controller", ["rwm", "jacobian"])
+def test_frozen_world_model_unchanged_by_adaptation(controller):
+    from rwm_lab.loop import Session
+    from rwm_lab.scene import load_scene
+
+    scene = load_scene("pointmass-aftereffect", ["perturbation.offset_steps=0"])
+    s = Session(scene, controller=controller)
+    frozen = [p.detach().clone() for m in s.agent.frozen_modules() for p in m.parameters()]
+    for _ in range(300):
+        s.step()
+    after = [p.detach() for m in s.agent.frozen_modules() for p in m.parameters()]
+    assert all(torch.equal(a, b) for a, b in zip(frozen, after))
+    assert not all(p.requires_grad for m in s.agent.frozen_modules() for p in m.parameters())
+    assert np.linalg.norm(s.controller.act(torch.from_numpy(s.obs)).numpy()) > 0
