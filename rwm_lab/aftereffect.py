@@ -56,19 +56,24 @@ def run_aftereffect(scene: Scene, controller: str, seed: int | None = None,
 
 
 def summarise(s: ReachSeries, n: int = 8) -> dict[str, float]:
-    """First/last-n means per phase (the quantities the after-effect criteria use)."""
+    """First/last-n means per phase (the quantities the after-effect criteria use).
+
+    first8/last8 are means of |error| (for anisotropic gains the sign depends on the target);
+    first_perturbed and first_washout are signed, so the after-effect's sign shows.
+    """
     base = s.errors[s.phases == "baseline"]
     pert = s.errors[s.phases == "perturbed"]
     wash = s.errors[s.phases == "washout"]
     return {
         "baseline_mean": float(base.mean()),
         "first_perturbed": float(pert[0]),
-        "first8_perturbed": float(pert[:n].mean()),
-        "last8_perturbed": float(pert[-n:].mean()),
-        "adapted_ratio": float(abs(pert[-n:].mean()) / abs(pert[:n].mean())),
+        "first8_perturbed": float(np.abs(pert[:n]).mean()),
+        "last8_perturbed": float(np.abs(pert[-n:]).mean()),
+        "adapted_ratio": float(np.abs(pert[-n:]).mean() / np.abs(pert[:n]).mean()),
         "first_washout": float(wash[0]),
         "last8_washout": float(wash[-n:].mean()),
-        "reaches_to_half": float(np.argmax(np.abs(pert) < abs(pert[:n].mean()) / 2)),
+        "first8_washout": float(np.abs(wash[:n]).mean()),
+        "reaches_to_half": float(np.argmax(np.abs(pert) < np.abs(pert[:n]).mean() / 2)),
     }
 
 

@@ -57,11 +57,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
     p = sub.add_parser("experiment", help="reproduce an experiment and write its figures",
-                       description="pointmass-* scenes: the after-effect protocol with rwm, "
-                       "none and jacobian, a learning-curve PNG and a JSON summary.")
+                       description="Point-mass scenes: the after-effect protocol (baseline -> "
+                       "perturbation -> washout), a learning-curve PNG and a JSON summary. "
+                       "dm_control scenes: the step protocol of the paper's section 5.3, "
+                       "per-cycle normalised ON reward and control error with bootstrapped 95%% "
+                       "intervals, a per-cycle figure and a JSON summary.")
     _add_scene_args(p, default=DEFAULT_SCENE)
-    p.add_argument("--controllers", default="rwm,none,jacobian",
-                   help="comma-separated controllers to compare (default: rwm,none,jacobian)")
+    p.add_argument("--controllers", default=None,
+                   help="comma-separated conditions to compare: none, rwm, jacobian, "
+                   "rwm-paper (2x512, Adam 3e-4, H=1, no leak), rwm-paper-h3, online (TD-MPC2 "
+                   "keeps training; dm_control scenes with a TD-MPC2 agent). Default: "
+                   "rwm,none,jacobian (point mass) or none,rwm,rwm-paper,online")
+    p.add_argument("--steps", type=int, default=None,
+                   help="agent steps per condition (default: the scene's run.steps)")
+    p.add_argument("--seeds", default=None,
+                   help="comma-separated seeds; cycles of all seeds are pooled (default: --seed "
+                   "or the scene's)")
     p.add_argument("--out-dir", type=Path, default=RECORDINGS_DIR,
                    help="where the figure and summary go (default: recordings/)")
 
@@ -76,16 +87,16 @@ def build_parser() -> argparse.ArgumentParser:
                    "untrained network of the walker's sizes)")
 
     p = sub.add_parser("train", help="train an agent or world model (reproduces checkpoints)",
-                       description="rwm-lab train walker [options]: see `rwm-lab train walker "
-                       "--help`.", add_help=True)
-    p.add_argument("what", choices=("walker",), help="what to train")
+                       description="rwm-lab train walker | world-model SCENE | humanoid-walk "
+                       "[options]: see `rwm-lab train TARGET --help`.", add_help=True)
+    p.add_argument("what", choices=TRAINERS, help="what to train")
     p.add_argument("args", nargs=argparse.REMAINDER, help="options of that trainer")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if len(argv) >= 2 and argv[0] == "train":  # the trainers own their options
+    if len(argv) >= 2 and argv[0] == "train" and argv[1] in TRAINERS:  # trainers own their options
         return _train(argv[1], argv[2:])
     args = build_parser().parse_args(argv)
     try:
@@ -168,12 +179,16 @@ def _experiment(args) -> int:
 
     scene = _load(args)
     if scene.env.kind != "pointmass":
-        print(f"rwm-lab: error: experiment for {scene.name!r} is not available yet; accepted: "
-              "point-mass scenes", file=sys.stderr)
-        return 2
+        from rwm_lab.protocol import run_step_protocol
+
+        conditions = (args.controllers or "none,rwm,rwm-paper,online").split(",")
+        seeds = [int(x) for x in args.seeds.split(",")] if args.seeds else [
+            args.seed if args.seed is not None else scene.run.seed]
+        return run_step_protocol(scene, [c.strip() for c in conditions], seeds,
+                                 args.steps or scene.run.steps, args.out_dir)
     t0 = time.perf_counter()
     series = [run_aftereffect(scene, c.strip(), seed=args.seed)
-              for c in args.controllers.split(",")]
+              for c in (args.controllers or "rwm,none,jacobian").split(",")]
     summary = {s.controller: summarise(s) for s in series}
     args.out_dir.mkdir(parents=True, exist_ok=True)
     png = args.out_dir / f"{scene.name}-learning-curve.png"
@@ -195,13 +210,20 @@ def _bench(args) -> int:
     return 0
 
 
-def _train(what: str, rest: list[str]) -> int:
-    if what == "walker":
-        from rwm_lab.agents.train_walker import cli
+TRAINERS = ("walker", "world-model", "humanoid-walk")
 
-        return cli(rest)
-    print(f"rwm-lab: error: unknown training target {what!r}; accepted: walker", file=sys.stderr)
-    return 2
+
+def _train(what: str, rest: list[str]) -> int:
+    import importlib
+
+    modules = {"walker": "rwm_lab.agents.train_walker",
+               "world-model": "rwm_lab.agents.fit_world_model",
+               "humanoid-walk": "rwm_lab.agents.train_humanoid_walk"}
+    if what not in modules:
+        print(f"rwm-lab: error: unknown training target {what!r}; accepted: "
+              f"{', '.join(TRAINERS)}", file=sys.stderr)
+        return 2
+    return importlib.import_module(modules[what]).cli(rest)
 
 
 COMMANDS = {"scenes": _scenes, "record": _record, "experiment": _experiment, "bench": _bench}

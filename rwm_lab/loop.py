@@ -73,8 +73,11 @@ def build_env(scene: Scene, seed: int):
                               cfg.episode_steps, seed=seed)
     from rwm_lab.envs.dmc import DMCEnv
 
+    initial_state = None
+    if cfg.initial_state == "standing":
+        from rwm_lab.agents.lqr import standing_initial_state as initial_state
     return DMCEnv(cfg.domain, cfg.task, cfg.action_repeat, cfg.action_bound, seed=seed,
-                  obs_mode=cfg.obs_mode)
+                  obs_mode=cfg.obs_mode, initial_state=initial_state, fall_height=cfg.fall_height)
 
 
 def build_agent(scene: Scene, env):
@@ -233,6 +236,9 @@ class Session:
             obs_next, reward, done, info = env.step(effective)
         except SimulationDiverged as exc:
             return self._diverged(exc, obs, z, a0, ac, action, effective, pert)
+        learn = getattr(agent, "observe", None)  # an agent that keeps learning (online baseline)
+        if learn is not None:
+            learn(obs, action, reward, obs_next, done)
         model_obs = info.get("model_obs", obs_next)
         with torch.no_grad():
             z_next = agent.encode(torch.from_numpy(model_obs))
@@ -281,6 +287,8 @@ class Session:
         task_values = getattr(self.env, "task_values", None)
         if task_values is not None:
             task = task_values()
+            if "fell" in task and done:
+                events.append("fell" if task["fell"] else "stood")
         elif hasattr(self.env, "position"):
             task = {"position": self.env.position, "target": self.env.target.copy()}
         self.episode_return += reward

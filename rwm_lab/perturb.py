@@ -42,6 +42,11 @@ class Perturbation:
     """A seeded schedule of gains/rotation plus a manual override."""
 
     def __init__(self, config: PerturbationConfig, actuator_names: tuple[str, ...], seed: int):
+        if config.gains and len(config.gains) != len(actuator_names):
+            raise ValueError(
+                f"perturbation.gains has {len(config.gains)} factors; accepted: one per actuator "
+                f"({', '.join(actuator_names)})"
+            )
         unknown = [n for n in config.actuators if n not in actuator_names]
         if unknown:
             raise ValueError(
@@ -92,6 +97,8 @@ class Perturbation:
 
     def cycle_gains(self, k: int) -> np.ndarray:
         """Gains 1 + p of ON period k, p ~ U[gain_low, gain_high] per actuator."""
+        if self.config.gains:
+            return np.asarray(self.config.gains, dtype=np.float64)
         rng = np.random.default_rng([self.seed, k, 2])
         p = rng.uniform(self.config.gain_low, self.config.gain_high, size=len(self.mask))
         return self._gains_from(p)

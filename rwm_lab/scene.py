@@ -45,6 +45,12 @@ class EnvConfig:
     """Point mass: distance of the 8 targets from the centre, metres."""
     episode_steps: int = 0
     """Agent steps per episode; 0 keeps the task's own (500 for dm_control, 8 trials here)."""
+    fall_height: float = 0.0
+    """dm_control humanoid: end the episode (a fall) when the head drops below this, metres;
+    0 = never."""
+    initial_state: Literal["task", "standing"] = "task"
+    """dm_control humanoid: the task's random initial pose, or standing (the LQR's pose plus
+    small seeded noise)."""
 
     def check(self) -> None:
         _at_least(self, "action_repeat", 1)
@@ -52,6 +58,7 @@ class EnvConfig:
         _positive(self, "action_bound")
         _positive(self, "target_radius")
         _at_least(self, "episode_steps", 0)
+        _at_least(self, "fall_height", 0.0)
 
 
 @dataclass(frozen=True)
@@ -128,6 +135,8 @@ class PerturbationConfig:
     """Step: upper end of p."""
     actuators: tuple[str, ...] = ()
     """Actuators the gains act on (names); empty = all."""
+    gains: tuple[float, ...] = ()
+    """Step: fixed gain factors 1 + p (one per actuator) for every ON period instead of draws."""
     offset_steps: int = 0
     """Agent steps OFF before the first ON period."""
     on_steps: int = 2500
@@ -156,6 +165,8 @@ class PerturbationConfig:
             raise ValueError(
                 f"gain_low={self.gain_low} > gain_high={self.gain_high}: accepted: gain_low <= gain_high"
             )
+        if any(not 0.0 <= g <= 5.0 for g in self.gains):
+            raise ValueError(f"gains={list(self.gains)}: accepted: factors in [0, 5]")
         _in_range(self, "gain_low", -1.0, 10.0)
         _in_range(self, "gain_high", -1.0, 10.0)
         _at_least(self, "offset_steps", 0)

@@ -35,6 +35,7 @@ class DMCEnv:
         seed: int = 0,
         obs_mode: str = "features",
         initial_state: Callable[["DMCEnv", int], None] | None = None,
+        fall_height: float = 0.0,
     ):
         if obs_mode not in ("features", "state"):
             raise ValueError(f"obs_mode must be 'features' or 'state', got {obs_mode!r}")
@@ -42,6 +43,9 @@ class DMCEnv:
         self.initial_state = initial_state
         """Optional hook (env, seed) that overwrites the task's random initial state."""
         self._episode_seed = seed
+        self.fall_height = fall_height
+        """Humanoid: an episode ends early when the head drops below this height (0 = never)."""
+        self.fell = False
         self.name = f"{domain}-{task}"
         self.domain, self.task = domain, task
         self.action_repeat = action_repeat
@@ -92,6 +96,7 @@ class DMCEnv:
             self._episode_seed = seed
         else:
             self._episode_seed += 1
+        self.fell = False
         ts = self._env.reset()
         if self.initial_state is not None:
             self.initial_state(self, self._episode_seed)  # sets the state in a reset_context
@@ -117,4 +122,21 @@ class DMCEnv:
             if ts.last():
                 break
         obs = check_finite(self._observe(ts), self.name)
-        return obs, reward, bool(ts.last()), {}
+        done = bool(ts.last())
+        if self.fall_height > 0 and self.head_height() < self.fall_height:
+            self.fell = done = True
+        return obs, reward, done, {"fell": self.fell} if self.fall_height > 0 else {}
+
+    def head_height(self) -> float:
+        """Height of the head (humanoid) or torso (walker), metres."""
+        phys = self._env.physics
+        if hasattr(phys, "head_height"):
+            return float(phys.head_height())
+        return float(phys.torso_height())
+
+    def task_values(self) -> dict:
+        """Per-step task values for the records: head height and, if falls count, `fell`."""
+        values = {"head_height": self.head_height()}
+        if self.fall_height > 0:
+            values["fell"] = self.fell
+        return values

@@ -1,0 +1,140 @@
+"""`rwm-lab experiment <dm_control scene>`: the step protocol, run and reported.
+
+Writes `<out>/<scene>-protocol.json` (per-cycle rows, medians with 95% intervals),
+`<out>/<scene>-protocol.png` (per-cycle normalised ON reward / control error per condition
+and one seed's reward trace) and the raw traces as `.npz`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from rwm_lab.experiment import Trace, half_recovery_steps, normalised_table
+from rwm_lab.loop import Session, load_checked_path
+from rwm_lab.scene import Scene
+
+PAPER = {"hidden": (512, 512), "optimizer": "adam", "lr": 3e-4, "horizon": 1, "leak": 0.0,
+         "update_every": 1, "init_gain": 1e-3}
+CONDITIONS = ("none", "rwm", "jacobian", "rwm-paper", "rwm-paper-h3", "online")
+
+
+def condition_session(scene: Scene, condition: str, seed: int) -> Session:
+    """A session for one condition of the protocol (same scene, same seed)."""
+    if condition not in CONDITIONS:
+        raise ValueError(f"unknown condition {condition!r}; accepted: {', '.join(CONDITIONS)}")
+    if condition == "online":
+        from rwm_lab.agents.online import OnlineTDMPC2Agent
+
+        agent = OnlineTDMPC2Agent(load_checked_path(scene), seed=seed)
+        return Session(scene, controller="none", seed=seed, agent=agent)
+    if condition.startswith("rwm-paper"):
+        horizon = 3 if condition.endswith("h3") else 1
+        scene = scene.replace("controller", **{**PAPER, "horizon": horizon})
+        return Session(scene, controller="rwm", seed=seed)
+    return Session(scene, controller=condition, seed=seed)
+
+
+def pooled_table(per_seed: dict[int, dict[str, Trace]]) -> dict[str, dict]:
+    """Normalise per cycle within each seed, then pool the cycles of all seeds."""
+    from rwm_lab.metrics import median_ci
+
+    pooled: dict[str, dict] = {}
+    for seed, traces in per_seed.items():
+        table = normalised_table(traces)
+        for name, res in table.items():
+            p = pooled.setdefault(name, {"cycles": [], "off_ratio": [], "recovery": []})
+            p["cycles"] += [{"seed": seed, **row} for row in res["cycles"]]
+            p["off_ratio"].append(res["off_reward_vs_none"])
+            if name != "none":
+                p["recovery"] += half_recovery_steps(traces[name], traces["none"])
+    for name, p in pooled.items():
+        rew = np.array([r["norm_reward_on"] for r in p["cycles"]])
+        err = np.array([r["norm_error_on"] for r in p["cycles"]])
+        p["reward"] = median_ci(rew)
+        p["control_error"] = median_ci(err)
+        p["off_reward_vs_none"] = float(np.mean(p.pop("off_ratio")))
+        rec = np.array(p.pop("recovery"), dtype=float)
+        p["half_recovery_steps_median"] = float(np.nanmedian(rec)) if np.isfinite(rec).any() else None
+        p["half_recovery_never"] = int(np.isnan(rec).sum())
+        p["ac_off_end"] = [r["ac_off_end"] for r in p["cycles"]]
+    return pooled
+
+
+def run_step_protocol(scene: Scene, conditions: list[str], seeds: list[int], steps: int,
+                      out_dir: Path) -> int:
+    from tqdm import tqdm
+
+    if "none" not in conditions:
+        conditions = ["none", *conditions]  # the normalisation needs it
+    out_dir.mkdir(parents=True, exist_ok=True)
+    per_seed: dict[int, dict[str, Trace]] = {}
+    for seed in seeds:
+        per_seed[seed] = {}
+        for cond in conditions:
+            session = condition_session(scene, cond, seed)
+            bar = tqdm(total=steps, desc=f"seed {seed} {cond}", unit="step", mininterval=2)
+            trace = Trace.collect_with_progress(session, steps, bar)
+            bar.close()
+            per_seed[seed][cond] = trace
+            np.savez(out_dir / f"{scene.name}-seed{seed}-{cond}.npz", **trace.__dict__)
+    table = pooled_table(per_seed)
+    path = out_dir / f"{scene.name}-protocol.json"
+    path.write_text(json.dumps({"scene": scene.name, "seeds": seeds, "steps": steps,
+                                "conditions": table}, indent=2))
+    print(f"\n{scene.name}: {len(table['none']['cycles'])} cycles over seeds {seeds}; "
+          "normalised ON medians [95% CI]")
+    print(f"{'condition':14s} {'reward':>24s} {'control error':>24s} {'OFF/none':>9s} "
+          f"{'half-rec.':>9s} {'s/1k steps':>10s}")
+    for name, p in table.items():
+        r, e = p["reward"], p["control_error"]
+        rec = p["half_recovery_steps_median"]
+        wall = np.mean([per_seed[s][name].wall_s for s in seeds]) / steps * 1000
+        print(f"{name:14s} {r[0]:8.3f} [{r[1]:6.3f},{r[2]:6.3f}] {e[0]:8.3f} [{e[1]:6.3f},"
+              f"{e[2]:6.3f}] {p['off_reward_vs_none']:9.3f} "
+              f"{'-' if rec is None else f'{rec:.0f}':>9s} {wall:10.1f}")
+    plot_protocol(table, per_seed[seeds[0]], out_dir / f"{scene.name}-protocol.png", scene.name)
+    print(f"summary: {path}")
+    return 0
+
+
+def plot_protocol(table: dict, traces: dict[str, Trace], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4), gridspec_kw={"width_ratios": [1, 1, 2.2]})
+    names = list(table)
+    for ax, key, label in ((axes[0], "norm_reward_on", "normalised ON reward"),
+                           (axes[1], "norm_error_on", "normalised ON control error")):
+        for i, name in enumerate(names):
+            vals = [r[key] for r in table[name]["cycles"]]
+            ax.scatter(np.full(len(vals), i) + np.linspace(-0.15, 0.15, len(vals)), vals, s=12)
+            med = table[name]["reward" if key == "norm_reward_on" else "control_error"]
+            ax.errorbar(i, med[0], yerr=[[med[0] - med[1]], [med[2] - med[0]]], fmt="k_",
+                        capsize=6, ms=20)
+        ax.set_xticks(range(len(names)), names, rotation=30)
+        ax.axhline(0, color="grey", lw=0.5)
+        ax.axhline(1, color="grey", lw=0.5, ls="--")
+        ax.set_title(label)
+    ax = axes[2]
+    for name, t in traces.items():
+        k = 100
+        smooth = np.convolve(t.reward, np.ones(k) / k, mode="valid")
+        ax.plot(np.arange(len(smooth)) + k, smooth, lw=1, label=name)
+    on = traces["none"].on
+    edges = np.flatnonzero(np.diff(on.astype(int)))
+    starts = ([0] if on[0] else []) + [e + 1 for e in edges if not on[e]]
+    ends = [e + 1 for e in edges if on[e]] + ([len(on)] if on[-1] else [])
+    for s, e in zip(starts, ends):
+        ax.axvspan(s, e, color="#f3d9c4", zorder=0)
+    ax.set_xlabel("agent step")
+    ax.set_ylabel("reward per agent step (100-step mean)")
+    ax.legend(fontsize=8)
+    ax.set_title(f"{title}: perturbation ON shaded")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
