@@ -1,0 +1,314 @@
+"""Soft Actor-Critic (Haarnoja et al. 2018) for the humanoid's locomotion base policy pi0.
+
+`SAC` owns a tanh-squashed Gaussian actor, twin Q critics with Polyak targets, the entropy
+temperature alpha (tuned towards `-action_dim`) and their Adam optimisers; `update` takes one
+batch of transitions and returns a dict of metrics (no I/O). `HumanoidWalkAgent` loads shipped
+weights (safetensors, no unpickling) and exposes the `Agent` protocol's `base_action`; the
+encoder `e` and the latent dynamics `F` come from a world model fitted to pi0's rollouts later.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors import safe_open
+from safetensors.torch import save_file
+from torch import nn
+
+from rwm_lab.agents.base import freeze
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """Sizes and hyper-parameters of the actor, the critics and the update."""
+
+    hidden_dim: int = 256
+    """Hidden units of every MLP (two hidden layers, ReLU)."""
+    lr: float = 3e-4
+    """Adam learning rate of the actor and the critics."""
+    alpha_lr: float = 3e-4
+    """Adam learning rate of log(alpha)."""
+    init_alpha: float = 0.1
+    """Initial entropy temperature."""
+    target_entropy_scale: float = 1.0
+    """Target entropy = -scale * action_dim."""
+    gamma: float = 0.99
+    """Discount per agent step (the trainer passes gamma * (1 - terminal))."""
+    tau: float = 0.005
+    """Polyak rate of the target critics."""
+    log_std_min: float = -5.0
+    """Lower bound of the actor's log standard deviation."""
+    log_std_max: float = 2.0
+    """Upper bound of the actor's log standard deviation."""
+    dtype: str = "fp32"
+    """Update precision: 'fp32', or 'bf16' (CPU autocast of the hidden layers, AMX; every
+    network's output layer, the losses and the optimiser state stay fp32)."""
+
+    def __post_init__(self):
+        if self.dtype not in ("fp32", "bf16"):
+            raise ValueError(f"dtype must be 'fp32' or 'bf16', got {self.dtype!r}")
+        if self.hidden_dim < 1 or not 0 < self.tau <= 1 or not 0 <= self.gamma < 1:
+            raise ValueError(
+                f"need hidden_dim >= 1, 0 < tau <= 1, 0 <= gamma < 1; got {self.hidden_dim}, "
+                f"{self.tau}, {self.gamma}"
+            )
+
+
+def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
+    """in -> hidden -> hidden -> out with ReLU."""
+    return nn.Sequential(
+        nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+        nn.Linear(hidden, out_dim),
+    )  # fmt: skip
+
+
+class Actor(nn.Module):
+    """pi(a | s): a Gaussian in pre-tanh space, squashed into [-1, 1]."""
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: int, log_std_min: float,
+                 log_std_max: float):  # fmt: skip
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, 2 * action_dim)
+        self.log_std_min, self.log_std_max = log_std_min, log_std_max
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, log_std) of the pre-tanh Gaussian; log_std squashed into its bounds."""
+        mean, log_std = _fp32_output(self.net[:-1](obs), self.net[-1]).chunk(2, dim=-1)
+        lo, hi = self.log_std_min, self.log_std_max
+        return mean, lo + 0.5 * (hi - lo) * (torch.tanh(log_std) + 1)
+
+    def mean_action(self, obs: torch.Tensor) -> torch.Tensor:
+        """tanh(mean): the deterministic action."""
+        return torch.tanh(self(obs)[0])
+
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(a, log pi(a | s)) with the reparameterisation trick and tanh's change of variables."""
+        mean, log_std = self(obs)
+        eps = torch.randn_like(mean)
+        u = mean + log_std.exp() * eps
+        a = torch.tanh(u)
+        # log N(u) - sum log(1 - tanh(u)^2), the latter in a stable form.
+        log_prob = (-0.5 * eps.square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        return a, log_prob
+
+
+class TwinQ(nn.Module):
+    """Two Q(s, a) MLPs evaluated together with batched matmuls (one kernel per layer)."""
+
+    def __init__(self, in_dim: int, hidden: int, num_q: int = 2):
+        super().__init__()
+        sizes = [(in_dim, hidden), (hidden, hidden), (hidden, 1)]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in sizes:
+            bound = 1 / math.sqrt(fan_in)  # nn.Linear's default initialisation
+            self.weights.append(
+                nn.Parameter(torch.empty(num_q, fan_in, fan_out).uniform_(-bound, bound))
+            )
+            self.biases.append(nn.Parameter(torch.empty(num_q, 1, fan_out).uniform_(-bound, bound)))
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """(B, obs), (B, act) -> (num_q, B)."""
+        x = torch.cat([obs, action], dim=-1).unsqueeze(0).expand(len(self.weights[0]), -1, -1)
+        for w, b in zip(self.weights[:-1], self.biases[:-1]):
+            x = F.relu(torch.baddbmm(b, x, w))
+        with torch.autocast("cpu", enabled=False):  # Q values need fp32's resolution
+            return torch.baddbmm(self.biases[-1], x.float(), self.weights[-1]).squeeze(-1)
+
+
+def _fp32_output(x: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
+    """The output layer in fp32, also under bf16 autocast."""
+    with torch.autocast("cpu", enabled=False):
+        return layer(x.float())
+
+
+class SAC:
+    """Actor, twin critics, targets, temperature and optimisers; `update` is one SAC step."""
+
+    def __init__(self, obs_dim: int, action_dim: int, cfg: SACConfig = SACConfig(), device="cpu"):
+        self.cfg, self.device = cfg, torch.device(device)
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        h = cfg.hidden_dim
+        self.actor = Actor(obs_dim, action_dim, h, cfg.log_std_min, cfg.log_std_max).to(device)
+        self.critic = TwinQ(obs_dim + action_dim, h).to(device)
+        self.target_critic = TwinQ(obs_dim + action_dim, h).to(device)
+        self.target_critic.load_state_dict(self.critic.state_dict())
+        self.target_critic.requires_grad_(False)
+        self.log_alpha = torch.tensor(math.log(cfg.init_alpha), device=device, requires_grad=True)
+        self.target_entropy = -cfg.target_entropy_scale * action_dim
+        self.actor_optim = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
+        self.critic_optim = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
+        self.alpha_optim = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        """One action in [-1, 1]: tanh of the mean, or a sample (exploration)."""
+        o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
+        a = self.actor.mean_action(o) if deterministic else self.actor.sample(o)[0]
+        return a[0].cpu().numpy()
+
+    def update(self, obs, action, reward, next_obs, discount) -> dict[str, float]:
+        """One critic, actor and temperature step on (B, obs), (B, act), (B,), (B, obs), (B,).
+
+        `discount` is gamma for transitions that continue (time limits included) and 0 where
+        the episode terminated, so a fall is not bootstrapped.
+        """
+        with self._autocast():
+            return self._update(obs, action, reward, next_obs, discount)
+
+    def _autocast(self):
+        """bf16 autocast on the CPU when asked for, else nothing."""
+        if self.cfg.dtype == "bf16":
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _update(self, obs, action, reward, next_obs, discount) -> dict[str, float]:
+        alpha = self.log_alpha.detach().exp()
+        with torch.no_grad():
+            next_a, next_logp = self.actor.sample(next_obs)
+            target_q = self.target_critic(next_obs, next_a).min(0).values - alpha * next_logp
+            y = reward + discount * target_q
+        q = self.critic(obs, action)
+        critic_loss = (q - y).square().mean(1).sum()  # sum over the two heads
+        self.critic_optim.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_optim.step()
+
+        self.critic.requires_grad_(False)  # the actor's gradient flows through Q's input only
+        a, logp = self.actor.sample(obs)
+        q_pi = self.critic(obs, a).min(0).values
+        actor_loss = (alpha * logp - q_pi).mean()
+        self.actor_optim.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_optim.step()
+        self.critic.requires_grad_(True)
+
+        alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
+        self.alpha_optim.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_optim.step()
+
+        with torch.no_grad():
+            for p, tp in zip(self.critic.parameters(), self.target_critic.parameters()):
+                tp.lerp_(p, self.cfg.tau)
+        return {
+            "critic_loss": float(critic_loss.detach()),
+            "actor_loss": float(actor_loss.detach()),
+            "alpha": float(alpha),
+            "entropy": float(-logp.detach().mean()),
+            "q_mean": float(q.detach().mean()),
+        }
+
+    def weights(self) -> dict[str, torch.Tensor]:
+        """Actor, critics, targets and log(alpha), detached and contiguous."""
+        sd = {f"actor.{k}": v for k, v in self.actor.state_dict().items()}
+        sd.update({f"critic.{k}": v for k, v in self.critic.state_dict().items()})
+        sd.update({f"target_critic.{k}": v for k, v in self.target_critic.state_dict().items()})
+        sd["log_alpha"] = self.log_alpha.detach().reshape(1)
+        return {k: v.detach().cpu().contiguous().clone() for k, v in sd.items()}
+
+    def load_weights(self, weights: dict[str, torch.Tensor]) -> None:
+        """Inverse of `weights`."""
+        for name, module in (("actor", self.actor), ("critic", self.critic),
+                             ("target_critic", self.target_critic)):  # fmt: skip
+            n = len(name) + 1
+            module.load_state_dict({k[n:]: v for k, v in weights.items() if k[:n] == name + "."})
+        with torch.no_grad():
+            self.log_alpha.copy_(weights["log_alpha"].reshape(()))
+
+    def state_dict(self) -> dict:
+        """Weights and optimiser states (plain tensors and numbers: safe to load)."""
+        return {
+            "weights": self.weights(),
+            "actor_optim": self.actor_optim.state_dict(),
+            "critic_optim": self.critic_optim.state_dict(),
+            "alpha_optim": self.alpha_optim.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Inverse of `state_dict`."""
+        self.load_weights(state["weights"])
+        self.actor_optim.load_state_dict(state["actor_optim"])
+        self.critic_optim.load_state_dict(state["critic_optim"])
+        self.alpha_optim.load_state_dict(state["alpha_optim"])
+
+    def export(self, path: str | Path, extra_metadata: dict[str, str] | None = None) -> None:
+        """Weights-only safetensors with the config and sizes in its metadata."""
+        meta = {
+            "config": json.dumps(dataclasses.asdict(self.cfg)),
+            "obs_dim": str(self.obs_dim),
+            "action_dim": str(self.action_dim),
+            **(extra_metadata or {}),
+        }
+        save_file(self.weights(), str(path), metadata=meta)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device="cpu") -> SAC:
+        """A trainable learner from exported weights (fresh optimisers)."""
+        weights, meta = read_safetensors(path)
+        cfg = SACConfig(**json.loads(meta["config"]))
+        learner = cls(int(meta["obs_dim"]), int(meta["action_dim"]), cfg, device)
+        learner.load_weights(weights)
+        return learner
+
+
+def read_safetensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """Tensors and metadata of a safetensors file."""
+    with safe_open(str(path), framework="pt") as f:
+        names = list(f.keys())
+        return {k: f.get_tensor(k) for k in names}, dict(f.metadata() or {})
+
+
+class HumanoidWalkAgent:
+    """The frozen SAC walking policy pi0 on the humanoid's 67 observation features.
+
+    pi0 acts on the observation, so `base_action` ignores z. The encoder and the latent dynamics
+    RWM needs are not part of SAC: pass a world model (anything with `encode`, `next` and
+    `latent_dim`, e.g. one fitted to pi0's rollouts by `rwm-lab train world-model`).
+    """
+
+    def __init__(self, actor: Actor, world_model=None):
+        self.actor, self.world_model = actor, world_model
+        self.action_dim = actor.net[-1].out_features // 2
+        self.obs_dim = actor.net[0].in_features
+        self.latent_dim = int(getattr(world_model, "latent_dim", self.obs_dim))
+        freeze(self.actor)
+
+    @classmethod
+    def load(cls, path: str | Path, world_model=None, device="cpu") -> HumanoidWalkAgent:
+        """Load exported safetensors weights (only the actor is used)."""
+        return cls(SAC.from_checkpoint(path, device=device).actor, world_model)
+
+    def _need_world_model(self, what: str):
+        if self.world_model is None:
+            raise NotImplementedError(
+                f"HumanoidWalkAgent.{what}: the SAC policy has no encoder or latent dynamics; "
+                "pass world_model= (fitted to this policy's rollouts) to use it with RWM"
+            )
+        return self.world_model
+
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        """Observation -> latent z = e(s), from the attached world model."""
+        return self._need_world_model("encode").encode(obs)
+
+    def base_action(self, obs: torch.Tensor, z: torch.Tensor | None = None) -> torch.Tensor:
+        """a0 = pi0(s): tanh of the actor's mean, in [-1, 1] (z is not used)."""
+        return self.actor.mean_action(obs)
+
+    def next(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Latent dynamics zhat_{t+1} = F(z_t, a_t), from the attached world model."""
+        return self._need_world_model("next").next(z, a)
+
+    def frozen_modules(self) -> list[nn.Module]:
+        """The actor, plus the world model's modules when attached."""
+        extra = self.world_model.frozen_modules() if self.world_model is not None else []
+        return [self.actor, *extra]

@@ -1,0 +1,579 @@
+"""Train the humanoid's walking base policy pi0 with SAC (`rwm-lab train humanoid-walk`).
+
+dm_control humanoid-walk, action repeat 2 (agent step 50 ms, 500 agent steps per episode). Each
+episode starts standing (the LQR module's flat-footed `standing_pose`, facing +x, with seeded
+noise on every joint, the root's tilt and every velocity): the suite's own start is a random,
+usually fallen, pose. Training ends an episode when the head drops below `fall_height` (no
+bootstrap there; time limits are bootstrapped) and uses, per agent step,
+
+    r = alive_bonus * [head >= fall_height] + speed_weight * clip(v_x / 1 m/s, 0, 1)
+        - 0.2 * sum_i max(0, |a_i| - 0.5)^2,
+
+where the middle term is the walk reward's speed term (dm_control's linear `tolerance` with
+bounds (1, inf) and margin 1) on the forward centre-of-mass velocity v_x instead of the
+horizontal speed, so that pi0 walks along +x, and the last is paper appendix B's thresholded
+action cost. Evaluations run 500 agent steps (1000 env steps) without early termination with the
+mean action and report the true task return (no costs), the upright fraction (head above 1 m;
+the torso_upright > 0.9 fraction too) and the mean forward speed (centre-of-mass v_x).
+
+Run folder (git-ignored, default `runs/humanoid-walk/`): `replay/chunk_N.npz` (append-only),
+`ckpt/step_N/` (learner + optimisers + RNG, replay tail, loop state; written to a temp folder
+then renamed), `latest.json`, `best.safetensors` + `best.json`, `metrics.jsonl`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from rwm_lab.agents.lqr import FOOT_GEOMS, standing_pose
+from rwm_lab.agents.sac import SAC, SACConfig, read_safetensors
+from rwm_lab.envs.dmc import DMCEnv
+
+UPRIGHT_HEAD_HEIGHT = 1.0
+"""Evaluation counts a step as upright while the head is above this height (m; ~1.47 standing)."""
+WALK_SPEED = 1.0
+"""dm_control's humanoid walk speed (m/s)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The trainer's settings (the learner's are a `SACConfig`)."""
+
+    steps: int = 1_000_000
+    """Agent steps in total (2 env steps each)."""
+    max_wall_s: float = 0.0
+    """Stop (checkpointed, resumable) after this much training wall time in all (0: no cap)."""
+    seed_steps: int = 5_000
+    """Uniform random agent steps in [-1, 1] before updates start."""
+    batch_size: int = 256
+    """Transitions per update."""
+    updates_per_step: int = 1
+    """Gradient updates per agent step (UTD ratio)."""
+    eval_every: int = 10_000
+    """Agent steps between evaluations (at episode ends)."""
+    eval_episodes: int = 5
+    """Episodes per evaluation (seeds fixed across evaluations)."""
+    checkpoint_every: int = 5_000
+    """Agent steps between resumable checkpoints (at episode ends)."""
+    seed: int = 0
+    """Seed of the networks, exploration, replay sampling and episodes."""
+    fall_height: float = 1.0
+    """Training episodes end when the head drops below this height (m)."""
+    alive_bonus: float = 1.0
+    """Reward per agent step while the head is at or above `fall_height`."""
+    speed_weight: float = 1.0
+    """Weight of the walk speed term clip(v_x / 1 m/s, 0, 1)."""
+    action_cost: float = 0.2
+    """lambda of the thresholded action cost."""
+    action_threshold: float = 0.5
+    """c of the thresholded action cost."""
+    pose_noise: float = 0.05
+    """Standard deviation of the initial joint and root-tilt noise (rad)."""
+    velocity_noise: float = 0.1
+    """Standard deviation of the initial velocity noise."""
+
+
+def action_cost(a: np.ndarray, lam: float, c: float) -> float:
+    """lambda * sum_i max(0, |a_i| - c)^2."""
+    return float(lam * np.sum(np.maximum(0.0, np.abs(a) - c) ** 2))
+
+
+def training_reward(env: DMCEnv, action: np.ndarray, cfg: TrainConfig) -> float:
+    """Alive bonus + walk speed term on v_x - thresholded action cost (module docstring)."""
+    alive = cfg.alive_bonus * (not env.fell)
+    speed = np.clip(env.physics.center_of_mass_velocity()[0] / WALK_SPEED, 0.0, 1.0)
+    return (
+        alive
+        + cfg.speed_weight * float(speed)
+        - action_cost(action, cfg.action_cost, cfg.action_threshold)
+    )
+
+
+@functools.lru_cache(maxsize=4)
+def _reference(model_id: int, model: mujoco.MjModel) -> tuple[np.ndarray, float]:
+    q = standing_pose(model)
+    return q, _lowest_foot_point(model, q)
+
+
+def _lowest_foot_point(model: mujoco.MjModel, q: np.ndarray) -> float:
+    """Height of the lowest point of the foot capsules in pose q."""
+    data = mujoco.MjData(model)
+    data.qpos[:] = q
+    mujoco.mj_kinematics(model, data)
+    ids = [model.geom(n).id for n in FOOT_GEOMS]
+    # A capsule's axis is its local z; half-length size[1], radius size[0].
+    axis_z = np.abs(data.geom_xmat[ids, 8])
+    return float(np.min(data.geom_xpos[ids, 2] - model.geom_size[ids, 1] * axis_z
+                        - model.geom_size[ids, 0]))  # fmt: skip
+
+
+def standing_start(env: DMCEnv, seed: int, pose_noise: float, velocity_noise: float) -> None:
+    """`DMCEnv.initial_state` hook: the standing pose with seeded noise, facing +x."""
+    model, physics = env.model, env.physics
+    q_ref, foot_ref = _reference(id(model), model)
+    rng = np.random.default_rng(seed)
+    dq = rng.normal(0.0, pose_noise, model.nv)
+    dq[:3] = dq[5] = 0.0  # no root translation, no heading change
+    q = q_ref.copy()
+    mujoco.mj_integratePos(model, q, dq, 1.0)
+    q[2] += foot_ref - _lowest_foot_point(model, q)
+    with physics.reset_context():
+        physics.data.qpos[:] = q
+        physics.data.qvel[:] = rng.normal(0.0, velocity_noise, model.nv)
+
+
+def make_env(cfg: TrainConfig, seed: int, fall_height: float) -> DMCEnv:
+    """Humanoid-walk, action repeat 2, bound [-2, 2], standing starts."""
+    hook = functools.partial(
+        standing_start, pose_noise=cfg.pose_noise, velocity_noise=cfg.velocity_noise
+    )
+    return DMCEnv("humanoid", "walk", action_repeat=2, action_bound=2.0, seed=seed,
+                  initial_state=hook, fall_height=fall_height)  # fmt: skip
+
+
+class Replay:
+    """Transitions in numpy arrays, persisted as append-only chunks plus a tail."""
+
+    FIELDS = ("obs", "action", "reward", "next_obs", "discount")
+
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int, chunk: int = 5_000):
+        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        self.action = np.zeros((capacity, action_dim), np.float32)
+        self.reward = np.zeros(capacity, np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
+        self.discount = np.zeros(capacity, np.float32)
+        self.size, self.chunk, self.chunks_saved = 0, chunk, 0
+
+    def add(self, obs, action, reward: float, next_obs, discount: float) -> None:
+        """Append one transition (the buffer holds the whole run: no overwriting)."""
+        i = self.size
+        if i >= len(self.reward):
+            raise ValueError(f"replay is full ({i} transitions); raise its capacity")
+        self.obs[i], self.action[i], self.reward[i] = obs, action, reward
+        self.next_obs[i], self.discount[i] = next_obs, discount
+        self.size = i + 1
+
+    def sample(self, rng: np.random.Generator, batch: int) -> tuple[torch.Tensor, ...]:
+        """Uniform minibatch: (B, obs), (B, act), (B,), (B, obs), (B,) tensors."""
+        idx = rng.integers(0, self.size, batch)
+        return tuple(torch.from_numpy(getattr(self, f)[idx]) for f in self.FIELDS)
+
+    def _slice(self, lo: int, hi: int) -> dict[str, np.ndarray]:
+        return {f: getattr(self, f)[lo:hi] for f in self.FIELDS}
+
+    def save(self, folder: Path, tail_path: Path) -> None:
+        """Write the complete chunks not yet on disk, and the rest to `tail_path`."""
+        folder.mkdir(parents=True, exist_ok=True)
+        while (self.chunks_saved + 1) * self.chunk <= self.size:
+            k = self.chunks_saved
+            tmp = folder / f"chunk_{k:05d}.tmp.npz"
+            np.savez(tmp, **self._slice(k * self.chunk, (k + 1) * self.chunk))
+            os.replace(tmp, folder / f"chunk_{k:05d}.npz")
+            self.chunks_saved += 1
+        lo = self.chunks_saved * self.chunk
+        np.savez(tail_path, size=np.array(self.size), **self._slice(lo, self.size))
+
+    def load(self, folder: Path, tail_path: Path) -> None:
+        """Inverse of `save` (chunks beyond the tail's size are ignored)."""
+        with np.load(tail_path, allow_pickle=False) as t:
+            size = int(t["size"])
+            n_chunks = size // self.chunk
+            for k in range(n_chunks):
+                with np.load(folder / f"chunk_{k:05d}.npz", allow_pickle=False) as c:
+                    for f in self.FIELDS:
+                        getattr(self, f)[k * self.chunk : (k + 1) * self.chunk] = c[f]
+            for f in self.FIELDS:
+                getattr(self, f)[n_chunks * self.chunk : size] = t[f]
+        self.size, self.chunks_saved = size, n_chunks
+
+
+def evaluate(learner: SAC, env: DMCEnv, episodes: int, seed: int) -> dict:
+    """Mean-action episodes of full length: task return, upright fraction, forward speed."""
+    returns, upright, torso_up, speed, hspeed, first_fall, actions = [], [], [], [], [], [], []
+    for i in range(episodes):
+        obs, total, done, t = env.reset(seed=seed + i), 0.0, False, 0
+        up, tu, vx, vh, fall = [], [], [], [], env.episode_steps
+        while not done:
+            a = learner.act(obs, deterministic=True)
+            actions.append(a)
+            obs, r, done, _ = env.step(a)
+            phys = env.physics
+            head, vel = phys.head_height(), phys.center_of_mass_velocity()
+            up.append(head > UPRIGHT_HEAD_HEIGHT)
+            tu.append(phys.torso_upright() > 0.9)
+            vx.append(vel[0])
+            vh.append(np.hypot(vel[0], vel[1]))
+            if head <= UPRIGHT_HEAD_HEIGHT and fall == env.episode_steps:
+                fall = t
+            total, t = total + r, t + 1
+        returns.append(total)
+        upright.append(float(np.mean(up)))
+        torso_up.append(float(np.mean(tu)))
+        speed.append(float(np.mean(vx)))
+        hspeed.append(float(np.mean(vh)))
+        first_fall.append(fall)
+    acts = np.abs(np.stack(actions))
+    return {
+        "returns": returns,
+        "mean_return": float(np.mean(returns)),
+        "upright_frac": upright,
+        "mean_upright_frac": float(np.mean(upright)),
+        "torso_upright_frac": torso_up,
+        "forward_speed": speed,
+        "mean_forward_speed": float(np.mean(speed)),
+        "horizontal_speed": hspeed,
+        "first_fall_step": first_fall,
+        "frac_above_0.5": float((acts > 0.5).mean()),
+        "frac_above_0.95": float((acts > 0.95).mean()),
+    }
+
+
+def _atomic_write_json(path: Path, obj) -> None:
+    """Write JSON to a temp file, then rename over `path`."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def save_checkpoint(run: Path, learner: SAC, replay: Replay, state: dict) -> None:
+    """Learner + RNG + replay tail + loop state into `ckpt/step_N`; `latest.json` points at it."""
+    name = f"step_{state['step']:08d}"
+    tmp, final = run / "ckpt" / (name + ".tmp"), run / "ckpt" / name
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    torch.save({**learner.state_dict(), "torch_rng": torch.get_rng_state()}, tmp / "learner.pt")
+    replay.save(run / "replay", tmp / "replay_tail.npz")
+    (tmp / "state.json").write_text(json.dumps(state, indent=1))
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(tmp, final)
+    _atomic_write_json(run / "latest.json", {"dir": f"ckpt/{name}"})
+    for old in (run / "ckpt").iterdir():
+        if old.name != name:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def load_checkpoint(run: Path) -> tuple[dict, Path, dict]:
+    """(learner state, checkpoint folder, loop state) of the latest checkpoint; no unpickling."""
+    ckpt = run / json.loads((run / "latest.json").read_text())["dir"]
+    learner = torch.load(ckpt / "learner.pt", map_location="cpu", weights_only=True)
+    return learner, ckpt, json.loads((ckpt / "state.json").read_text())
+
+
+def _eval_row(ev: dict) -> dict:
+    """The learning-curve point of one evaluation."""
+    keys = ("step", "wall_time_s", "mean_return", "mean_upright_frac", "mean_forward_speed")
+    return {k: ev[k] for k in keys}
+
+
+def train(run: Path, cfg: TrainConfig, sac_cfg: SACConfig, resume: bool, command: list[str]):
+    """The training loop; returns the final loop state."""
+    env = make_env(cfg, cfg.seed, cfg.fall_height)
+    eval_env = make_env(cfg, cfg.seed + 10_000, 0.0)
+    learner = SAC(env.obs_dim, env.action_dim, sac_cfg)
+    replay = Replay(cfg.steps + env.episode_steps, env.obs_dim, env.action_dim)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    state = {
+        "step": 0, "episode": 0, "wall_time_s": 0.0, "update_time_s": 0.0, "updates": 0,
+        "evals": [], "best_return": -1.0, "last_eval": 0, "last_ckpt": 0,
+        "command": command,
+    }  # fmt: skip
+    if resume:
+        lstate, ckpt, saved = load_checkpoint(run)
+        learner.load_state_dict(lstate)
+        torch.set_rng_state(lstate["torch_rng"])
+        replay.load(run / "replay", ckpt / "replay_tail.npz")
+        rng.bit_generator.state = saved.pop("numpy_rng")
+        state.update(saved)
+    state.update(train_config=dataclasses.asdict(cfg), sac_config=dataclasses.asdict(sac_cfg))
+    run.mkdir(parents=True, exist_ok=True)
+    log = (run / "metrics.jsonl").open("a")
+    t_start, wall0 = time.perf_counter(), state["wall_time_s"]
+
+    def out_of_time() -> bool:
+        return cfg.max_wall_s > 0 and wall0 + time.perf_counter() - t_start >= cfg.max_wall_s
+
+    bar = tqdm(total=cfg.steps, initial=state["step"], unit="step", mininterval=30, smoothing=0.02)
+    metrics: dict = {}
+    gamma = sac_cfg.gamma
+    while state["step"] < cfg.steps and not out_of_time():
+        # --- one training episode ---
+        obs = env.reset(seed=cfg.seed * 1_000_003 + state["episode"])
+        ep_return, ep_train, ep_len, done, fell = 0.0, 0.0, 0, False, False
+        while not done:
+            if state["step"] < cfg.seed_steps:
+                a = rng.uniform(-1.0, 1.0, env.action_dim).astype(np.float32)
+            else:
+                a = learner.act(obs, deterministic=False)
+            next_obs, r, done, info = env.step(a)
+            fell = bool(info.get("fell", False))
+            r_train = training_reward(env, a, cfg)
+            replay.add(obs, a, r_train, next_obs, 0.0 if fell else gamma)
+            obs = next_obs
+            ep_return, ep_train, ep_len = ep_return + r, ep_train + r_train, ep_len + 1
+            if state["step"] >= cfg.seed_steps:
+                t0 = time.perf_counter()
+                for _ in range(cfg.updates_per_step):
+                    metrics = learner.update(*replay.sample(rng, cfg.batch_size))
+                state["update_time_s"] += time.perf_counter() - t0
+                state["updates"] += cfg.updates_per_step
+            state["step"] += 1
+            bar.update(1)
+        state["episode"] += 1
+        state["wall_time_s"] = wall0 + time.perf_counter() - t_start
+        ms = 1000 * state["update_time_s"] / max(state["updates"], 1)
+        row = {
+            "kind": "episode", "step": state["step"], "episode": state["episode"],
+            "return": ep_return, "train_return": ep_train, "length": ep_len, "fell": fell,
+            "update_ms": ms, "wall_time_s": state["wall_time_s"], **metrics,
+        }  # fmt: skip
+        log.write(json.dumps(row) + "\n")
+        bar.set_postfix(
+            len=ep_len, ret=f"{ep_return:.0f}", upd_ms=f"{ms:.1f}",
+            best=f"{state['best_return']:.0f}", refresh=False,
+        )  # fmt: skip
+        # --- evaluation, best weights ---
+        last = state["step"] >= cfg.steps or out_of_time()
+        if state["step"] - state["last_eval"] >= cfg.eval_every or last:
+            ev = evaluate(learner, eval_env, cfg.eval_episodes, seed=cfg.seed + 20_000)
+            ev.update(step=state["step"], wall_time_s=state["wall_time_s"])
+            state["evals"].append(ev)
+            state["last_eval"] = state["step"]
+            log.write(json.dumps({"kind": "eval", **ev}) + "\n")
+            tqdm.write(
+                f"eval step {state['step']}: return {ev['mean_return']:.1f} "
+                f"{[round(x) for x in ev['returns']]} upright {ev['mean_upright_frac']:.2f} "
+                f"v_x {ev['mean_forward_speed']:.2f} m/s |a|>0.95 {ev['frac_above_0.95']:.3f} "
+                f"wall {state['wall_time_s']:.0f}s upd {ms:.1f}ms"
+            )
+            if ev["mean_return"] > state["best_return"]:
+                state["best_return"] = ev["mean_return"]
+                learner.export(run / "best.safetensors.tmp")
+                os.replace(run / "best.safetensors.tmp", run / "best.safetensors")
+                _atomic_write_json(run / "best.json", {**ev, "updates": state["updates"]})
+        log.flush()
+        # --- resumable checkpoint ---
+        if state["step"] - state["last_ckpt"] >= cfg.checkpoint_every or last:
+            state["last_ckpt"] = state["step"]
+            save_checkpoint(run, learner, replay, {**state, "numpy_rng": rng.bit_generator.state})
+    bar.close()
+    save_checkpoint(run, learner, replay, {**state, "numpy_rng": rng.bit_generator.state})
+    return state
+
+
+def export(run: Path, dest: Path, which: str = "best") -> dict:
+    """Copy the best (or latest) weights to `dest` and write the manifest `dest.json`."""
+    lstate, _, state = load_checkpoint(run)
+    if which == "best" and (run / "best.safetensors").exists():
+        weights, meta = read_safetensors(run / "best.safetensors")
+        ev = json.loads((run / "best.json").read_text())
+        learner = SAC(int(meta["obs_dim"]), int(meta["action_dim"]),
+                      SACConfig(**json.loads(meta["config"])))  # fmt: skip
+        learner.load_weights(weights)
+    else:
+        learner = SAC(67, 21, SACConfig(**state["sac_config"]))
+        learner.load_state_dict(lstate)
+        ev = state["evals"][-1] if state["evals"] else {}
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(dest.name + ".tmp")
+    learner.export(tmp, {"env": "humanoid-walk", "agent_steps": str(ev.get("step", state["step"]))})
+    os.replace(tmp, dest)
+    agent_steps = int(ev.get("step", state["step"]))
+    updates = max(state["updates"], 1)
+    goal = ev.get("mean_upright_frac", 0) >= 0.999 and ev.get("mean_forward_speed", 0) >= 0.5
+    manifest = {
+        "command": " ".join(state["command"]),
+        "seed": state["train_config"]["seed"],
+        "env": "humanoid-walk",
+        "action_repeat": 2,
+        "which": which,
+        "agent_steps": agent_steps,
+        "env_steps": 2 * agent_steps,
+        "agent_steps_run": state["step"],
+        "env_steps_run": 2 * state["step"],
+        "wall_time_s": ev.get("wall_time_s", state["wall_time_s"]),
+        "wall_time_s_run": state["wall_time_s"],
+        "update_time_s_run": state["update_time_s"],
+        "updates_run": state["updates"],
+        "update_ms_mean": 1000 * state["update_time_s"] / updates,
+        "goal_upright_whole_episodes_at_0.5_m_per_s": goal,
+        "reward_for_training": (
+            f"{state['train_config']['alive_bonus']} * [head >= "
+            f"{state['train_config']['fall_height']} m] + {state['train_config']['speed_weight']}"
+            " * clip(v_x / 1 m/s, 0, 1) - 0.2 * sum max(0, |a| - 0.5)^2 per agent step; episode "
+            "ends when the head drops below fall_height"
+        ),
+        "evaluation_protocol": (
+            "500 agent steps (1000 env steps) from a standing start, no early termination, "
+            "tanh(mean) action, true task return (no costs); upright = head above "
+            f"{UPRIGHT_HEAD_HEIGHT} m; forward speed = mean centre-of-mass v_x"
+        ),
+        "evaluation": ev,
+        "learning_curve": [_eval_row(e) for e in state["evals"]],
+        "sac_config": state["sac_config"],
+        "train_config": state["train_config"],
+        "pi0_frac_abs_action_above_0.5": ev.get("frac_above_0.5"),
+        "pi0_frac_abs_action_above_0.95": ev.get("frac_above_0.95"),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+    }
+    _atomic_write_json(dest.with_suffix(".json"), manifest)
+    return manifest
+
+
+def parser() -> argparse.ArgumentParser:
+    """Every option of `rwm-lab train humanoid-walk`."""
+    d, s = TrainConfig(), SACConfig()
+    p = argparse.ArgumentParser(
+        prog="rwm-lab train humanoid-walk", description=__doc__.split("\n")[0]
+    )
+    p.add_argument("--out", default="runs/humanoid-walk", help="run folder (checkpoints, logs)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the run folder's latest checkpoint with its stored settings "
+        "(--steps and --max-wall-s may change)",
+    )
+    p.add_argument("--steps", type=int, default=None, help=f"agent steps in total ({d.steps})")
+    p.add_argument(
+        "--max-wall-s",
+        type=float,
+        default=None,
+        help=f"stop after this much training wall time, resumes included ({d.max_wall_s}: no cap)",
+    )
+    p.add_argument("--seed-steps", type=int, default=d.seed_steps, help="random steps first")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="transitions per update")
+    p.add_argument(
+        "--updates-per-step", type=int, default=d.updates_per_step, help="updates per agent step"
+    )
+    p.add_argument("--eval-every", type=int, default=d.eval_every, help="agent steps between evals")
+    p.add_argument("--eval-episodes", type=int, default=d.eval_episodes, help="episodes per eval")
+    p.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=d.checkpoint_every,
+        help="agent steps between resumable checkpoints",
+    )
+    p.add_argument("--seed", type=int, default=d.seed, help="random seed")
+    p.add_argument(
+        "--fall-height", type=float, default=d.fall_height, help="head height that ends an episode"
+    )
+    p.add_argument("--alive-bonus", type=float, default=d.alive_bonus, help="reward per step up")
+    p.add_argument(
+        "--speed-weight", type=float, default=d.speed_weight, help="weight of the speed term"
+    )
+    p.add_argument("--action-cost", type=float, default=d.action_cost, help="lambda of the cost")
+    p.add_argument("--action-threshold", type=float, default=d.action_threshold, help="c of it")
+    p.add_argument("--pose-noise", type=float, default=d.pose_noise, help="initial pose noise")
+    p.add_argument(
+        "--velocity-noise", type=float, default=d.velocity_noise, help="initial velocity noise"
+    )
+    p.add_argument("--hidden-dim", type=int, default=s.hidden_dim, help="MLP hidden units")
+    p.add_argument("--lr", type=float, default=s.lr, help="Adam learning rate (actor, critics)")
+    p.add_argument("--init-alpha", type=float, default=s.init_alpha, help="initial temperature")
+    p.add_argument("--gamma", type=float, default=s.gamma, help="discount per agent step")
+    p.add_argument("--tau", type=float, default=s.tau, help="Polyak rate of the target critics")
+    p.add_argument(
+        "--dtype",
+        choices=["fp32", "bf16"],
+        default=s.dtype,
+        help="update precision (bf16: hidden layers under CPU autocast, ~15%% faster here)",
+    )
+    # One thread: on 2 shared cores, more threads only add contention (see train_walker).
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--smoke", action="store_true", help="tiny networks and ~2 episodes (a test)")
+    p.add_argument(
+        "--export-only", action="store_true", help="export from the run folder, no training"
+    )
+    p.add_argument(
+        "--export-to",
+        default=None,
+        help="write weights + manifest here after training or with --export-only "
+        "(default checkpoints/humanoid-walk.safetensors with --export-only)",
+    )
+    p.add_argument(
+        "--export-which", choices=["best", "latest"], default="best", help="which weights to export"
+    )
+    return p
+
+
+def cli(argv: list[str] | None = None) -> int:
+    """Entry point of `rwm-lab train humanoid-walk`."""
+    args = parser().parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)
+    run = Path(args.out)
+    if args.export_only:
+        dest = Path(args.export_to or "checkpoints/humanoid-walk.safetensors")
+        man = export(run, dest, args.export_which)
+        ev = man["evaluation"]
+        print(
+            f"exported {dest} (agent steps {man['agent_steps']}, return "
+            f"{ev.get('mean_return')}, upright {ev.get('mean_upright_frac')}, "
+            f"v_x {ev.get('mean_forward_speed')})"
+        )
+        return 0
+    if args.resume:
+        _, _, saved = load_checkpoint(run)
+        cfg = TrainConfig(**saved["train_config"])
+        cfg = dataclasses.replace(
+            cfg,
+            steps=args.steps or cfg.steps,
+            max_wall_s=cfg.max_wall_s if args.max_wall_s is None else args.max_wall_s,
+        )
+        sac_cfg = SACConfig(**saved["sac_config"])
+    else:
+        fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"steps", "max_wall_s"}
+        cfg = TrainConfig(
+            steps=args.steps or TrainConfig.steps,
+            max_wall_s=args.max_wall_s or 0.0,
+            **{k: getattr(args, k) for k in fields},
+        )
+        sac_cfg = SACConfig(
+            hidden_dim=args.hidden_dim,
+            lr=args.lr,
+            init_alpha=args.init_alpha,
+            gamma=args.gamma,
+            tau=args.tau,
+            dtype=args.dtype,
+        )
+        if args.smoke:
+            cfg = dataclasses.replace(
+                cfg,
+                steps=args.steps or 200,
+                seed_steps=100,
+                batch_size=32,
+                eval_every=200,
+                eval_episodes=1,
+                checkpoint_every=100,
+            )
+            sac_cfg = dataclasses.replace(sac_cfg, hidden_dim=32)
+    if cfg.steps < 1 or cfg.batch_size < 1 or cfg.updates_per_step < 1:
+        raise ValueError(
+            f"--steps, --batch-size and --updates-per-step must be >= 1; got {cfg.steps}, "
+            f"{cfg.batch_size}, {cfg.updates_per_step}"
+        )
+    command = ["rwm-lab", "train", "humanoid-walk", *(sys.argv[1:] if argv is None else argv)]
+    state = train(run, cfg, sac_cfg, args.resume, command)
+    if args.export_to:
+        export(run, Path(args.export_to), args.export_which)
+    print(f"done: {state['step']} agent steps, best eval {state['best_return']:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(cli())
