@@ -2,7 +2,7 @@
 
 Opens the page, waits for the connection, toggles `RWM`, presses `Inject perturbation`, and
 checks on the server that the loop applied both and in the page that the status text and the
-plot data change. Waits on conditions only; a screenshot goes to recordings/browser-test.png.
+plot data change; a second tab shows the same state. Waits on conditions only; a screenshot goes to recordings/browser-test.png.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ import pytest
 
 sync_api = pytest.importorskip("playwright.sync_api")
 
-from rwm_lab.panel import serve  # noqa: E402
-from rwm_lab.scene import PROJECT_DIR  # noqa: E402
+from rwm_lab.panel import serve
+from rwm_lab.scene import PROJECT_DIR
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 TIMEOUT_MS = 30_000
@@ -46,8 +46,9 @@ def lab(tmp_path):
 def page():
     pw = sync_api.sync_playwright().start()
     browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True)
-    page = browser.new_page(viewport={"width": 1400, "height": 900})
-    page.set_default_timeout(TIMEOUT_MS)
+    context = browser.new_context(viewport={"width": 1400, "height": 900})
+    context.set_default_timeout(TIMEOUT_MS)
+    page = context.new_page()
     yield page
     browser.close()
     pw.stop()
@@ -99,6 +100,14 @@ def test_toggle_rwm_and_inject_in_a_real_browser(lab, page):
     assert lab.session.perturbation.state(lab.session.step_count).angle_deg == 45.0
     page.locator("p", has_text="rotation 45 deg (manual)").wait_for()
     _wait(lambda: any(r == 45.0 for r in lab._metrics.view()[:, 4]), what="rotated steps")
+
+    # A second tab sees the same state.
+    other = page.context.new_page()
+    other.goto(page.url)
+    other.get_by_text("Connected").wait_for()
+    other.locator("p", has_text="rotation 45 deg (manual)").wait_for()
+    assert not other.get_by_role("checkbox", name="RWM", exact=True).is_checked()
+    other.close()
 
     # RWM back on.
     rwm.click()

@@ -13,8 +13,8 @@ import viser
 
 from rwm_lab.panel.app import LabApp, Rolling, clamp, speed_from_slider
 from rwm_lab.panel.geometry import (
-    BodyNodes,
     GEOM_KINDS,
+    BodyNodes,
     capsule_mesh,
     compose,
     geom_specs,
@@ -194,7 +194,7 @@ def test_single_step_advances_exactly_one_step(session_factory):
     try:
         for n in (1, 2, 3):
             runner.single_step()
-            _wait(lambda: runner.session.step_count == n)
+            _wait(lambda n=n: runner.session.step_count == n)
         time.sleep(0.05)
         assert runner.session.step_count == 3 and not runner.playing
     finally:
@@ -253,7 +253,11 @@ def lab(tmp_path_factory):
     text = Path(_scene().path).read_text()
     good.write_text(text.replace("fit_steps = 6000", "fit_steps = 1000")
                     .replace('name = "pointmass-aftereffect"', 'name = "pointmass-small"')
-                    .replace("target_radius = 0.1", "target_radius = 0.08"))
+                    .replace("target_radius = 0.1", "target_radius = 0.08")
+                    .replace("hidden = [512, 512]", "hidden = [64, 64]")
+                    .replace("offset_steps = 2560", "offset_steps = 480")
+                    .replace("on_steps = 10240", "on_steps = 960")
+                    .replace("off_steps = 5120", "off_steps = 480"))
     bad = tmp / "broken.toml"
     bad.write_text('name = "broken"\n[env]\nkind = "dmc"\n[agent]\nkind = "tdmpc2"\n'
                    'checkpoint = "no/such/file.safetensors"\n')
@@ -279,11 +283,15 @@ def test_panel_actions_reach_the_session(lab):
     assert any("clamped to 180" in m for m in lab.runner.messages)
     lab._submit("remove_perturbation")
     _wait(lambda: not lab.session.perturbation.manual)
-    lab.lr.value = 5.0
+    lab.lr.value = 5.0  # beyond the field's range: clamped, with a message
     lab._set_lr()
-    assert lab.lr.value == pytest.approx(0.1)
+    assert lab.lr.value == pytest.approx(1.0)
+    assert any("clamped to 1" in m for m in lab.runner.messages)
     lab._set_controller("rwm")
     _wait(lambda: lab.session.controller.name == "rwm")
+    lab.lr.value = 1e-3
+    lab._set_lr()
+    _wait(lambda: lab.session.controller.lr == 1e-3)
 
 
 def test_gain_sliders_set_manual_gains(lab):
@@ -318,7 +326,7 @@ def test_recording_writes_a_file(lab):
     path = lab.recording.path
     assert path.parent == lab.recordings_dir and path.name.startswith("pointmass-aftereffect-")
     n = lab.session.step_count
-    _wait(lambda: lab.session.step_count > n + 300)
+    _wait(lambda: lab.session.step_count > n + 30)
     lab.runner.call(lambda _: lab._stop_recording("stopped"))
     _wait(lambda: lab.recording is None)
     assert path.stat().st_size > 0 and path.name in lab._recording_text()
@@ -341,5 +349,100 @@ def test_switching_scene_rebuilds_the_loop_and_the_3d_scene(lab):
     np.testing.assert_allclose(np.linalg.norm(lab.session.env.targets, axis=1), 0.08)
     n = lab.session.step_count
     _wait(lambda: lab.session.step_count > n + 5)
+
+
+def test_aftereffect_demo_runs_the_schedule_and_shows_reach_errors(lab):
+    if lab.session.scene.name != "pointmass-small":
+        before = lab.session
+        lab.switch_scene("pointmass-small")
+        _wait(lambda: lab.session is not before, timeout=30)
+    old = lab.session
+    lab.run_aftereffect_demo()
+    _wait(lambda: lab.session is not old, timeout=30)
+    assert lab.session.controller.name == "rwm" and math.isinf(lab.runner.speed)
+    assert lab.speed.value == 10.0  # the slider shows "max"
+    _wait(lambda: lab.demo_md.content.startswith("demo done"), timeout=60)
+    _, errors, angle = lab.reach_plot.data
+    assert len(errors) == 1920 // 160 and set(angle) == {0.0, 45.0}
+    assert "first washout reach" in lab.demo_md.content and lab.runner.speed == 1.0
     lab.switch_scene("pointmass-aftereffect")
     _wait(lambda: lab.session.scene.name == "pointmass-aftereffect", timeout=30)
+
+
+# ---- serve ----------------------------------------------------------------------------------------
+SERVE_SCRIPT = """
+import sys
+import rwm_lab.panel.app as app
+
+start = app.LabApp.start
+def start_recording_too(self):  # as if the user pressed "Start recording" at once
+    start(self)
+    self.runner.call(lambda _: self._start_recording())
+    return self
+app.LabApp.start = start_recording_too
+app.serve(port=0, overrides=["agent.fit_steps=1000", "controller.hidden=[64, 64]"],
+          recordings_dir=sys.argv[1], environment_map=False)
+"""
+
+
+def test_serve_prints_the_url_and_ctrl_c_closes_the_recording(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", SERVE_SCRIPT, str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        for line in proc.stdout:
+            lines.append(line)
+            if "serving scene" in line:
+                break
+        assert "at http://127.0.0.1:" in lines[-1], lines
+        _wait(lambda: any(tmp_path.glob("*.rrd")), timeout=30)
+        proc.send_signal(signal.SIGINT)
+        out = proc.communicate(timeout=30)[0]
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, out
+    (rrd,) = tmp_path.glob("pointmass-aftereffect-*.rrd")
+    assert f"recording saved to {rrd}" in out
+    from rerun.chunk import RrdReader  # closed cleanly: the file reads back with its steps
+
+    chunks = RrdReader(str(rrd)).stream().filter(content="/metrics/latent_error").to_chunks()
+    assert sum(c.to_record_batch().num_rows for c in chunks) > 0
+
+
+def test_serve_warns_when_not_bound_to_localhost(capsys):
+    from rwm_lab.panel import serve
+
+    app = serve("pointmass-aftereffect", host="127.0.0.2", port=0, block=False,
+                overrides=["agent.fit_steps=1000", "controller.hidden=[64, 64]"],
+                environment_map=False, playing=False)
+    try:
+        out = capsys.readouterr().out
+        assert "WARNING: serving on 127.0.0.2" in out and "http://127.0.0.2:" in out
+    finally:
+        app.stop()
+
+
+def test_a_scene_that_cannot_be_drawn_leaves_the_old_one(lab, monkeypatch):
+    import rwm_lab.panel.app as app_module
+
+    old = lab.session
+    real = app_module.BodyNodes
+    calls = []
+
+    def failing_once(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise RuntimeError("no GPU for you")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(app_module, "BodyNodes", failing_once)
+    lab.switch_scene("pointmass-small" if old.scene.name != "pointmass-small"
+                     else "pointmass-aftereffect")
+    _wait(lambda: any("could not be drawn" in m for m in lab.runner.messages), timeout=30)
+    assert lab.session is old and lab.scene_dd.value == old.scene.name
+    n = old.step_count
+    _wait(lambda: old.step_count > n + 5)

@@ -1,0 +1,706 @@
+"""The live lab: a viser page over a running Session (`rwm-lab serve`).
+
+The page draws the scene's MuJoCo model, live plots and a status line, and offers the controls
+of issue 4 (labels are a public interface: tests and docs refer to them). Callbacks only
+enqueue: session commands go through `LabRunner.submit` (validated at once, applied by the
+loop), everything else through `LabRunner.call`, which the loop thread runs between steps.
+Slow work (building a scene) happens in a worker thread and is swapped in by the loop, so a
+scene that fails to build leaves the old one running.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import viser
+from viser import uplot
+
+from rwm_lab.aftereffect import ReachSeries, reach_phase, summarise
+from rwm_lab.loop import CONTROLLERS, PERTURBATION_MODES, Session, StepRecord
+from rwm_lab.panel.geometry import BodyNodes, follow_body, geom_specs
+from rwm_lab.panel.runner import MIN_SPEED, LabRunner
+from rwm_lab.scene import PROJECT_DIR, Scene, available_scenes, load_scene
+
+RECORDINGS_DIR = PROJECT_DIR / "recordings"
+MAX_SPEED_MARK = 10.0
+"""The speed slider's top value, which means: as fast as the machine allows."""
+LR_RANGE = (1e-6, 1.0)
+"""The learning-rate field's range (SGD controllers use ~0.3); the core may accept less."""
+GAIN_RANGE = (0.0, 2.0)
+LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
+ROTATION_MAGNITUDE, GAIN_MAGNITUDE = 45.0, 0.5
+"""Defaults of the magnitude field: degrees for a rotation, the spread p of the gains."""
+DEMO_SCHEDULE = {"mode": "rotation", "rotation_deg": 45.0, "offset_steps": 2560,
+                 "on_steps": 10240, "off_steps": 5120, "cycles": 1}
+"""After-effect demo schedule for point-mass scenes whose own schedule is not a rotation."""
+
+
+class Rolling:
+    """The last `n` rows of a (n, width) table of floats (the plots' rolling window)."""
+
+    def __init__(self, n: int, width: int):
+        self.data = np.zeros((n, width))
+        self.count = 0
+
+    def append(self, row: Sequence[float]) -> None:
+        self.data[self.count % len(self.data)] = row
+        self.count += 1
+
+    def view(self) -> np.ndarray:
+        """(min(count, n), width), oldest first."""
+        n = len(self.data)
+        if self.count <= n:
+            return self.data[:self.count]
+        i = self.count % n
+        return np.concatenate([self.data[i:], self.data[:i]])
+
+    def clear(self) -> None:
+        self.count = 0
+
+
+def clamp(value, low: float, high: float, what: str) -> tuple[float, str | None]:
+    """(value clamped to [low, high], a message if it had to be changed or was refused)."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return low, f"{what}={value!r} is not a number; set to {low:g} (accepted: [{low:g}, {high:g}])"
+    if not math.isfinite(v):
+        return low, f"{what}={value!r} is not finite; set to {low:g} (accepted: [{low:g}, {high:g}])"
+    if v < low or v > high:
+        c = min(max(v, low), high)
+        return c, f"{what}={v:g} is out of range; clamped to {c:g} (accepted: [{low:g}, {high:g}])"
+    return v, None
+
+
+def speed_from_slider(value: float) -> float:
+    """Slider value -> pace in x real time; the top mark means unpaced (math.inf)."""
+    return math.inf if value >= MAX_SPEED_MARK else max(float(value), MIN_SPEED)
+
+
+@dataclass
+class _Recording:
+    recorder: object
+    path: Path
+
+
+def _series(label: str, stroke: str) -> uplot.Series:
+    return uplot.Series(label=label, stroke=stroke, width=1.5)
+
+
+def _add_plot(gui, title: str, labels: Sequence[str], colours: Sequence[str], order=None,
+              points: bool = False):
+    n = len(labels) + 1
+    series = [uplot.Series(label="step")]
+    for label, colour in zip(labels, colours):
+        s = _series(label, colour)
+        if points:
+            s = uplot.Series(label=label, stroke=colour, width=0,
+                             points=uplot.Series_Points(show=True, size=5, fill=colour))
+        series.append(s)
+    return gui.add_uplot(data=tuple(np.zeros(1) for _ in range(n)), series=tuple(series),
+                         title=title, scales={"x": uplot.Scale(time=False, auto=True)},
+                         aspect=2.2, order=order)
+
+
+COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2")
+
+
+class LabApp:
+    """The viser page and the loop behind it. Build with `serve` (or directly, in tests)."""
+
+    def __init__(self, server: viser.ViserServer, scene: Scene, seed: int | None = None,
+                 recordings_dir: Path = RECORDINGS_DIR, window: int = 300,
+                 frame_hz: float = 30.0, playing: bool = True,
+                 scene_sources: dict[str, str | Path] | None = None):
+        self.server = server
+        self.seed = seed
+        self.recordings_dir = Path(recordings_dir)
+        self.window = window
+        self.scene_sources = dict(scene_sources or available_scenes())
+        self.scene_sources.setdefault(scene.name, scene.path)
+        self._initial_scene = scene
+        self.recording: _Recording | None = None
+        self.last_recording: Path | None = None
+        self._loading = threading.Lock()
+        self._scene_gui: list = []
+        self._task_nodes: dict = {}
+        self._frame_costs: list[float] = []
+        self._demo_end: int | None = None
+        self._node_serial = 0
+        server.scene.set_up_direction("+z")
+        session = Session(scene, seed=seed)
+        self.runner = LabRunner(session, self._on_frame, frame_hz=frame_hz, playing=playing)
+        self._build_gui(session)
+        self._install_scene(session, geom_specs(session.env.model))
+
+    # ---- public ------------------------------------------------------------------------------
+    @property
+    def session(self) -> Session:
+        return self.runner.session
+
+    def start(self) -> LabApp:
+        self.runner.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the loop, close any open recording, stop the server."""
+        self.runner.stop()
+        self._stop_recording("server stopped")
+        self.server.stop()
+
+    @property
+    def frame_cost_ms(self) -> list[float]:
+        """Python-side cost of each recent frame update, milliseconds."""
+        return list(self._frame_costs)
+
+    # ---- GUI -------------------------------------------------------------------------------------
+    def _build_gui(self, session: Session) -> None:
+        gui = self.server.gui
+        self.status = gui.add_markdown("starting...")
+        self.message_md = gui.add_markdown("")
+        with gui.add_folder("Simulation"):
+            self.scene_dd = gui.add_dropdown("Scene", tuple(self.scene_sources),
+                                             initial_value=session.scene.name)
+            self.play_btn = gui.add_button("Play")
+            self.pause_btn = gui.add_button("Pause")
+            self.step_btn = gui.add_button("Single step")
+            self.speed = gui.add_slider("Speed", MIN_SPEED, MAX_SPEED_MARK, 0.1, 1.0,
+                                        marks=((MIN_SPEED, "0.1x"), (1.0, "1x"), (5.0, "5x"),
+                                               (MAX_SPEED_MARK, "max")))
+            self.reset_episode_btn = gui.add_button("Reset episode")
+        with gui.add_folder("View", expand_by_default=False):
+            self.follow = gui.add_checkbox("Follow agent", True)
+            self.pred_gain = gui.add_slider("Prediction error scale", 1.0, 1000.0, 1.0, 100.0)
+            self.legend_md = gui.add_markdown(
+                "Point mass: blue = actual path; orange = the positions F predicted one step "
+                "ahead, their error to the actual path magnified by the scale above.")
+        with gui.add_folder("Controller"):
+            self.controller_dd = gui.add_dropdown("Controller", CONTROLLERS,
+                                                  initial_value=session.controller.name)
+            self.rwm_cb = gui.add_checkbox("RWM", session.controller.name == "rwm")
+            self.lr = gui.add_number("RWM learning rate", _in_lr_range(session.scene.controller.lr),
+                                     min=LR_RANGE[0], max=LR_RANGE[1], step=1e-6)
+            self.reset_ctrl_btn = gui.add_button("Reset controller")
+        with gui.add_folder("Perturbation"):
+            self.mode_dd = gui.add_dropdown("Perturbation mode", PERTURBATION_MODES,
+                                            initial_value=session.scene.perturbation.mode)
+            self.magnitude = gui.add_number("Magnitude", self._default_magnitude(
+                session.scene.perturbation.mode), step=0.01)
+            self.inject_btn = gui.add_button("Inject perturbation")
+            self.remove_btn = gui.add_button("Remove perturbation")
+            self.drift_speed = gui.add_slider("Drift speed", 0.1, 10.0, 0.1, 1.0)
+            self.gains_folder = gui.add_folder("Actuator gains", expand_by_default=False)
+        with gui.add_folder("After-effect demo") as self.demo_folder:
+            self.demo_btn = gui.add_button("Run after-effect demo")
+            self.demo_md = gui.add_markdown("baseline -> rotation -> washout, RWM on")
+            self.reach_plot = _add_plot(gui, "reach error (deg)", ("error", "rotation"),
+                                        ("#d62728", "#999999"), points=True)
+        with gui.add_folder("Recording"):
+            self.rec_start_btn = gui.add_button("Start recording")
+            self.rec_stop_btn = gui.add_button("Stop recording")
+            self.rec_md = gui.add_markdown("not recording")
+        with gui.add_folder("Live plots") as self.plots_folder:
+            self.plots = {
+                "reward": _add_plot(gui, "reward", ("reward",), ("#2ca02c",)),
+                "latent_error": _add_plot(gui, "latent error", ("latent error",), ("#d62728",)),
+                "ac": _add_plot(gui, "|a_c|", ("|a_c|",), ("#1f77b4",)),
+            }
+        self._wire_callbacks()
+
+    def _wire_callbacks(self) -> None:
+        r = self.runner
+
+        def user(fn):  # programmatic assignments (client None) only mirror state: ignore them
+            def cb(event) -> None:
+                if event.client is not None:
+                    fn(event)
+            return cb
+
+        self.play_btn.on_click(lambda _: r.play())
+        self.pause_btn.on_click(lambda _: r.pause())
+        self.step_btn.on_click(lambda _: r.single_step())
+        self.speed.on_update(user(lambda _: r.set_speed(speed_from_slider(self.speed.value))))
+        self.reset_episode_btn.on_click(lambda _: self._submit("reset_episode"))
+        self.scene_dd.on_update(user(lambda _: self.switch_scene(self.scene_dd.value)))
+        self.controller_dd.on_update(user(lambda _: self._set_controller(self.controller_dd.value)))
+        self.rwm_cb.on_update(user(lambda _: self._set_controller(
+            "rwm" if self.rwm_cb.value else "none")))
+        self.lr.on_update(user(lambda _: self._set_lr()))
+        self.reset_ctrl_btn.on_click(lambda _: self._submit("reset_controller"))
+        self.mode_dd.on_update(user(lambda _: self._set_mode(self.mode_dd.value)))
+        self.inject_btn.on_click(lambda _: self._inject())
+        self.remove_btn.on_click(lambda _: self._submit("remove_perturbation"))
+        self.drift_speed.on_update(user(lambda _: self._set_drift_speed()))
+        self.demo_btn.on_click(lambda _: self.run_aftereffect_demo())
+        self.rec_start_btn.on_click(lambda _: r.call(lambda _: self._start_recording()))
+        self.rec_stop_btn.on_click(lambda _: r.call(lambda _: self._stop_recording("stopped")))
+
+    def _submit(self, command: str, /, **kwargs) -> bool:
+        try:
+            self.runner.submit(command, **kwargs)
+            return True
+        except ValueError as exc:
+            self.runner.note(f"refused: {exc}")
+            return False
+
+    def _set_controller(self, name: str) -> None:
+        if self._submit("set_controller", name=name):
+            self.controller_dd.value = name
+            self.rwm_cb.value = name == "rwm"
+
+    def _set_lr(self) -> None:
+        lr, msg = clamp(self.lr.value, *LR_RANGE, "RWM learning rate")
+        if msg:
+            self.runner.note(msg)
+            self.lr.value = lr
+        self._submit("set_lr", lr=lr)
+
+    @staticmethod
+    def _default_magnitude(mode: str) -> float:
+        return ROTATION_MAGNITUDE if mode == "rotation" else GAIN_MAGNITUDE
+
+    def _set_mode(self, mode: str) -> None:
+        # Degrees for a rotation, a spread p in [0, 1] for gains: reset the field when it changes.
+        unit_changed = (mode == "rotation") != (abs(self.magnitude.value) > 1.0)
+        if self._submit("set_perturbation_mode", mode=mode) and unit_changed:
+            self.magnitude.value = self._default_magnitude(mode)
+
+    def _inject(self) -> None:
+        rotation = self.mode_dd.value == "rotation"
+        low, high = (-180.0, 180.0) if rotation else (0.0, 1.0)
+        what = "rotation magnitude (deg)" if rotation else "gain magnitude p"
+        value, msg = clamp(self.magnitude.value, low, high, what)
+        if msg:
+            self.runner.note(msg)
+            self.magnitude.value = value
+        self._submit("inject_perturbation", magnitude=value)
+
+    def _set_gains(self) -> None:
+        gains = []
+        for slider in self._gain_sliders:
+            g, msg = clamp(slider.value, *GAIN_RANGE, slider.label)
+            if msg:
+                self.runner.note(msg)
+                slider.value = g
+            gains.append(g)
+        self._submit("set_gains", gains=gains)
+
+    def _set_drift_speed(self) -> None:
+        speed, msg = clamp(self.drift_speed.value, 0.1, 10.0, "drift speed")
+        if msg:
+            self.runner.note(msg)
+
+        def apply(r: LabRunner) -> None:
+            # Rescale the drift's time constants; the filter state is kept, so gains move on
+            # smoothly (rebuilding the Perturbation would restart the drift).
+            s, base = r.session, self._base_perturbation
+            s.scene = s.scene.replace("perturbation",
+                                      drift_tau_steps=base.drift_tau_steps / speed,
+                                      drift_sin_period_steps=base.drift_sin_period_steps / speed)
+            s.perturbation.config = s.scene.perturbation
+        self.runner.call(apply)
+
+    # ---- scenes ----------------------------------------------------------------------------------
+    def switch_scene(self, name: str, demo: bool = False) -> None:
+        """Build scene `name` in a worker thread; the loop swaps it in, or the old one stays."""
+        if name not in self.scene_sources:
+            self.runner.note(f"refused: unknown scene {name!r}; accepted: "
+                             f"{', '.join(self.scene_sources)}")
+            return
+        if not self._loading.acquire(blocking=False):
+            self.runner.note(f"still loading a scene; {name!r} ignored")
+            self.scene_dd.value = self.session.scene.name
+            return
+        threading.Thread(target=self._build_scene, args=(name, demo), daemon=True,
+                         name=f"rwm-lab-build-{name}").start()
+
+    def run_aftereffect_demo(self) -> None:
+        """Restart the point-mass scene on its baseline -> rotation -> washout schedule."""
+        if self.session.scene.env.kind != "pointmass":
+            self.runner.note("refused: the after-effect demo needs a point-mass scene")
+            return
+        self.switch_scene(self.session.scene.name, demo=True)
+
+    def _build_scene(self, name: str, demo: bool) -> None:
+        old = self.session.scene.name
+        try:
+            try:
+                if name == self._initial_scene.name:
+                    scene = self._initial_scene
+                else:
+                    scene = load_scene(self.scene_sources[name])
+                controller = None
+                if demo:
+                    p = scene.perturbation
+                    if p.mode != "rotation" or p.cycles < 1:
+                        scene = scene.replace("perturbation", **DEMO_SCHEDULE)
+                    controller = "rwm"
+                if demo:
+                    self.demo_md.content = "building the demo..."
+                session = Session(scene, controller=controller, seed=self.seed)
+                specs = geom_specs(session.env.model)
+            except Exception as exc:  # noqa: BLE001 - any failure keeps the old scene running
+                self.runner.note(f"scene {name!r} failed to load, still running {old!r}: "
+                                 f"{type(exc).__name__}: {exc}")
+                self.scene_dd.value = old
+                return
+            done = threading.Event()
+            self.runner.call(lambda r: self._swap(session, specs, demo, done))
+            done.wait(30.0)
+        finally:
+            self._loading.release()
+
+    def _swap(self, session: Session, specs, demo: bool, done: threading.Event) -> None:
+        """Loop thread: put the built session in place, or keep the old one if it cannot be drawn."""
+        old = self.runner.session
+        try:
+            self._stop_recording("scene switched")
+            try:
+                self._install_scene(session, specs)
+            except Exception as exc:  # noqa: BLE001 - redraw the old scene and keep running it
+                self.runner.note(f"scene {session.scene.name!r} could not be drawn, still running "
+                                 f"{old.scene.name!r}: {type(exc).__name__}: {exc}")
+                self._install_scene(old, geom_specs(old.env.model))
+                self.scene_dd.value = old.scene.name
+                return
+            self.runner.replace_session(session)
+            self._sync_widgets(session)
+            if demo:
+                p = session.scene.perturbation
+                self._demo_end = p.offset_steps + p.on_steps + (p.off_steps or p.on_steps)
+                self.demo_md.content = "demo running: baseline"
+                self.speed.value = MAX_SPEED_MARK
+                self.runner.set_speed_now(math.inf)
+                self.runner.set_playing_now(True)
+        finally:
+            done.set()
+
+    def _install_scene(self, session: Session, specs) -> None:
+        """Replace the 3D nodes and the scene-dependent GUI in one atomic update."""
+        model = session.env.model
+        self._node_serial += 1
+        old_nodes = getattr(self, "nodes", None)
+        with self.server.atomic():
+            nodes = BodyNodes(self.server.scene, model, f"/mujoco{self._node_serial}", specs)
+            if old_nodes is not None:
+                old_nodes.remove()
+            self.nodes = nodes
+            self._add_task_nodes(session)
+            self._rebuild_scene_gui(session)
+        self._follow_body = follow_body(model)
+        self._follow = None
+        self._pos = Rolling(self.window, 2)
+        self._pred = Rolling(self.window, 2)
+        self._metrics = Rolling(self.window, 5 + len(session.env.actuator_names))
+        self._reaches = Rolling(2000, 3)
+        self._reach_phases: list[str] = []
+        self._demo_end = None
+        self._base_perturbation = session.scene.perturbation
+        self._last_gains = None
+        self._place_camera(session)
+
+    def _place_camera(self, session: Session) -> None:
+        if session.scene.env.kind == "pointmass":  # from above and in front of the targets
+            look, pos = np.array([0.0, 0.0, 0.0]), np.array([0.0, -0.22, 0.3])
+        else:  # from the side, as dm_control's "side" camera
+            look, pos = np.array([0.0, 0.0, 1.0]), np.array([0.5, -4.0, 1.6])
+        self.server.initial_camera.look_at = look
+        self.server.initial_camera.position = pos
+        for client in self.server.get_clients().values():
+            with client.atomic():
+                client.camera.position = pos
+                client.camera.look_at = look
+
+    def _add_task_nodes(self, session: Session) -> None:
+        scene, root = self.server.scene, self.nodes.root_name
+        self._task_nodes = {}
+        env = session.env
+        if not hasattr(env, "targets"):
+            return
+        for i, (x, y) in enumerate(env.targets):
+            self._task_nodes[f"target{i}"] = scene.add_cylinder(
+                f"{root}/task/target{i}", radius=0.008, height=0.001, color=(200, 200, 200),
+                position=(float(x), float(y), 0.0005), cast_shadow=False)
+        zero = np.zeros((1, 2, 3), np.float32)
+        self._task_nodes["trail"] = scene.add_line_segments(
+            f"{root}/task/trail", zero, (40, 90, 220), thickness=3.0, thickness_units="screen")
+        self._task_nodes["predicted"] = scene.add_line_segments(
+            f"{root}/task/predicted", zero, (240, 140, 20), thickness=2.0,
+            thickness_units="screen")
+        self._target_shown = None
+
+    def _rebuild_scene_gui(self, session: Session) -> None:
+        for handle in self._scene_gui:
+            handle.remove()
+        gui = self.server.gui
+        names = session.env.actuator_names
+        with self.gains_folder:
+            self._gain_sliders = [gui.add_slider(f"gain {n}", *GAIN_RANGE, 0.01, 1.0)
+                                  for n in names]
+        for s in self._gain_sliders:
+            s.on_update(lambda e: self._set_gains() if e.client is not None else None)
+        with self.plots_folder:
+            labels = [f"gain {n}" for n in names] if len(names) <= 6 else ["gain min",
+                                                                             "gain mean",
+                                                                             "gain max"]
+            self._gains_plot = _add_plot(gui, "gains (1 + p)", labels, COLOURS)
+            self._scene_gui = [*self._gain_sliders, self._gains_plot]
+            if session.scene.env.kind == "pointmass":
+                self._rotation_plot = _add_plot(gui, "rotation (deg)", ("rotation",),
+                                                ("#ff7f0e",))
+                self._scene_gui.append(self._rotation_plot)
+            else:
+                self._rotation_plot = None
+        planar = session.scene.env.kind == "pointmass"
+        self.demo_folder.visible = planar
+        self.pred_gain.visible = self.legend_md.visible = planar
+        self.reach_plot.data = (np.zeros(1), np.zeros(1), np.zeros(1))
+
+    def _sync_widgets(self, session: Session) -> None:
+        """Mirror a new session's settings in the widgets (programmatic: no commands sent)."""
+        self.scene_dd.value = session.scene.name
+        self.controller_dd.value = session.controller.name
+        self.rwm_cb.value = session.controller.name == "rwm"
+        self.lr.value = _in_lr_range(session.scene.controller.lr)
+        self.mode_dd.value = session.scene.perturbation.mode
+        self.magnitude.value = self._default_magnitude(session.scene.perturbation.mode)
+        self.drift_speed.value = 1.0
+
+    # ---- recording -----------------------------------------------------------------------------
+    def _start_recording(self) -> None:
+        """Loop thread: open recordings/<scene>-<time>.rrd and feed it every record."""
+        from rwm_lab.record import RerunRecorder
+
+        if self.recording is not None:
+            self.runner.note(f"already recording to {self.recording.path.name}")
+            return
+        s = self.session
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        path = self.recordings_dir / f"{s.scene.name}-{stamp}.rrd"
+        k = 1
+        while path.exists():
+            k += 1
+            path = self.recordings_dir / f"{s.scene.name}-{stamp}-{k}.rrd"
+        recorder = RerunRecorder(path, s.scene, s.env.actuator_names)
+        self.recording = _Recording(recorder, path)
+        self.runner.sinks.append(recorder)
+
+    def _stop_recording(self, reason: str) -> None:
+        rec = self.recording
+        if rec is None:
+            return
+        if rec.recorder in self.runner.sinks:
+            self.runner.sinks.remove(rec.recorder)
+        try:
+            rec.recorder.close()
+        except Exception as exc:  # noqa: BLE001 - report it; the panel goes on
+            self.runner.note(f"closing {rec.path.name} failed: {exc}")
+        self.last_recording = rec.path
+        self.recording = None
+        if reason != "stopped":
+            self.runner.note(f"recording {rec.path.name} closed: {reason}")
+
+    def _recording_text(self) -> str:
+        def size(p: Path) -> str:
+            n = p.stat().st_size if p.exists() else 0
+            return f"{n / 1024:.1f} kB" if n < 1 << 20 else f"{n / (1 << 20):.2f} MB"
+        if self.recording is not None:
+            p = self.recording.path
+            return f"recording `{p.name}` ({size(p)}) in `{p.parent}`"
+        if self.last_recording is not None:
+            p = self.last_recording
+            return f"saved `{p.name}` ({size(p)}) in `{p.parent}`"
+        return "not recording"
+
+    # ---- frames (loop thread) ----------------------------------------------------------------------
+    def _on_frame(self, runner: LabRunner, records: list[StepRecord]) -> None:
+        t0 = time.perf_counter()
+        s = runner.session
+        with self.server.atomic():
+            if records:
+                for r in records:
+                    self._add_record(r)
+                self.nodes.update(s.env.data)
+                self._update_follow(s, records)
+                self._update_task_nodes(s, records[-1])
+                self._update_plots(s)
+                self._sync_gain_sliders(records[-1].gains)
+                self._update_demo(s)
+            self._show(self.status, self._status_text(runner))
+            self._show(self.message_md, self._messages_text(runner))
+            if runner.frames % 10 == 0:
+                self._show(self.rec_md, self._recording_text())
+        self.server.flush()
+        self._frame_costs.append((time.perf_counter() - t0) * 1e3)
+        del self._frame_costs[:-300]
+
+    def _show(self, handle, text: str) -> None:
+        if handle.content != text:
+            handle.content = text
+
+    def _add_record(self, r: StepRecord) -> None:
+        gains = np.asarray(r.gains, np.float64)
+        ac = float(np.linalg.norm(r.ac))
+        self._metrics.append([r.step, r.reward, r.latent_error, ac, r.angle_deg, *gains])
+        if "position" in r.task:
+            pos = np.asarray(r.task["position"], np.float64)
+            self._pos.append(pos)
+            self._pred.append(np.asarray(r.zhat[:2], np.float64))
+        if r.reach is not None:
+            self._reaches.append([r.reach.index, r.reach.directional_error_deg, r.angle_deg])
+            self._reach_phases.append(reach_phase(r))
+
+    def _update_follow(self, s: Session, records: list[StepRecord]) -> None:
+        target = np.array(s.env.data.xpos[self._follow_body][:2], np.float64)
+        if self._follow is None or not self.follow.value:
+            self._follow = target if self.follow.value else np.zeros(2)
+        else:  # low-pass over simulated time, so the view glides at any speed
+            dt = len(records) * s.env.control_dt
+            alpha = 1.0 - math.exp(-dt / 0.4)
+            self._follow = self._follow + alpha * (target - self._follow)
+        self.nodes.set_offset(np.array([-self._follow[0], -self._follow[1], 0.0]))
+
+    def _update_task_nodes(self, s: Session, last: StepRecord) -> None:
+        if "trail" not in self._task_nodes:
+            return
+        pos, pred = self._pos.view(), self._pred.view()
+        if len(pos) >= 2:
+            z = 0.012  # the puck's centre height: the trail runs through it
+            k = float(self.pred_gain.value)
+            shown_pred = pos + k * (pred - pos)  # one-step prediction error, magnified
+            self._task_nodes["trail"].points = _polyline(pos, z)
+            self._task_nodes["predicted"].points = _polyline(shown_pred, z + 0.0005)
+        i = s.env.target_index if s.env.reaching_out else -1
+        if i != self._target_shown:
+            for j in range(len(s.env.targets)):
+                self._task_nodes[f"target{j}"].color = (230, 60, 60) if j == i else (200, 200, 200)
+            self._target_shown = i
+
+    def _update_plots(self, s: Session) -> None:
+        m = self._metrics.view()
+        finite = np.nan_to_num(m, nan=0.0, posinf=0.0, neginf=0.0)
+        step = finite[:, 0]
+        self.plots["reward"].data = (step, finite[:, 1])
+        self.plots["latent_error"].data = (step, finite[:, 2])
+        self.plots["ac"].data = (step, finite[:, 3])
+        n = len(s.env.actuator_names)
+        gains = finite[:, 5:5 + n]
+        if n <= 6:
+            self._gains_plot.data = (step, *gains.T)
+        else:
+            self._gains_plot.data = (step, gains.min(1), gains.mean(1), gains.max(1))
+        if self._rotation_plot is not None:
+            self._rotation_plot.data = (step, finite[:, 4])
+        reaches = self._reaches.view()
+        if len(reaches):
+            self.reach_plot.data = (reaches[:, 0], reaches[:, 1], reaches[:, 2])
+
+    def _sync_gain_sliders(self, gains: np.ndarray) -> None:
+        if self._last_gains is not None and np.array_equal(gains, self._last_gains):
+            return
+        self._last_gains = np.array(gains)
+        for slider, g in zip(self._gain_sliders, gains):
+            slider.value = float(np.clip(round(float(g), 2), *GAIN_RANGE))
+
+    def _update_demo(self, s: Session) -> None:
+        if self._demo_end is None:
+            return
+        phase = self._reach_phases[-1] if self._reach_phases else "baseline"
+        if s.step_count < self._demo_end:
+            self._show(self.demo_md, f"demo running: {phase}, step {s.step_count} of "
+                       f"{self._demo_end}, {len(self._reach_phases)} reaches")
+            return
+        self._demo_end = None
+        self.speed.value = 1.0
+        self.runner.set_speed_now(1.0)
+        reaches = self._reaches.view()
+        series = ReachSeries(s.controller.name, reaches[:, 1], np.array(self._reach_phases))
+        try:
+            m = summarise(series)
+            self.demo_md.content = (
+                f"demo done ({len(reaches)} reaches). First rotated reach "
+                f"{m['first_perturbed']:+.1f} deg, last 8 rotated {m['last8_perturbed']:+.1f} deg, "
+                f"first washout reach {m['first_washout']:+.1f} deg (the after-effect), "
+                f"last 8 washout {m['last8_washout']:+.1f} deg.")
+        except (IndexError, ValueError, ZeroDivisionError) as exc:
+            self.demo_md.content = f"demo done; no summary ({exc})"
+
+    def _status_text(self, runner: LabRunner) -> str:
+        s = runner.session
+        speed = "max" if math.isinf(runner.speed) else f"{runner.speed:g}x"
+        state = "playing" if runner.playing else "paused"
+        last = self._metrics.view()[-1] if self._metrics.count else None
+        pert = "off"
+        if last is not None:
+            n = len(s.env.actuator_names)
+            gains = last[5:5 + n]
+            if last[4] != 0.0:
+                pert = f"rotation {last[4]:.0f} deg"
+            elif not np.allclose(gains, 1.0):
+                pert = f"gains {gains.min():.2f}..{gains.max():.2f}"
+        return (f"**{s.scene.name}** ({state}) | step {s.step_count} | episode {s.episode} | "
+                f"return {s.episode_return:.1f} | controller {s.controller.name} | "
+                f"perturbation {pert}{' (manual)' if s.perturbation.manual else ''} | "
+                f"sim speed {runner.sim_speed:.2f}x real time (set {speed}) | "
+                f"{runner.fps:.0f} fps")
+
+    def _messages_text(self, runner: LabRunner) -> str:
+        msgs = list(runner.messages)[-3:]
+        return "\n\n".join(f"⚠ {m}" for m in msgs)
+
+
+def _in_lr_range(lr: float) -> float:
+    return min(max(lr, LR_RANGE[0]), LR_RANGE[1])
+
+
+def _polyline(xy: np.ndarray, z: float) -> np.ndarray:
+    """(N, 2) points -> (N - 1, 2, 3) float32 segments at height z."""
+    p = np.concatenate([xy, np.full((len(xy), 1), z)], axis=1).astype(np.float32)
+    return np.stack([p[:-1], p[1:]], axis=1)
+
+
+def serve(scene: str | Path = "pointmass-aftereffect", host: str = "127.0.0.1", port: int = 8080,
+          overrides: Sequence[str] = (), seed: int | None = None, block: bool = True,
+          environment_map: bool = True, recordings_dir: Path = RECORDINGS_DIR,
+          playing: bool = True) -> LabApp:
+    """Start the live lab on `scene` and print its URL.
+
+    Binds 127.0.0.1 unless `host` says otherwise (then a warning is printed). With
+    `block=True` it runs until Ctrl-C, then stops the loop, closes any open recording and
+    stops the server; otherwise it returns the running LabApp (call `.stop()`). Raises
+    SceneError for a scene that does not load.
+    """
+    loaded = load_scene(scene, overrides)
+    if host not in LOCAL_HOSTS:
+        print(f"rwm-lab: WARNING: serving on {host}: anyone who can reach this machine on port "
+              f"{port} can watch and control the lab (there is no authentication)")
+    server = viser.ViserServer(host=host, port=port, verbose=False)
+    if not environment_map:
+        server.scene.configure_environment_map(hdri=None)
+    try:
+        app = LabApp(server, loaded, seed=seed, recordings_dir=recordings_dir, playing=playing)
+    except BaseException:
+        server.stop()
+        raise
+    app.start()
+    shown = f"[{host}]" if ":" in host else host
+    print(f"rwm-lab: serving scene {loaded.name!r} at http://{shown}:{server.get_port()} "
+          "(Ctrl-C to stop)", flush=True)
+    if not block:
+        return app
+    try:
+        while app.runner.running:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        print("rwm-lab: stopping", flush=True)
+    finally:
+        app.stop()
+        if app.last_recording is not None:
+            print(f"rwm-lab: recording saved to {app.last_recording}")
+    return app

@@ -1,0 +1,229 @@
+"""The paced loop thread behind the live panel: play / pause / single step, speed, commands.
+
+One rule (STYLE.md): other threads never touch the session; they `submit` session commands
+(validated at once, applied by the loop) or `call` a function that the loop thread runs
+between steps. The runner knows nothing about viser: every `1 / frame_hz` seconds it hands the
+records stepped since the last frame to `on_frame`, which the panel turns into 3D poses, plots
+and status text.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+import traceback
+from collections import deque
+from collections.abc import Callable
+
+from rwm_lab.loop import COMMANDS, Session, StepRecord
+
+MIN_SPEED = 0.1
+"""Slowest pace, times real time."""
+
+FrameCallback = Callable[["LabRunner", list[StepRecord]], None]
+
+
+class LabRunner:
+    """Steps a Session at `speed` x real time (math.inf: as fast as possible) in its own thread."""
+
+    def __init__(self, session: Session, on_frame: FrameCallback | None = None,
+                 frame_hz: float = 30.0, speed: float = 1.0, playing: bool = True):
+        self.session = session
+        self.on_frame = on_frame
+        self.frame_dt = 1.0 / frame_hz
+        self.speed = speed
+        self.playing = playing
+        self.sinks: list[Callable[[StepRecord], None]] = []
+        """Called with each record in the loop thread (e.g. an open recording)."""
+        self.messages: deque[str] = deque(maxlen=50)
+        """What went wrong or was clamped, newest last (panel actions, session messages)."""
+        self.frames = 0
+        self.sim_speed = 0.0
+        """Measured simulated seconds per wall second over the last second."""
+        self.fps = 0.0
+        """Frames handed to `on_frame` per wall second over the last second."""
+        self._calls: queue.SimpleQueue = queue.SimpleQueue()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._pending_steps = 0
+        self._records: list[StepRecord] = []
+        self._history: deque[tuple[float, float, int]] = deque()
+        self._seen_session_messages = 0
+        self._thread: threading.Thread | None = None
+        self._anchor()
+
+    # ---- thread-safe entry points --------------------------------------------------------
+    def submit(self, command: str, /, **kwargs) -> None:
+        """Queue a session command (rwm_lab.loop.COMMANDS); raises ValueError at once if invalid.
+
+        Validated here, applied by the loop thread in order with `call`s. (Session.submit is
+        not used: its `name` parameter collides with set_controller's `name=` argument.)
+        """
+        if command not in COMMANDS:
+            raise ValueError(f"unknown command {command!r}; accepted: {', '.join(COMMANDS)}")
+        try:
+            COMMANDS[command].validate(self.session, **kwargs)
+        except TypeError as exc:  # a missing or unknown keyword
+            raise ValueError(f"{command}: {exc}") from None
+        self.call(lambda r: r._apply(command, kwargs))
+
+    def call(self, fn: Callable[[LabRunner], None]) -> None:
+        """Run `fn(runner)` in the loop thread before the next step."""
+        self._calls.put(fn)
+        self._wake.set()
+
+    def play(self) -> None:
+        self.call(lambda r: r.set_playing_now(True))
+
+    def pause(self) -> None:
+        self.call(lambda r: r.set_playing_now(False))
+
+    def single_step(self) -> None:
+        """Pause and advance one agent step."""
+        def step(r: LabRunner) -> None:
+            r.set_playing_now(False)
+            r._pending_steps += 1
+        self.call(step)
+
+    def set_speed(self, speed: float) -> None:
+        """Pace in x real time, clamped to >= MIN_SPEED; math.inf runs unpaced."""
+        if not (isinstance(speed, int | float) and (speed > 0 or math.isinf(speed))):
+            raise ValueError(f"speed={speed!r}; accepted: a number >= {MIN_SPEED} or inf")
+        speed = max(float(speed), MIN_SPEED)
+        self.call(lambda r: r.set_speed_now(speed))
+
+    def note(self, message: str) -> None:
+        """Show a message in the panel, time-stamped (thread-safe: deque appends are atomic)."""
+        self.messages.append(f"{time.strftime('%H:%M:%S')} {message}")
+
+    # ---- lifecycle ---------------------------------------------------------------------------
+    def start(self) -> LabRunner:
+        self._thread = threading.Thread(target=self._run, name="rwm-lab-loop", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout)
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # ---- loop-thread state changes -----------------------------------------------------------
+    def set_playing_now(self, playing: bool) -> None:
+        """Loop thread only (from a `call` function)."""
+        self.playing = playing
+        self._anchor()
+
+    def set_speed_now(self, speed: float) -> None:
+        """Loop thread only (from a `call` function); math.inf runs unpaced."""
+        self.speed = speed
+        self._anchor()
+
+    def _apply(self, command: str, kwargs: dict) -> None:
+        try:
+            COMMANDS[command].apply(self.session, **kwargs)
+        except (ValueError, RuntimeError) as exc:  # as Session.apply_commands reports them
+            self.note(f"{command}: {exc}")
+
+    def replace_session(self, session: Session) -> None:
+        """Swap in another session (loop thread only: call it from a `call` function)."""
+        self.session = session
+        self._records.clear()
+        self._seen_session_messages = 0
+        self._pending_steps = 0
+        self._anchor()
+
+    def _anchor(self) -> None:
+        """Pace from here: the sim time due is anchor_sim + speed * (wall - anchor_wall)."""
+        self._anchor_wall = time.perf_counter()
+        self._anchor_sim = self.session.sim_time
+
+    # ---- the loop ------------------------------------------------------------------------------
+    def _run(self) -> None:
+        next_frame = time.perf_counter()
+        while not self._stop.is_set():
+            self._drain_calls()
+            self._guard(self.session.apply_commands)  # applies commands even while paused
+            self._collect_session_messages()
+            now = time.perf_counter()
+            while now < next_frame and self._step_due(now):
+                self._guard(self._step_once)
+                now = time.perf_counter()
+            if now >= next_frame:
+                self._frame(now)
+                next_frame = max(next_frame + self.frame_dt, now)
+            wait = next_frame - time.perf_counter()
+            if self.playing and math.isfinite(self.speed):  # until the next step is due
+                ahead = self.session.sim_time - self._anchor_sim
+                wait = min(wait, self._anchor_wall + ahead / self.speed - time.perf_counter())
+            if wait > 0 and not self._step_due(time.perf_counter()):
+                self._wake.wait(wait)
+                self._wake.clear()
+
+    def _step_due(self, now: float) -> bool:
+        if self._pending_steps > 0:
+            return True
+        if not self.playing:
+            return False
+        if math.isinf(self.speed):
+            return True
+        due = self._anchor_sim + self.speed * (now - self._anchor_wall)
+        if due - self.session.sim_time > 0.25 * self.speed:
+            self._anchor()  # too slow to keep up: drop the backlog, the status shows the real pace
+            return True
+        return self.session.sim_time < due
+
+    def _step_once(self) -> None:
+        if self._pending_steps > 0:
+            self._pending_steps -= 1
+        record = self.session.step()
+        self._records.append(record)
+        for sink in list(self.sinks):
+            try:
+                sink(record)
+            except Exception as exc:  # noqa: BLE001 - a failing sink is dropped, the loop goes on
+                self.sinks.remove(sink)
+                self.note(f"{type(sink).__name__} stopped: {exc}")
+
+    def _frame(self, now: float) -> None:
+        self.frames += 1
+        self._history.append((now, self.session.sim_time, self.frames))
+        while len(self._history) > 2 and now - self._history[0][0] > 1.0:
+            self._history.popleft()
+        t0, s0, f0 = self._history[0]
+        if now > t0:
+            self.sim_speed = (self.session.sim_time - s0) / (now - t0)
+            self.fps = (self.frames - f0) / (now - t0)
+        records, self._records = self._records, []
+        if self.on_frame is not None:
+            self._guard(lambda: self.on_frame(self, records))
+
+    def _drain_calls(self) -> None:
+        while True:
+            try:
+                fn = self._calls.get_nowait()
+            except queue.Empty:
+                return
+            self._guard(lambda fn=fn: fn(self))
+
+    def _collect_session_messages(self) -> None:
+        msgs = self.session.messages
+        for m in msgs[self._seen_session_messages:]:
+            self.note(m)
+        self._seen_session_messages = len(msgs)
+
+    def _guard(self, fn: Callable[[], None]) -> None:
+        """Run fn; an exception is reported and pauses the loop instead of killing it."""
+        try:
+            fn()
+        except Exception as exc:  # noqa: BLE001 - the one place the loop catches everything
+            self.playing = False
+            self._pending_steps = 0
+            self.note(f"paused after an error: {type(exc).__name__}: {exc}")
+            traceback.print_exc()

@@ -1,0 +1,243 @@
+"""Benchmark of the live panel (not a test): `python -m rwm_lab.panel_bench`.
+
+Per scene, with the RWM controller on and the real LabApp serving on 127.0.0.1:
+- frame update cost on the Python side (the whole `on_frame`: poses, plots, status, flush);
+- frames per second sent (the loop's frame rate) and delivered (websocket messages each of 1
+  and of 3 raw websocket clients receives per second; a client speaking viser's protocol
+  without a browser, so what is measured is the server, not a browser's WebGL);
+- the fastest simulation speed vs real time (speed slider at max, one client connected);
+- latency from a GUI update message (the `RWM` checkbox, as a browser sends it) to the loop
+  applying it and to the first step that runs with it.
+A TD-MPC2 scene whose checkpoint is missing runs with an untrained network of the same sizes
+(the same cost per step); `walker-untrained` / `humanoid-untrained` stand in for domains no
+runnable scene file covers (the humanoid one with TD-MPC2's sizes, heavier than the LQR's).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import viser
+import websockets.sync.client
+from viser import _messages
+
+from rwm_lab.panel.app import LabApp
+from rwm_lab.scene import Scene, available_scenes, load_scene, scene_from_dict
+
+UNTRAINED = {"walker-untrained": ("walker", "walk"), "humanoid-untrained": ("humanoid", "stand")}
+
+
+def _export_untrained(domain: str, task: str, path: Path) -> None:
+    from rwm_lab.agents.tdmpc2 import TDMPC2, TDMPC2Config
+    from rwm_lab.envs.dmc import DMCEnv
+
+    env = DMCEnv(domain, task)
+    TDMPC2(env.obs_dim, env.action_dim, TDMPC2Config()).export(path, env.obs_dim, env.action_dim)
+
+
+def untrained_scene(name: str, directory: Path) -> Scene:
+    """A dm_control scene whose agent is an untrained TD-MPC2 network of the shipped sizes."""
+    domain, task = UNTRAINED[name]
+    path = directory / f"{name}.safetensors"
+    _export_untrained(domain, task, path)
+    data = {"name": name, "description": f"{domain}-{task}, untrained network (benchmark)",
+            "env": {"kind": "dmc", "domain": domain, "task": task},
+            "agent": {"kind": "tdmpc2", "checkpoint": str(path)},
+            "controller": {"name": "rwm"}, "perturbation": {"mode": "step"}}
+    return scene_from_dict(data, directory / f"{name}.toml")
+
+
+def bench_scenes(names: list[str], directory: Path) -> list[tuple[str, Scene | None]]:
+    """(label, scene) per name. A TD-MPC2 scene whose checkpoint is missing gets an untrained
+    network of the same sizes (same cost per step); another missing checkpoint -> (label, None)."""
+    out: list[tuple[str, Scene | None]] = []
+    for name in names:
+        if name in UNTRAINED and name not in available_scenes():
+            out.append((name, untrained_scene(name, directory)))
+            continue
+        scene = load_scene(name)
+        if not scene.agent.checkpoint or scene.checkpoint_path().is_file():
+            out.append((name, scene))
+        elif scene.agent.kind == "tdmpc2":
+            path = directory / f"{name}.safetensors"
+            _export_untrained(scene.env.domain, scene.env.task, path)
+            out.append((f"{name} (checkpoint missing: untrained network of the same sizes)",
+                        scene.replace("agent", checkpoint=str(path))))
+        else:
+            out.append((f"{name}: skipped, checkpoint {scene.agent.checkpoint} missing", None))
+    return out
+
+
+def default_scenes() -> list[str]:
+    """Every scene file, plus walker/humanoid stand-ins for domains no runnable scene covers."""
+    names = list(available_scenes())
+    covered = set()
+    for n in names:
+        scene = load_scene(n)
+        runnable = (scene.agent.kind == "tdmpc2" or not scene.agent.checkpoint
+                    or scene.checkpoint_path().is_file())
+        if scene.env.kind == "dmc" and runnable:
+            covered.add(scene.env.domain)
+    return names + [n for n, (d, _) in UNTRAINED.items() if d not in covered]
+
+
+class RawClient:
+    """A websocket client of the viser server that counts the messages it receives."""
+
+    def __init__(self, port: int):
+        self.ws = websockets.sync.client.connect(
+            f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
+            max_size=None, open_timeout=10)
+        self.times: list[float] = []
+        # A browser announces its camera first; only then does viser count it as a client.
+        self._send(_messages.ViewerCameraMessage(
+            wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, -1.0, 1.0), fov=1.0, near=0.01, far=100.0,
+            image_height=720, image_width=1280, look_at=(0.0, 0.0, 0.0),
+            up_direction=(0.0, 0.0, 1.0)))
+        self._thread = threading.Thread(target=self._recv, daemon=True)
+        self._thread.start()
+
+    def _recv(self) -> None:
+        try:
+            while True:
+                self.ws.recv()
+                self.times.append(time.perf_counter())
+        except websockets.exceptions.ConnectionClosed:
+            return
+
+    def rate(self, t0: float, t1: float) -> float:
+        return sum(t0 <= t < t1 for t in self.times) / (t1 - t0)
+
+    def send_gui_value(self, uuid: str, value) -> None:
+        self._send(_messages.GuiUpdateMessage(uuid, {"value": value}))
+
+    def _send(self, msg) -> None:
+        self.ws.send(msgspec.msgpack.encode(msg.as_serializable_dict()))
+
+    def close(self) -> None:
+        self.ws.close()
+
+
+def _measure(app: LabApp, clients: list[RawClient], seconds: float) -> dict:
+    app._frame_costs.clear()
+    frames0, t0 = app.runner.frames, time.perf_counter()
+    sim0 = app.session.sim_time
+    time.sleep(seconds)
+    t1 = time.perf_counter()
+    costs = app.frame_cost_ms
+    return {
+        "frame_ms_median": statistics.median(costs),
+        "frame_ms_p90": float(np.percentile(costs, 90)),
+        "fps_sent": (app.runner.frames - frames0) / (t1 - t0),
+        "fps_delivered": [c.rate(t0, t1) for c in clients],
+        "sim_speed": (app.session.sim_time - sim0) / (t1 - t0),
+    }
+
+
+def _latency(app: LabApp, client: RawClient, repeats: int) -> tuple[list[float], list[float]]:
+    """(ms to the loop applying it, ms to the first step with it) per RWM checkbox toggle."""
+    applied, stepped = [], []
+    first_step: dict[str, float] = {}
+
+    def sink(record) -> None:
+        first_step.setdefault(record.controller, time.perf_counter())
+
+    app.runner.sinks.append(sink)
+    try:
+        for i in range(repeats):
+            want = "none" if app.session.controller.name == "rwm" else "rwm"
+            first_step.clear()
+            t0 = time.perf_counter()
+            client.send_gui_value(app.rwm_cb._impl.uuid, want == "rwm")
+            while app.session.controller.name != want:
+                if time.perf_counter() - t0 > 5:
+                    raise RuntimeError("the RWM toggle was not applied within 5 s")
+                time.sleep(0.0005)
+            applied.append((time.perf_counter() - t0) * 1e3)
+            while want not in first_step:
+                time.sleep(0.0005)
+            stepped.append((first_step[want] - t0) * 1e3)
+            time.sleep(0.1)
+    finally:
+        app.runner.sinks.remove(sink)
+    return applied, stepped
+
+
+def bench_scene(scene: Scene, seconds: float, repeats: int) -> dict:
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    server.scene.configure_environment_map(hdri=None)
+    app = LabApp(server, scene, recordings_dir=Path(tempfile.mkdtemp()))
+    clients: list[RawClient] = []
+    try:
+        app._set_controller("rwm")
+        app.start()
+        clients.append(RawClient(server.get_port()))
+        time.sleep(1.0)  # the first client's initial state goes out
+        one = _measure(app, clients, seconds)
+        clients += [RawClient(server.get_port()) for _ in range(2)]
+        time.sleep(1.0)
+        three = _measure(app, clients, seconds)
+        applied, stepped = _latency(app, clients[0], repeats)
+        app._set_controller("rwm")
+        app.runner.set_speed(math.inf)
+        time.sleep(0.5)
+        fast = _measure(app, clients[:1], seconds)
+    finally:
+        for c in clients:
+            c.close()
+        app.stop()
+    return {"scene": scene.name, "one": one, "three": three, "max": fast,
+            "applied_ms": applied, "stepped_ms": stepped, "control_dt": app.session.env.control_dt}
+
+
+def _report(r: dict) -> str:
+    one, three, fast = r["one"], r["three"], r["max"]
+    lat, st = r["applied_ms"], r["stepped_ms"]
+    lines = [f"{r['scene']} (agent step {r['control_dt'] * 1e3:.0f} ms of sim time, RWM on)"]
+    for label, m in (("1 client ", one), ("3 clients", three)):
+        lines.append(f"  {label}: frame {m['frame_ms_median']:.2f} ms (p90 {m['frame_ms_p90']:.2f}), "
+                     f"{m['fps_sent']:.1f} fps sent, delivered {_fmt(m['fps_delivered'])}, "
+                     f"sim {m['sim_speed']:.2f}x")
+    lines.append(f"  max speed: {fast['sim_speed']:.2f}x real time at {fast['fps_sent']:.1f} fps "
+                 f"(frame {fast['frame_ms_median']:.2f} ms)")
+    lines.append(f"  RWM toggle -> applied: median {statistics.median(lat):.1f} ms, max "
+                 f"{max(lat):.1f} ms; -> first step with it: median {statistics.median(st):.1f} "
+                 f"ms, max {max(st):.1f} ms ({len(lat)} toggles)")
+    return "\n".join(lines)
+
+
+def _fmt(rates: list[float]) -> str:
+    return "/".join(f"{x:.1f}" for x in rates) + " msg/s"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m rwm_lab.panel_bench", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenes", default=None,
+                   help="comma-separated scenes (default: every scene file, plus "
+                   "walker-untrained / humanoid-untrained where no scene file covers them)")
+    p.add_argument("--seconds", type=float, default=4.0, help="seconds per measurement")
+    p.add_argument("--repeats", type=int, default=10, help="RWM toggles for the latency")
+    args = p.parse_args(argv)
+    tmp = Path(tempfile.mkdtemp(prefix="rwm-panel-bench-"))
+    names = [n.strip() for n in args.scenes.split(",")] if args.scenes else default_scenes()
+    for label, scene in bench_scenes(names, tmp):
+        if scene is None:
+            print(label, flush=True)
+            continue
+        result = bench_scene(scene, args.seconds, args.repeats)
+        result["scene"] = label
+        print(_report(result), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
