@@ -47,6 +47,16 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("scenes", help="list the scenes with a one-line description each",
                    description="List the scenes shipped in scenes/.")
 
+    p = sub.add_parser("serve", help="serve the live browser lab (viser) over a running scene",
+                       description="Start the simulation loop on SCENE and serve the viser "
+                       "control panel. Binds 127.0.0.1 unless --host says otherwise. Ctrl-C "
+                       "stops the server and closes any open recording.")
+    _add_scene_args(p, default=DEFAULT_SCENE)
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (default 127.0.0.1; another address exposes the panel, "
+                   "which has no authentication, to the network)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 picks a free one)")
+
     p = sub.add_parser("record", help="run a scene headless and write a rerun .rrd recording",
                        description="Run a scene headless with a progress bar and write an .rrd "
                        "(open it with `rerun FILE.rrd`). Ctrl-C closes the file cleanly.")
@@ -104,6 +114,17 @@ def main(argv: list[str] | None = None) -> int:
     except SceneError as exc:
         print(f"rwm-lab: error: {exc}", file=sys.stderr)
         return 2
+
+
+def _serve(args) -> int:
+    from rwm_lab.panel import serve
+
+    try:
+        serve(args.scene, host=args.host, port=args.port, overrides=args.overrides, seed=args.seed)
+    except ValueError as exc:  # SceneError, CheckpointError
+        print(f"rwm-lab: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
 
 
 def _scenes(args) -> int:
@@ -226,7 +247,7 @@ def _train(what: str, rest: list[str]) -> int:
     return importlib.import_module(modules[what]).cli(rest)
 
 
-COMMANDS = {"scenes": _scenes, "record": _record, "experiment": _experiment, "bench": _bench}
+COMMANDS = {"serve": _serve, "scenes": _scenes, "record": _record, "experiment": _experiment, "bench": _bench}
 
 if __name__ == "__main__":
     sys.exit(main())

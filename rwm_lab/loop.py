@@ -9,7 +9,7 @@ touch the session directly: they `submit` commands, which the loop applies betwe
 from __future__ import annotations
 
 import queue
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Callable, Iterable, Protocol
 
 import numpy as np
@@ -147,6 +147,8 @@ class Session:
         self.env = build_env(scene, self.seed)
         self.agent = agent if agent is not None else build_agent(scene, self.env)
         self.perturbation = Perturbation(scene.perturbation, self.env.actuator_names, self.seed)
+        self._drift_base = (scene.perturbation.drift_tau_steps,
+                            scene.perturbation.drift_sin_period_steps)
         self._controllers: dict[str, Controller] = {}
         self.controller = self._get_controller(controller or scene.controller.name)
         self._rng = np.random.default_rng([self.seed, 99])
@@ -204,11 +206,16 @@ class Session:
         rwm.set_lr(lr)
 
     def set_perturbation_mode(self, mode: str) -> None:
-        cfg = replace(self.scene.perturbation, mode=mode)
+        """Switch the schedule's mode; cycle bounds and the drift's state carry on."""
         self.scene = self.scene.replace("perturbation", mode=mode)
-        manual = self.perturbation._manual
-        self.perturbation = Perturbation(cfg, self.env.actuator_names, self.seed)
-        self.perturbation._manual = manual
+        self.perturbation.config = self.scene.perturbation
+
+    def set_drift_speed(self, factor: float) -> None:
+        """Scale how fast the drift moves (relative to the scene's), keeping its state."""
+        base = self._drift_base
+        self.scene = self.scene.replace("perturbation", drift_tau_steps=base[0] / factor,
+                                        drift_sin_period_steps=base[1] / factor)
+        self.perturbation.config = self.scene.perturbation
 
     def reset_episode(self) -> None:
         self.obs = self.env.reset()
@@ -400,7 +407,9 @@ COMMANDS: dict[str, Command] = {
     "set_controller": Command(lambda s, name: s.set_controller(name),
                               _check_choice("name", CONTROLLERS)),
     "reset_controller": Command(lambda s: s.reset_controller(), _no_check),
-    "set_lr": Command(lambda s, lr: s.set_lr(lr), _check_number("lr", 1e-6, 1e-1)),
+    "set_lr": Command(lambda s, lr: s.set_lr(lr), _check_number("lr", 1e-6, 10.0)),
+    "set_drift_speed": Command(lambda s, factor: s.set_drift_speed(factor),
+                               _check_number("factor", 0.01, 100.0)),
     "set_perturbation_mode": Command(lambda s, mode: s.set_perturbation_mode(mode),
                                      _check_choice("mode", PERTURBATION_MODES)),
     "inject_perturbation": Command(_inject, _check_number("magnitude", -180.0, 180.0)),

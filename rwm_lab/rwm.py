@@ -150,11 +150,30 @@ class RWMController:
             group["lr"] = lr
 
     def act(self, z: torch.Tensor) -> torch.Tensor:
-        # Keep the graph of this forward: the H = 1 update back-propagates through it, so a
-        # step costs one controller forward, not two.
-        ac = self.net(z)
-        self._last = (z, ac)
-        return ac.detach()
+        # Keep this forward's activations: the H = 1 update back-propagates through them, so a
+        # step costs one controller forward, not two. The backward is written out by hand
+        # (a ReLU MLP's is a few outer products): autograd's engine costs ~0.5 ms per call for
+        # a network this small, several times the arithmetic.
+        with torch.no_grad():
+            acts = [z]
+            for layer in self.net:
+                acts.append(layer(acts[-1]))
+        self._last = (z, acts)
+        return acts[-1]
+
+    def _manual_grads(self, acts: list[torch.Tensor], v: torch.Tensor) -> None:
+        """Set p.grad of every layer to d(v . pi_c(z)) / dp, given the cached activations."""
+        layers = list(self.net)
+        for i in range(len(layers) - 1, -1, -1):
+            layer = layers[i]
+            if isinstance(layer, nn.ReLU):
+                v = v * (acts[i + 1] > 0)
+                continue
+            x = acts[i]
+            layer.weight.grad = torch.outer(v, x)
+            layer.bias.grad = v.clone()
+            if i > 0:
+                v = v @ layer.weight.detach()
 
     def update(self, tr: Transition) -> None:
         self._window.append(tr)
@@ -175,10 +194,10 @@ class RWMController:
     def _step_last(self, tr: Transition) -> None:
         """Algorithm 1: back-propagate -g (+ the leak's gradient) from this step's a_c."""
         assert self._last is not None, "act() must precede update()"
-        _, ac = self._last
-        self.opt.zero_grad(set_to_none=True)
-        ac.backward(gradient=self._ac_gradient(tr.grad, ac.detach()))
-        self.opt.step()
+        _, acts = self._last
+        self._manual_grads(acts, self._ac_gradient(tr.grad, acts[-1]))
+        with torch.no_grad():
+            self.opt.step()
 
     def _ac_gradient(self, g: torch.Tensor, ac: torch.Tensor) -> torch.Tensor:
         return -g + 2.0 * self.leak * ac if self.leak else -g

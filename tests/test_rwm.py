@@ -114,3 +114,15 @@ def test_frozen_world_model_unchanged_by_adaptation(controller):
     assert all(torch.equal(a, b) for a, b in zip(frozen, after))
     assert not all(p.requires_grad for m in s.agent.frozen_modules() for p in m.parameters())
     assert np.linalg.norm(s.controller.act(torch.from_numpy(s.obs)).numpy()) > 0
+
+
+def test_hand_written_backward_matches_autograd():
+    c = make_rwm(hidden=(32, 16))
+    z, v = torch.randn(4), torch.randn(2)
+    c.act(z)
+    _, acts = c._last
+    c._manual_grads(acts, v)
+    manual = [p.grad.clone() for p in c.net.parameters()]
+    c.net.zero_grad(set_to_none=True)
+    c.net(z).backward(v)
+    assert all(torch.allclose(m, p.grad, atol=1e-6) for m, p in zip(manual, c.net.parameters()))

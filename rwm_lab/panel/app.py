@@ -296,15 +296,7 @@ class LabApp:
         if msg:
             self.runner.note(msg)
 
-        def apply(r: LabRunner) -> None:
-            # Rescale the drift's time constants; the filter state is kept, so gains move on
-            # smoothly (rebuilding the Perturbation would restart the drift).
-            s, base = r.session, self._base_perturbation
-            s.scene = s.scene.replace("perturbation",
-                                      drift_tau_steps=base.drift_tau_steps / speed,
-                                      drift_sin_period_steps=base.drift_sin_period_steps / speed)
-            s.perturbation.config = s.scene.perturbation
-        self.runner.call(apply)
+        self._submit("set_drift_speed", factor=speed)
 
     # ---- scenes ----------------------------------------------------------------------------------
     def switch_scene(self, name: str, demo: bool = False) -> None:
