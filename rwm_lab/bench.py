@@ -1,7 +1,9 @@
 """`rwm-lab bench`: agent steps per second per controller, side by side in one run.
 
 Controllers are measured in interleaved rounds (none, rwm, ..., none, rwm, ...) so that the
-machine's drift affects them alike; the best round of each is reported with its ratio to none.
+machine's drift affects them alike; the best round of each is reported with its time per step
+relative to none (the paper's online overhead: 1.8 h vs 1.4 h per 1M steps, 1.29x; TD-MPC2
+online 16.5 h, 11.8x).
 """
 
 from __future__ import annotations
@@ -11,14 +13,26 @@ import time
 from rwm_lab.loop import Session
 from rwm_lab.scene import load_scene
 
-VARIANTS = {
+PAPER = ["controller.hidden=[512, 512]", "controller.optimizer=adam", "controller.lr=3e-4",
+         "controller.horizon=1", "controller.leak=0.0"]
+LEAKY = ["controller.hidden=[64, 64]", "controller.optimizer=sgd", "controller.lr=0.3",
+         "controller.leak=0.03"]
+GENERIC = {
     "none": ("none", []),
-    "rwm (paper: 2x512 Adam, H=1)": ("rwm", ["controller.hidden=[512, 512]",
-                                             "controller.optimizer=adam", "controller.horizon=1"]),
-    "rwm (2x64 SGD leak)": ("rwm", ["controller.hidden=[64, 64]", "controller.optimizer=sgd",
-                                    "controller.lr=0.3", "controller.leak=0.03"]),
+    "rwm (paper: 2x512 Adam, H=1)": ("rwm", PAPER),
+    "rwm (2x64 SGD leak)": ("rwm", LEAKY),
     "jacobian": ("jacobian", []),
 }
+TRAINED_WALKER = {
+    "none": ("none", []),
+    "rwm (scene: 2x64 SGD leak)": ("rwm", []),
+    "rwm (paper: 2x512 Adam, H=1)": ("rwm", PAPER),
+    "online TD-MPC2 (no planning)": ("online", []),
+}
+
+
+def variants(scene_name: str) -> dict[str, tuple[str, list[str]]]:
+    return TRAINED_WALKER if scene_name == "walker-step" else GENERIC
 
 
 def _session(scene_name: str, controller: str, overrides: list[str]) -> Session:
@@ -30,7 +44,12 @@ def _session(scene_name: str, controller: str, overrides: list[str]) -> Session:
         cfg = TDMPC2Config()
         agent = TDMPC2Agent(WorldModel(24, 6, **world_model_kwargs(cfg)), cfg)
         return Session(scene, controller=controller, agent=agent)
-    return Session(load_scene(scene_name, overrides), controller=controller)
+    scene = load_scene(scene_name, overrides)
+    if controller == "online":
+        from rwm_lab.protocol import condition_session
+
+        return condition_session(scene, "online", scene.run.seed)
+    return Session(scene, controller=controller)
 
 
 def steps_per_second(session: Session, steps: int) -> float:
@@ -45,11 +64,13 @@ def steps_per_second(session: Session, steps: int) -> float:
 def run_bench(scenes: list[str], steps: int, repeats: int) -> dict[str, dict[str, float]]:
     results: dict[str, dict[str, float]] = {}
     for scene_name in scenes:
-        sessions = {name: _session(scene_name, c, ov) for name, (c, ov) in VARIANTS.items()}
-        best = {name: 0.0 for name in VARIANTS}
+        table = variants(scene_name)
+        sessions = {name: _session(scene_name, c, ov) for name, (c, ov) in table.items()}
+        best = {name: 0.0 for name in table}
         for _ in range(repeats):
             for name, s in sessions.items():
-                best[name] = max(best[name], steps_per_second(s, steps))
+                n = max(steps // 20, 50) if "online" in name else steps  # ~70 ms per step
+                best[name] = max(best[name], steps_per_second(s, n))
         results[scene_name] = best
         print(f"\n{scene_name}: agent steps/s (best of {repeats} interleaved rounds of {steps})")
         for name, sps in best.items():

@@ -80,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "rwm,none,jacobian (point mass) or none,rwm,rwm-paper,online")
     p.add_argument("--steps", type=int, default=None,
                    help="agent steps per condition (default: the scene's run.steps)")
+    p.add_argument("--reuse", choices=("no", "yes", "only"), default="no",
+                   help="dm_control scenes: reuse traces already in --out-dir (yes: run the "
+                   "missing ones; only: report what exists, e.g. runs of several processes)")
     p.add_argument("--seeds", default=None,
                    help="comma-separated seeds; cycles of all seeds are pooled (default: --seed "
                    "or the scene's)")
@@ -92,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=2000, help="agent steps per measurement")
     p.add_argument("--repeats", type=int, default=3,
                    help="interleaved repeats per controller (the best is reported)")
-    p.add_argument("--scenes", default="pointmass-aftereffect,walker-untrained",
+    p.add_argument("--scenes", default="pointmass-aftereffect,walker-untrained,walker-step",
                    help="comma-separated scenes (walker-untrained: the walker wrapper with an "
                    "untrained network of the walker's sizes)")
 
@@ -206,7 +209,7 @@ def _experiment(args) -> int:
         seeds = [int(x) for x in args.seeds.split(",")] if args.seeds else [
             args.seed if args.seed is not None else scene.run.seed]
         return run_step_protocol(scene, [c.strip() for c in conditions], seeds,
-                                 args.steps or scene.run.steps, args.out_dir)
+                                 args.steps or scene.run.steps, args.out_dir, args.reuse)
     t0 = time.perf_counter()
     series = [run_aftereffect(scene, c.strip(), seed=args.seed)
               for c in (args.controllers or "rwm,none,jacobian").split(",")]

@@ -122,7 +122,7 @@ class Perturbation:
             self._drift_step += 1
         phase = np.arange(len(self.mask)) * (2 * np.pi / max(len(self.mask), 1))
         sin = cfg.drift_sin_amp * np.sin(2 * np.pi * step / cfg.drift_sin_period_steps + phase)
-        return self._gains_from(cfg.drift_sigma * scale * self._drift_smooth + sin)
+        return self._gains_from(cfg.drift_mean + cfg.drift_sigma * scale * self._drift_smooth + sin)
 
     def state(self, step: int) -> PerturbationState:
         """The perturbation in force at agent step `step` (call with increasing steps)."""

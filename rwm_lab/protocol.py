@@ -43,6 +43,8 @@ def pooled_table(per_seed: dict[int, dict[str, Trace]]) -> dict[str, dict]:
 
     pooled: dict[str, dict] = {}
     for seed, traces in per_seed.items():
+        if "none" not in traces:
+            continue
         table = normalised_table(traces)
         for name, res in table.items():
             p = pooled.setdefault(name, {"cycles": [], "off_ratio": [], "recovery": []})
@@ -64,7 +66,10 @@ def pooled_table(per_seed: dict[int, dict[str, Trace]]) -> dict[str, dict]:
 
 
 def run_step_protocol(scene: Scene, conditions: list[str], seeds: list[int], steps: int,
-                      out_dir: Path) -> int:
+                      out_dir: Path, reuse: str = "no") -> int:
+    """Run every (seed, condition) and report; `reuse`: "no" (run all), "yes" (load traces
+    already in out_dir, run the rest) or "only" (load what exists, skip what is missing:
+    pools runs made by several processes)."""
     from tqdm import tqdm
 
     if "none" not in conditions:
@@ -74,25 +79,36 @@ def run_step_protocol(scene: Scene, conditions: list[str], seeds: list[int], ste
     for seed in seeds:
         per_seed[seed] = {}
         for cond in conditions:
+            saved = out_dir / f"{scene.name}-seed{seed}-{cond}.npz"
+            if reuse != "no" and saved.exists():
+                with np.load(saved) as d:
+                    per_seed[seed][cond] = Trace(**{k: d[k] for k in d.files})
+                continue
+            if reuse == "only":
+                continue
             session = condition_session(scene, cond, seed)
             bar = tqdm(total=steps, desc=f"seed {seed} {cond}", unit="step", mininterval=2)
             trace = Trace.collect_with_progress(session, steps, bar)
             bar.close()
             per_seed[seed][cond] = trace
-            np.savez(out_dir / f"{scene.name}-seed{seed}-{cond}.npz", **trace.__dict__)
+            np.savez(saved, **trace.__dict__)
+    if scene.perturbation.mode == "drift":
+        return _report_drift(scene, per_seed, seeds, steps, out_dir)
     table = pooled_table(per_seed)
     path = out_dir / f"{scene.name}-protocol.json"
     path.write_text(json.dumps({"scene": scene.name, "seeds": seeds, "steps": steps,
                                 "conditions": table}, indent=2))
     print(f"\n{scene.name}: {len(table['none']['cycles'])} cycles over seeds {seeds}; "
-          "normalised ON medians [95% CI]")
-    print(f"{'condition':14s} {'reward':>24s} {'control error':>24s} {'OFF/none':>9s} "
+          "normalised ON medians [95% CI] (n = cycles per condition)")
+    print(f"{'condition (n)':14s} {'reward':>24s} {'control error':>24s} {'OFF/none':>9s} "
           f"{'half-rec.':>9s} {'s/1k steps':>10s}")
     for name, p in table.items():
         r, e = p["reward"], p["control_error"]
         rec = p["half_recovery_steps_median"]
-        wall = np.mean([per_seed[s][name].wall_s for s in seeds]) / steps * 1000
-        print(f"{name:14s} {r[0]:8.3f} [{r[1]:6.3f},{r[2]:6.3f}] {e[0]:8.3f} [{e[1]:6.3f},"
+        wall = np.mean([float(per_seed[s][name].wall_s) for s in seeds
+                        if name in per_seed[s]]) / steps * 1000
+        label = f"{name} ({len(p['cycles'])})"
+        print(f"{label:14s} {r[0]:8.3f} [{r[1]:6.3f},{r[2]:6.3f}] {e[0]:8.3f} [{e[1]:6.3f},"
               f"{e[2]:6.3f}] {p['off_reward_vs_none']:9.3f} "
               f"{'-' if rec is None else f'{rec:.0f}':>9s} {wall:10.1f}")
     plot_protocol(table, per_seed[seeds[0]], out_dir / f"{scene.name}-protocol.png", scene.name)
@@ -138,3 +154,35 @@ def plot_protocol(table: dict, traces: dict[str, Trace], path: Path, title: str)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _report_drift(scene: Scene, per_seed: dict[int, dict[str, Trace]], seeds: list[int],
+                  steps: int, out_dir: Path) -> int:
+    """Slow (drifting) perturbations have no OFF periods: report per-episode returns (500
+    agent steps) and control error, medians over episodes of all seeds with 95% intervals."""
+    from rwm_lab.metrics import median_ci
+
+    block = 500
+    table: dict[str, dict] = {}
+    for name in per_seed[seeds[0]]:
+        rets, errs = [], []
+        for seed in seeds:
+            t = per_seed[seed][name]
+            n = len(t.reward) // block
+            rets += list(t.reward[: n * block].reshape(n, block).sum(1))
+            errs += list(np.nanmean(t.latent_error[: n * block].reshape(n, block), axis=1))
+        table[name] = {"episode_return": median_ci(np.array(rets)),
+                       "control_error": median_ci(np.array(errs)), "episodes": len(rets),
+                       "returns": rets}
+    path = out_dir / f"{scene.name}-protocol.json"
+    path.write_text(json.dumps({"scene": scene.name, "seeds": seeds, "steps": steps,
+                                "conditions": table}, indent=2))
+    print(f"\n{scene.name}: drifting gains; medians over {table['none']['episodes']} episodes "
+          "[95% CI]")
+    print(f"{'condition':14s} {'episode return':>28s} {'control error':>28s}")
+    for name, p in table.items():
+        r, e = p["episode_return"], p["control_error"]
+        print(f"{name:14s} {r[0]:10.1f} [{r[1]:7.1f},{r[2]:7.1f}] {e[0]:10.4f} [{e[1]:7.4f},"
+              f"{e[2]:7.4f}]")
+    print(f"summary: {path}")
+    return 0

@@ -149,6 +149,8 @@ class PerturbationConfig:
     """Number of ON periods; 0 = repeat forever."""
     rotation_deg: float = 45.0
     """Rotation: angle applied while ON, degrees (counter-clockwise)."""
+    drift_mean: float = 0.0
+    """Drift: mean of p (e.g. -0.4: actuators weaker on average while they drift)."""
     drift_sigma: float = 0.3
     """Drift: stationary standard deviation of the filtered noise on p."""
     drift_tau_steps: float = 500.0
@@ -175,6 +177,7 @@ class PerturbationConfig:
         _at_least(self, "off_steps", 0)
         _at_least(self, "cycles", 0)
         _in_range(self, "rotation_deg", -180.0, 180.0)
+        _in_range(self, "drift_mean", -1.0, 1.0)
         _at_least(self, "drift_sigma", 0.0)
         _positive(self, "drift_tau_steps")
         _at_least(self, "drift_sin_amp", 0.0)
