@@ -411,6 +411,12 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
         "updates_run": state["updates"],
         "update_ms_mean": 1000 * state["update_time_s"] / updates,
         "goal_upright_whole_episodes_at_0.5_m_per_s": goal,
+        "status": (
+            "goal reached"
+            if goal
+            else f"goal not reached: upright {ev.get('mean_upright_frac', 0):.1%} of the steps, "
+            f"v_x {ev.get('mean_forward_speed', 0):.2f} m/s (exported by best eval return)"
+        ),
         "reward_for_training": (
             f"{state['train_config']['alive_bonus']} * [head >= "
             f"{state['train_config']['fall_height']} m] + {state['train_config']['speed_weight']}"
