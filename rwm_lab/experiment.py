@@ -75,7 +75,7 @@ def normalised_table(traces: dict[str, Trace], baseline: str = "none") -> dict[s
     out: dict[str, dict] = {}
     for name, t in traces.items():
         rew, err, rows = [], [], []
-        for k in cycles:
+        for k in [k for k in cycles if k in complete_cycles(t)]:  # a shorter run has fewer
             b, m = cycle_means(base, k), cycle_means(t, k)
             rew.append(normalise_reward(m["reward_on"], b["reward_on"], b["reward_off"]))
             err.append(normalise_error(m["error_on"], b["error_on"], b["error_off"]))
@@ -85,19 +85,21 @@ def normalised_table(traces: dict[str, Trace], baseline: str = "none") -> dict[s
             "reward": median_ci(np.array(rew)),
             "control_error": median_ci(np.array(err)),
             "off_reward_vs_none": float(np.mean([r["reward_off"] for r in rows]) /
-                                        np.mean([cycle_means(base, k)["reward_off"] for k in cycles])),
+                                        np.mean([cycle_means(base, r["cycle"])["reward_off"]
+                                                 for r in rows])),
             "wall_s": t.wall_s,
         }
     return out
 
 
-def half_recovery_steps(adapted: Trace, baseline: Trace, window: int = 50) -> list[float]:
+def half_recovery_steps(adapted: Trace, baseline: Trace, cycles: list[int],
+                        window: int = 50) -> list[float]:
     """Per cycle: agent steps after ON onset until `adapted`'s smoothed reward first recovers
     half of No Adaptation's drop (baseline ON mean -> OFF mean); nan if never."""
     kernel = np.ones(window) / window
     smooth = np.convolve(adapted.reward, kernel, mode="full")[: len(adapted.reward)]
     out = []
-    for k in complete_cycles(baseline):
+    for k in cycles:
         b = cycle_means(baseline, k)
         half = b["reward_on"] + 0.5 * (b["reward_off"] - b["reward_on"])
         on_idx = np.flatnonzero((adapted.cycle == k) & adapted.on)

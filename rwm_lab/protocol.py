@@ -51,7 +51,8 @@ def pooled_table(per_seed: dict[int, dict[str, Trace]]) -> dict[str, dict]:
             p["cycles"] += [{"seed": seed, **row} for row in res["cycles"]]
             p["off_ratio"].append(res["off_reward_vs_none"])
             if name != "none":
-                p["recovery"] += half_recovery_steps(traces[name], traces["none"])
+                p["recovery"] += half_recovery_steps(traces[name], traces["none"],
+                                                     [r["cycle"] for r in res["cycles"]])
     for name, p in pooled.items():
         rew = np.array([r["norm_reward_on"] for r in p["cycles"]])
         err = np.array([r["norm_error_on"] for r in p["cycles"]])

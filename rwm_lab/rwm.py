@@ -161,19 +161,26 @@ class RWMController:
         self._last = (z, acts)
         return acts[-1]
 
-    def _manual_grads(self, acts: list[torch.Tensor], v: torch.Tensor) -> None:
-        """Set p.grad of every layer to d(v . pi_c(z)) / dp, given the cached activations."""
+    def _manual_grads(self, acts: list[torch.Tensor], v: torch.Tensor,
+                      sgd_lr: float | None = None) -> None:
+        """d(v . pi_c(z)) / dp for every layer, given the cached activations: stored in p.grad,
+        or, with `sgd_lr`, applied at once as a plain SGD step (p -= lr * grad)."""
         layers = list(self.net)
         for i in range(len(layers) - 1, -1, -1):
             layer = layers[i]
             if isinstance(layer, nn.ReLU):
                 v = v * (acts[i + 1] > 0)
                 continue
-            x = acts[i]
-            layer.weight.grad = torch.outer(v, x)
-            layer.bias.grad = v.clone()
+            x, v_out = acts[i], v
             if i > 0:
-                v = v @ layer.weight.detach()
+                v = v @ layer.weight.detach()  # back through the old weights, before the step
+            with torch.no_grad():
+                if sgd_lr is None:
+                    layer.weight.grad = torch.outer(v_out, x)
+                    layer.bias.grad = v_out.clone()
+                else:
+                    layer.weight.addr_(v_out, x, alpha=-sgd_lr)
+                    layer.bias.add_(v_out, alpha=-sgd_lr)
 
     def update(self, tr: Transition) -> None:
         self._window.append(tr)
@@ -195,7 +202,11 @@ class RWMController:
         """Algorithm 1: back-propagate -g (+ the leak's gradient) from this step's a_c."""
         assert self._last is not None, "act() must precede update()"
         _, acts = self._last
-        self._manual_grads(acts, self._ac_gradient(tr.grad, acts[-1]))
+        v = self._ac_gradient(tr.grad, acts[-1])
+        if self.optimizer_name == "sgd":  # plain SGD: no optimiser object in the hot path
+            self._manual_grads(acts, v, sgd_lr=self.lr)
+            return
+        self._manual_grads(acts, v)
         with torch.no_grad():
             self.opt.step()
 

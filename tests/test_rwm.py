@@ -126,3 +126,28 @@ def test_hand_written_backward_matches_autograd():
     c.net.zero_grad(set_to_none=True)
     c.net(z).backward(v)
     assert all(torch.allclose(m, p.grad, atol=1e-6) for m, p in zip(manual, c.net.parameters()))
+
+
+def test_sgd_fast_path_equals_the_optimiser_step():
+    fast, slow = make_rwm(hidden=(16, 16)), make_rwm(hidden=(16, 16))
+    z, v = torch.randn(4), torch.randn(2)
+    fast.act(z)
+    fast._manual_grads(fast._last[1], v, sgd_lr=0.1)
+    slow.act(z)
+    slow._manual_grads(slow._last[1], v)
+    with torch.no_grad():
+        for p in slow.net.parameters():
+            p -= 0.1 * p.grad
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(fast.net.parameters(),
+                                                                  slow.net.parameters()))
+
+
+def test_finite_difference_jacobian_matches_autograd():
+    from rwm_lab.loop import fd_action_jacobian
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(7, 32), torch.nn.Tanh(), torch.nn.Linear(32, 5))
+    F = lambda z, a: net(torch.cat([z, a], -1))  # noqa: E731
+    z, a = torch.randn(5), torch.randn(2)
+    exact = torch.autograd.functional.jacobian(lambda x: F(z, x), a)
+    assert torch.allclose(fd_action_jacobian(F, z, a), exact, atol=1e-3)
