@@ -320,6 +320,14 @@ def test_status_and_plots_stream(lab):
     assert len(lab.plots["latent_error"].data[0]) <= lab.window
 
 
+def test_trajectory_density_is_shown(lab):
+    lab.runner.play()
+    _wait(lambda: "unperturbed" in lab.density_md.content)
+    image = lab.density_img.image
+    assert image.ndim == 3 and image.shape[0] == 4 * lab.session.scene.run.density_bins
+    assert image.std() > 0  # not a blank tile
+
+
 def test_recording_writes_a_file(lab):
     lab.runner.call(lambda _: lab._start_recording())
     _wait(lambda: lab.recording is not None)

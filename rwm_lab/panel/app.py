@@ -23,6 +23,7 @@ from viser import uplot
 
 from rwm_lab.aftereffect import ReachSeries, reach_phase, summarise
 from rwm_lab.loop import CONTROLLERS, PERTURBATION_MODES, Session, StepRecord
+from rwm_lab.metrics import TrajectoryDensity
 from rwm_lab.panel.geometry import BodyNodes, follow_body, geom_specs
 from rwm_lab.panel.runner import MIN_SPEED, LabRunner
 from rwm_lab.scene import PROJECT_DIR, Scene, available_scenes, load_scene
@@ -205,6 +206,9 @@ class LabApp:
             self.rec_start_btn = gui.add_button("Start recording")
             self.rec_stop_btn = gui.add_button("Stop recording")
             self.rec_md = gui.add_markdown("not recording")
+        with gui.add_folder("Trajectory density", expand_by_default=False):
+            self.density_md = gui.add_markdown("no steps yet")
+            self.density_img = gui.add_image(np.zeros((8, 8, 3), np.uint8), label="density")
         with gui.add_folder("Live plots") as self.plots_folder:
             self.plots = {
                 "reward": _add_plot(gui, "reward", ("reward",), ("#2ca02c",)),
@@ -394,6 +398,8 @@ class LabApp:
         self._reach_phases: list[str] = []
         self._demo_end = None
         self._base_perturbation = session.scene.perturbation
+        run = session.scene.run
+        self._density = TrajectoryDensity(run.density_pair, run.density_bins, run.density_extent)
         self._last_gains = None
         self._place_camera(session)
 
@@ -528,6 +534,8 @@ class LabApp:
             self._show(self.message_md, self._messages_text(runner))
             if runner.frames % 10 == 0:
                 self._show(self.rec_md, self._recording_text())
+            if runner.frames % 30 == 0 and self._density.counts:
+                self._update_density(s)
         self.server.flush()
         self._frame_costs.append((time.perf_counter() - t0) * 1e3)
         del self._frame_costs[:-300]
@@ -536,7 +544,24 @@ class LabApp:
         if handle.content != text:
             handle.content = text
 
+    def _update_density(self, s: Session) -> None:
+        """Side-by-side heatmaps (log occupancy) of every condition seen so far."""
+        order = [c for c in DENSITY_ORDER if c in self._density.counts]
+        order += [c for c in self._density.counts if c not in order]
+        tiles = []
+        for cond in order:
+            grid = np.log1p(self._density.counts[cond])
+            rgb = (_VIRIDIS(grid / max(float(grid.max()), 1e-9))[..., :3] * 255).astype(np.uint8)
+            tiles += [np.kron(rgb, np.ones((4, 4, 1), np.uint8)),
+                      np.full((rgb.shape[0] * 4, 4, 3), 255, np.uint8)]
+        self.density_img.image = np.concatenate(tiles[:-1], axis=1)
+        pair = s.scene.run.density_pair
+        steps = ", ".join(f"{c}: {int(self._density.counts[c].sum())} steps" for c in order)
+        self._show(self.density_md, f"obs[{pair[0]}] (x) vs obs[{pair[1]}] (y), left to right: "
+                   f"{steps}")
+
     def _add_record(self, r: StepRecord) -> None:
+        self._density.add(r.obs, TrajectoryDensity.condition(r.perturbation_on, r.controller))
         gains = np.asarray(r.gains, np.float64)
         ac = float(np.linalg.norm(r.ac))
         self._metrics.append([r.step, r.reward, r.latent_error, ac, r.angle_deg, *gains])
@@ -645,6 +670,18 @@ class LabApp:
     def _messages_text(self, runner: LabRunner) -> str:
         msgs = list(runner.messages)[-3:]
         return "\n\n".join(f"⚠ {m}" for m in msgs)
+
+
+DENSITY_ORDER = ("unperturbed", "perturbed-none", "perturbed-rwm", "perturbed-jacobian")
+
+
+def _viridis():
+    import matplotlib
+
+    return matplotlib.colormaps["viridis"]
+
+
+_VIRIDIS = _viridis()
 
 
 def _in_lr_range(lr: float) -> float:
