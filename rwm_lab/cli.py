@@ -83,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reuse", choices=("no", "yes", "only"), default="no",
                    help="dm_control scenes: reuse traces already in --out-dir (yes: run the "
                    "missing ones; only: report what exists, e.g. runs of several processes)")
+    p.add_argument("--unperturbed-steps", type=int, default=0,
+                   help="dm_control scenes: also run each condition this many agent steps with "
+                   "the perturbation off and report its reward relative to none (default 0: no)")
     p.add_argument("--seeds", default=None,
                    help="comma-separated seeds; cycles of all seeds are pooled (default: --seed "
                    "or the scene's)")
@@ -209,7 +212,8 @@ def _experiment(args) -> int:
         seeds = [int(x) for x in args.seeds.split(",")] if args.seeds else [
             args.seed if args.seed is not None else scene.run.seed]
         return run_step_protocol(scene, [c.strip() for c in conditions], seeds,
-                                 args.steps or scene.run.steps, args.out_dir, args.reuse)
+                                 args.steps or scene.run.steps, args.out_dir, args.reuse,
+                                 args.unperturbed_steps)
     t0 = time.perf_counter()
     series = [run_aftereffect(scene, c.strip(), seed=args.seed)
               for c in (args.controllers or "rwm,none,jacobian").split(",")]

@@ -21,6 +21,27 @@ PAPER = {"hidden": (512, 512), "optimizer": "adam", "lr": 3e-4, "horizon": 1, "l
 CONDITIONS = ("none", "rwm", "jacobian", "rwm-paper", "rwm-paper-h3", "online")
 
 
+def unperturbed_check(scene: Scene, conditions: list[str], seed: int, steps: int,
+                      out_dir: Path) -> dict[str, float]:
+    """Mean reward per agent step with the perturbation off, per condition, and its ratio to
+    No Adaptation's: does adapting cost anything when nothing is perturbed?"""
+    off = scene.replace("perturbation", mode="off")
+    means = {}
+    for cond in conditions:
+        if cond == "online":
+            continue  # would keep training: not a fixed policy to compare
+        trace = Trace.collect(condition_session(off, cond, seed), steps)
+        means[cond] = float(trace.reward.mean())
+    result = {c: {"reward_per_step": m, "ratio_to_none": m / means["none"]}
+              for c, m in means.items()}
+    (out_dir / f"{scene.name}-unperturbed.json").write_text(json.dumps(
+        {"seed": seed, "steps": steps, "conditions": result}, indent=2))
+    print(f"\nperturbation off, seed {seed}, {steps} agent steps: reward per step (ratio to none)")
+    for c, r in result.items():
+        print(f"  {c:14s} {r['reward_per_step']:.4f} ({r['ratio_to_none']:.4f})")
+    return result
+
+
 def condition_session(scene: Scene, condition: str, seed: int) -> Session:
     """A session for one condition of the protocol (same scene, same seed)."""
     if condition not in CONDITIONS:
@@ -67,7 +88,7 @@ def pooled_table(per_seed: dict[int, dict[str, Trace]]) -> dict[str, dict]:
 
 
 def run_step_protocol(scene: Scene, conditions: list[str], seeds: list[int], steps: int,
-                      out_dir: Path, reuse: str = "no") -> int:
+                      out_dir: Path, reuse: str = "no", unperturbed_steps: int = 0) -> int:
     """Run every (seed, condition) and report; `reuse`: "no" (run all), "yes" (load traces
     already in out_dir, run the rest) or "only" (load what exists, skip what is missing:
     pools runs made by several processes)."""
@@ -93,6 +114,8 @@ def run_step_protocol(scene: Scene, conditions: list[str], seeds: list[int], ste
             bar.close()
             per_seed[seed][cond] = trace
             np.savez(saved, **trace.__dict__)
+    if unperturbed_steps:
+        unperturbed_check(scene, conditions, seeds[0], unperturbed_steps, out_dir)
     if scene.perturbation.mode == "drift":
         return _report_drift(scene, per_seed, seeds, steps, out_dir)
     table = pooled_table(per_seed)
