@@ -9,8 +9,9 @@ touch the session directly: they `submit` commands, which the loop applies betwe
 from __future__ import annotations
 
 import queue
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Protocol
+from typing import Protocol
 
 import numpy as np
 import torch

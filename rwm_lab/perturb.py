@@ -89,7 +89,7 @@ class Perturbation:
             return -1, False
         k = 0
         while True:
-            on_start, on_end, off_end = self._cycle_bounds(k)
+            _, on_end, off_end = self._cycle_bounds(k)
             if step < off_end:
                 limited = self.config.cycles and k >= self.config.cycles
                 return k, (step < on_end) and not limited

@@ -10,10 +10,12 @@ predictions): `theta <- theta - lr * (-g) * d a_c / d theta`.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Protocol
 
 import torch
 from torch import nn
@@ -83,7 +85,7 @@ def controller_mlp(latent_dim: int, hidden: tuple[int, ...], action_dim: int, in
     """ReLU MLP whose last layer is Xavier-initialised with a tiny gain and a zero bias."""
     layers: list[nn.Module] = []
     dims = (latent_dim, *hidden)
-    for i, o in zip(dims[:-1], dims[1:]):
+    for i, o in itertools.pairwise(dims):
         lin = nn.Linear(i, o)
         bound = 1 / math.sqrt(i)
         with torch.no_grad():

@@ -24,7 +24,7 @@ def linear_plant(seed: int = 0):
 def run_linear(controller, steps: int, flip: bool = False, gain: float = 0.5, seed: int = 0):
     """Latent error ||z' - F(z, a0)||^2 per step under gain G; `flip` inverts RWM's sign."""
     A, B, K = linear_plant(seed)
-    F = lambda z, a: z @ A.T + a @ B.T  # noqa: E731 - the frozen forward model
+    F = lambda z, a: z @ A.T + a @ B.T
     z = torch.tensor([1.0, 0.0, 0.0, 0.0])
     errors = []
     for _ in range(steps):
@@ -48,7 +48,7 @@ def start_end(errors: np.ndarray, n: int = 100) -> tuple[float, float]:
 
 def make_rwm(horizon=1, optimizer="sgd", lr=0.3, hidden=(64, 64), **kw):
     A, B, _ = linear_plant()
-    F = lambda z, a: z @ A.T + a @ B.T  # noqa: E731
+    F = lambda z, a: z @ A.T + a @ B.T
     return RWMController(4, 2, F, hidden=hidden, lr=lr, optimizer=optimizer, horizon=horizon,
                          seed=0, **kw)
 
@@ -147,7 +147,7 @@ def test_finite_difference_jacobian_matches_autograd():
 
     torch.manual_seed(0)
     net = torch.nn.Sequential(torch.nn.Linear(7, 32), torch.nn.Tanh(), torch.nn.Linear(32, 5))
-    F = lambda z, a: net(torch.cat([z, a], -1))  # noqa: E731
+    F = lambda z, a: net(torch.cat([z, a], -1))
     z, a = torch.randn(5), torch.randn(2)
     exact = torch.autograd.functional.jacobian(lambda x: F(z, x), a)
     assert torch.allclose(fd_action_jacobian(F, z, a), exact, atol=1e-3)

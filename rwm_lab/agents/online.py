@@ -11,36 +11,27 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import torch
 from torch import nn
 
-from rwm_lab.agents.tdmpc2 import TDMPC2
+from rwm_lab.agents.tdmpc2 import TDMPC2, TDMPC2Agent
 from rwm_lab.agents.train_walker import Replay, action_cost
 
 
-class OnlineTDMPC2Agent:
-    """Agent protocol plus `observe(...)`: the session calls it after every step."""
+class OnlineTDMPC2Agent(TDMPC2Agent):
+    """TDMPC2Agent's encode / base_action / next, not frozen, plus `observe(...)`: the session
+    calls it after every step."""
 
     def __init__(self, path: str | Path, episode_steps: int = 500, capacity_episodes: int = 40,
                  batch_size: int = 128, warmup_steps: int = 64, seed: int = 0):
         self.learner = TDMPC2.from_checkpoint(path)
-        m = self.learner.model
-        self.model = m
+        m = self.learner.model  # TDMPC2Agent.__init__ would freeze it: set the fields here
+        self.model, self.cfg = m, self.learner.cfg
         self.latent_dim, self.action_dim = m.latent_dim, m.action_dim
         self.replay = Replay(capacity_episodes, episode_steps, m.obs_dim, m.action_dim)
         self.batch_size, self.warmup_steps = batch_size, warmup_steps
         self.rng = np.random.default_rng(seed)
         self._started = False
         self.updates = 0
-
-    def encode(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.model.encode(obs)
-
-    def base_action(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        return self.model.pi_mean(z)
-
-    def next(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        return self.model.next(z, a)
 
     def frozen_modules(self) -> list[nn.Module]:
         return []  # nothing is frozen: this is the learning baseline

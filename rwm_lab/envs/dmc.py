@@ -7,9 +7,9 @@ the paper), and the actuators' ctrlrange widened so that the executed action's h
 
 from __future__ import annotations
 
-import numpy as np
-from typing import Callable
+from collections.abc import Callable
 
+import numpy as np
 from dm_control import suite
 from dm_control.rl.control import PhysicsError
 
@@ -34,7 +34,7 @@ class DMCEnv:
         action_bound: float = 2.0,
         seed: int = 0,
         obs_mode: str = "features",
-        initial_state: Callable[["DMCEnv", int], None] | None = None,
+        initial_state: Callable[[DMCEnv, int], None] | None = None,
         fall_height: float = 0.0,
     ):
         if obs_mode not in ("features", "state"):
@@ -65,7 +65,7 @@ class DMCEnv:
         self.actuator_names = tuple(
             phys.model.id2name(i, "actuator") for i in range(phys.model.nu)
         )
-        self.episode_steps = int(round(self._env._step_limit)) // action_repeat  # agent steps
+        self.episode_steps = round(self._env._step_limit) // action_repeat  # agent steps
 
     def _widen_ctrlrange(self) -> None:
         model = self._env.physics.model
