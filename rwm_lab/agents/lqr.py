@@ -21,6 +21,10 @@ Everything is deterministic and takes well under a second, so nothing is cached.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
+import weakref
 from dataclasses import dataclass
 
 import mujoco
@@ -131,6 +135,26 @@ def compute_standing_lqr(
     model = env.model
     if n_substeps is None:
         n_substeps = round(env.control_dt / model.opt.timestep)
+    key = (_model_digest(model), weights, n_substeps, float(env.action_bound))
+    if key not in _LQR_CACHE:  # ~0.5 s, and every Session of a scene asks for the same one
+        _LQR_CACHE[key] = _compute_standing_lqr(env, model, weights, n_substeps)
+    return _LQR_CACHE[key]
+
+
+_LQR_CACHE: dict = {}
+
+
+def _model_digest(model: mujoco.MjModel) -> str:
+    """A fingerprint of what the pose, the linearisation and the costs read from the model."""
+    h = hashlib.sha1()
+    for a in (model.qpos0, model.body_mass, model.body_inertia, model.body_pos, model.geom_size,
+              model.geom_pos, model.actuator_gear, model.actuator_ctrlrange, model.jnt_range,
+              model.dof_damping, model.opt.timestep, model.opt.gravity):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def _compute_standing_lqr(env, model, weights: LQRWeights, n_substeps: int):
     q_ref = standing_pose(model)
     u_ref = holding_controls(model, q_ref)
     A, B = linearise(model, q_ref, u_ref, n_substeps)
@@ -271,17 +295,29 @@ def reset_to_standing(
     pose_noise: float = 0.01,
     velocity_noise: float = 0.05,
 ) -> np.ndarray:
-    """Start an episode of `env` (a state-obs DMC humanoid) standing: the reference pose (default:
-    `standing_pose`) with seeded Gaussian noise on the root's tilt and every joint (rad) and on
-    every velocity, then lowered or raised so the lowest foot point is where the reference's is.
+    """Start an episode of `env` (a state-obs DMC humanoid) standing: `env.reset(seed)` for the
+    task's bookkeeping, then `set_standing_state`. Returns the observation [qpos, qvel].
 
     dm_control's own initial state is a random, usually fallen, pose from which LQR cannot stand.
-    Returns the observation [qpos, qvel].
     """
+    env.reset(seed)  # the task's own bookkeeping (step count), then overwrite its state
+    return set_standing_state(env, seed, q_ref, pose_noise, velocity_noise)
+
+
+def set_standing_state(
+    env,
+    seed: int,
+    q_ref: np.ndarray | None = None,
+    pose_noise: float = 0.01,
+    velocity_noise: float = 0.05,
+) -> np.ndarray:
+    """Overwrite `env`'s state (inside `physics.reset_context()`) with the reference pose (default:
+    `standing_pose`) plus seeded Gaussian noise on the root's tilt and every joint (rad) and on
+    every velocity, lowered or raised so the lowest foot point is where the reference's is.
+    Returns the observation [qpos, qvel]."""
     model, physics = env.model, env.physics
     if q_ref is None:
-        q_ref = standing_pose(model)
-    env.reset(seed)  # the task's own bookkeeping (step count), then overwrite its state
+        q_ref = _cached_pose(env)
     rng = np.random.default_rng(seed)
     dq = rng.normal(0.0, pose_noise, model.nv)
     dq[:3] = 0.0
@@ -293,6 +329,22 @@ def reset_to_standing(
         physics.data.qpos[:] = q
         physics.data.qvel[:] = rng.normal(0.0, velocity_noise, model.nv)
     return np.concatenate([physics.data.qpos, physics.data.qvel]).astype(np.float32)
+
+
+def standing_initial_state(env, seed: int) -> None:
+    """`DMCEnv`'s initial-state hook (scene `env.initial_state = "standing"`): the standing pose
+    with seeded noise, set after the task's own reset (never calls `env.reset`)."""
+    set_standing_state(env, seed)
+
+
+_POSES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _cached_pose(env) -> np.ndarray:
+    """`standing_pose(env.model)`, computed once per environment (~50 ms)."""
+    if env not in _POSES:
+        _POSES[env] = standing_pose(env.model)
+    return _POSES[env]
 
 
 def _lowest_foot_point(model: mujoco.MjModel, q: np.ndarray) -> float:
@@ -391,3 +443,99 @@ def stand_episode(
         "reward_per_step": total / (t + 1), "fell_at": fell_at, "diverged": float(diverged),
         "peak_action": peak,
     }  # fmt: skip
+
+
+# ---- the agent RWM adapts around: LQR base policy + a fitted world model ---------------------
+
+
+def state_features(controller: LQRStandController, obs: np.ndarray) -> np.ndarray:
+    """(..., nq + nv) [qpos, qvel] -> (..., 2 nv - 2) the world model's input: the tangent error
+    from the heading-aligned reference without the root's horizontal position (always 0 there).
+
+    The dynamics are invariant to horizontal position and heading; so are these features, so the
+    world model never has to learn that invariance from data."""
+    return controller.state_error(obs)[..., 2:]
+
+
+class LQRAgent:
+    """The `Agent` protocol for humanoid-stand: a0 = LQR(state); e and F from a fitted model.
+
+    `model` is a `StateWorldModel` (z = normalised features, residual MLP dynamics) or a
+    `LatentWorldModel` (TD-MPC2-style SimNorm encoder and latent dynamics); both take the
+    `state_features` of the observation, computed about `feature_ref` (the pose it was fitted
+    about)."""
+
+    def __init__(self, controller: LQRStandController, model: torch.nn.Module,
+                 feature_ref: LQRStandController | None = None):
+        from rwm_lab.agents.base import freeze
+
+        self.controller = controller
+        self.feature_ref = feature_ref or controller
+        self.model = model
+        self.latent_dim, self.action_dim = int(model.latent_dim), int(model.action_dim)
+        self.latent = str(model.kind)
+        freeze(self.model)
+
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        """(..., nq + nv) -> (..., 2 nv - 2) invariant state features."""
+        f = state_features(self.feature_ref, obs.detach().cpu().numpy())
+        return torch.as_tensor(f, dtype=torch.float32, device=obs.device)
+
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        """Observation -> latent z = e(s)."""
+        return self.model.encode(self.features(obs))
+
+    def base_action(self, obs: torch.Tensor, z: torch.Tensor | None = None) -> torch.Tensor:
+        """a0 = LQR(obs); z is ignored."""
+        return self.controller.base_action(obs)
+
+    def next(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Latent dynamics zhat_{t+1} = F(z_t, a_t)."""
+        return self.model.next(z, a)
+
+    def frozen_modules(self) -> list[torch.nn.Module]:
+        """The world model (encoder, dynamics and, if learned, the reward head)."""
+        return [self.model]
+
+
+def load_lqr_agent(scene, env) -> LQRAgent:
+    """The scene's LQR base policy (computed from `env`'s model) and its world model, read from
+    `scene.agent.checkpoint` (safetensors; no unpickling)."""
+    from rwm_lab.agents.fit_world_model import load_world_model
+    from rwm_lab.loop import CheckpointError
+
+    path = scene.checkpoint_path()
+    target = scene.name if scene.path.parent == _scenes_dir() else str(scene.path)
+    if not scene.agent.checkpoint or not path.is_file():
+        where = repr(str(path)) if scene.agent.checkpoint else "(agent.checkpoint is empty)"
+        raise CheckpointError(
+            f"scene {scene.name!r}: world model {where} does not exist; create it with "
+            f"`rwm-lab train world-model {target}` (a few minutes on a CPU) or point "
+            "agent.checkpoint at an existing file"
+        )
+    controller = compute_standing_lqr(env)
+    try:
+        model, meta = load_world_model(path)
+    except Exception as exc:  # any failure to parse the file is the checkpoint's fault
+        raise CheckpointError(
+            f"scene {scene.name!r}: world model {str(path)!r} cannot be read "
+            f"({type(exc).__name__}: {exc}); re-create it with "
+            f"`rwm-lab train world-model {target}`"
+        ) from exc
+    if model.feature_dim != 2 * env.model.nv - 2 or model.action_dim != env.action_dim:
+        raise CheckpointError(
+            f"scene {scene.name!r}: world model {str(path)!r} has features/actions "
+            f"{model.feature_dim}/{model.action_dim}, the environment needs "
+            f"{2 * env.model.nv - 2}/{env.action_dim}; re-create it"
+        )
+    q_ref = np.asarray(json.loads(meta["q_ref"]))
+    feature_ref = controller
+    if np.abs(q_ref - controller.q_ref).max() > 1e-6:  # e.g. another MuJoCo version
+        feature_ref = dataclasses.replace(controller, q_ref=q_ref)
+    return LQRAgent(controller, model, feature_ref)
+
+
+def _scenes_dir():
+    from rwm_lab.scene import SCENES_DIR
+
+    return SCENES_DIR

@@ -1,0 +1,551 @@
+"""Fit RWM's world model to a base policy's rollouts (`rwm-lab train world-model SCENE`).
+
+Paper section 5.2 and its limitations anticipate it: RWM needs an encoder `z = e(s)` and latent
+dynamics `zhat' = F(z, a)`, but any base policy can supply the data. Here the base policy is the
+scene's LQR stand controller, run from standing initial states without perturbation, with
+Gaussian exploration noise on the action at several levels (white and temporally correlated).
+Two latents (`--latent`):
+
+- `state`: z = the state features normalised by the data's mean and std; F is a residual MLP,
+  z' = z + f(z, a), trained on an H-step rollout loss.
+- `learned`: TD-MPC2's recipe without the value function: a SimNorm encoder, SimNorm latent
+  dynamics and a two-hot reward head (which grounds the latent) trained with TD-MPC2's
+  rho-weighted consistency and reward losses over H steps (targets encoded without gradient).
+
+Both read `lqr.state_features` (the state relative to the heading-aligned reference pose).
+Output: weights-only safetensors (config in its metadata) and a JSON manifest beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors.torch import save_file
+from torch import nn
+
+from rwm_lab.world_model import NUM_BINS, SimNorm, mlp, soft_ce, two_hot_inv, weight_init
+
+LATENTS = ("state", "learned")
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Rollouts, network sizes and optimisation of the world-model fit."""
+
+    latent: str = "state"
+    """'state' (z = normalised state features) or 'learned' (TD-MPC2-style SimNorm encoder)."""
+    steps: int = 40_000
+    """Agent steps of base-policy rollouts (10% of the episodes are held out for validation)."""
+    epochs: float = 30.0
+    """Passes over the training transitions (updates = epochs * transitions / batch_size)."""
+    noise_levels: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2, 0.3)
+    """Standard deviations of the Gaussian exploration noise on the action (one per episode)."""
+    noise_corr: tuple[float, ...] = (0.0, 0.9)
+    """Per-step correlation of the noise (AR(1)); episodes cycle through levels x correlations."""
+    episode_steps: int = 0
+    """Agent steps per rollout episode at most; 0 = the task's (500) or a fall."""
+    hidden_dim: int = 256
+    """Hidden units of the dynamics (and reward) MLPs, two layers each."""
+    whiten: float = 0.01
+    """State latent only: > 0 stretches the weakly actuated directions of z (regulariser of
+    `StateWorldModel.set_action_whitening`); 0 = plain normalised state."""
+    latent_dim: int = 64
+    """Learned latent only: size (a multiple of SimNorm's 8)."""
+    enc_dim: int = 256
+    """Learned latent only: hidden units of the encoder."""
+    horizon: int = 3
+    """Rollout length H of the training loss."""
+    rho: float = 0.5
+    """Weight rho^t of the loss's t-th step."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    enc_lr_scale: float = 0.3
+    """Learned latent only: encoder learning rate as a fraction of `lr` (TD-MPC2's)."""
+    consistency_coef: float = 20.0
+    """Learned latent only: weight of the consistency loss (TD-MPC2's)."""
+    reward_coef: float = 0.1
+    """Learned latent only: weight of the reward loss (TD-MPC2's)."""
+    batch_size: int = 256
+    """Subsequences per update."""
+    grad_clip: float = 20.0
+    """Gradient-norm clip."""
+    seed: int = 0
+    """Seed of the rollouts (initial states, noise) and of the networks."""
+
+    def __post_init__(self):
+        if self.latent not in LATENTS:
+            raise ValueError(f"latent={self.latent!r}; accepted: {', '.join(LATENTS)}")
+        if self.latent_dim % 8:
+            raise ValueError(f"latent_dim={self.latent_dim}; accepted: a multiple of 8")
+        if self.steps < 2 * (self.horizon + 1) or self.epochs <= 0:
+            raise ValueError(f"steps={self.steps}, epochs={self.epochs}: need steps > 2 (H+1), "
+                             "epochs > 0")
+
+
+# ---- the networks (pure) --------------------------------------------------------------------
+
+
+class StateWorldModel(nn.Module):
+    """z = W (features - mean) / std; F(z, a) = W (u + f(u, a)) with u = W^-1 z, f an MLP whose
+    last layer starts at zero (persistence).
+
+    W is the identity (plain normalised state) or, after `set_action_whitening`, a symmetric map
+    that stretches the directions in which the actuators act weakly so that every actuator moves
+    z about as much as the strongest one does: the latent error's gradient w.r.t. the action,
+    which RWM and the Jacobian law follow, is then close to the Gauss-Newton direction."""
+
+    kind = "state"
+
+    def __init__(self, feature_dim: int, action_dim: int, hidden_dim: int = 256):
+        super().__init__()
+        self.feature_dim, self.action_dim, self.latent_dim = feature_dim, action_dim, feature_dim
+        self.register_buffer("mean", torch.zeros(feature_dim))
+        self.register_buffer("std", torch.ones(feature_dim))
+        self.register_buffer("whiten", torch.eye(feature_dim))
+        self.register_buffer("unwhiten", torch.eye(feature_dim))
+        self._dynamics = mlp(feature_dim + action_dim, [hidden_dim] * 2, feature_dim, "silu")
+        self.apply(weight_init)
+        nn.init.zeros_(self._dynamics[-1].weight)  # starts as persistence, z' = z
+
+    def encode(self, features: torch.Tensor) -> torch.Tensor:
+        """Features -> z = W (features - mean) / std."""
+        return ((features - self.mean) / self.std) @ self.whiten
+
+    def next(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """zhat_{t+1} = W (u + f(u, a_t)), u = W^-1 z_t."""
+        u = z @ self.unwhiten
+        return (u + self._dynamics(torch.cat([u, a], dim=-1))) @ self.whiten
+
+    @torch.no_grad()
+    def set_action_whitening(self, features: torch.Tensor, actions: torch.Tensor,
+                             reg: float) -> torch.Tensor:
+        """W from M = mean J J^T (J = dF/da at the given states, plain normalised latent):
+        M's top `action_dim` eigen-directions, eigenvalues s_i^2, are scaled by
+        sqrt(s_max^2 / (s_i^2 + reg s_max^2)) (1 for the strongest, at most 1/sqrt(reg)); the
+        directions no actuator reaches stay as they are. Returns the eigenvalues."""
+        self.whiten.copy_(torch.eye(self.feature_dim))
+        self.unwhiten.copy_(torch.eye(self.feature_dim))
+        z = self.encode(features)
+        jac = torch.func.vmap(torch.func.jacrev(self.next, argnums=1))(z, actions)  # (N, D, A)
+        M = torch.einsum("nda,nea->de", jac, jac) / len(z)
+        eig, U = torch.linalg.eigh(M.double())  # ascending
+        scale = torch.ones_like(eig)
+        top = slice(self.feature_dim - self.action_dim, None)
+        scale[top] = torch.sqrt(eig[-1] / (eig[top].clamp(min=0) + reg * eig[-1]))
+        W = U @ torch.diag(scale) @ U.T
+        self.whiten.copy_(W.float())
+        self.unwhiten.copy_((U @ torch.diag(1 / scale) @ U.T).float())
+        return eig.flip(0)
+
+
+class LatentWorldModel(nn.Module):
+    """TD-MPC2-style: SimNorm encoder of the normalised features, SimNorm latent dynamics and a
+    two-hot reward head (training only)."""
+
+    kind = "learned"
+
+    def __init__(self, feature_dim: int, action_dim: int, latent_dim: int = 64,
+                 hidden_dim: int = 256, enc_dim: int = 256):
+        super().__init__()
+        self.feature_dim, self.action_dim, self.latent_dim = feature_dim, action_dim, latent_dim
+        self.register_buffer("mean", torch.zeros(feature_dim))
+        self.register_buffer("std", torch.ones(feature_dim))
+        za = latent_dim + action_dim
+        self._encoder = mlp(feature_dim, [enc_dim], latent_dim, "silu", SimNorm())
+        self._dynamics = mlp(za, [hidden_dim] * 2, latent_dim, "silu", SimNorm())
+        self._reward = mlp(za, [hidden_dim] * 2, NUM_BINS, "silu")
+        self.apply(weight_init)
+        nn.init.zeros_(self._reward[-1].weight)
+
+    def encode(self, features: torch.Tensor) -> torch.Tensor:
+        """Features -> SimNorm latent z = e(s)."""
+        return self._encoder((features - self.mean) / self.std)
+
+    def next(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Latent dynamics zhat_{t+1} = F(z_t, a_t)."""
+        return self._dynamics(torch.cat([z, a], dim=-1))
+
+    def reward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Reward logits (..., 101)."""
+        return self._reward(torch.cat([z, a], dim=-1))
+
+
+def build_model(cfg: FitConfig, feature_dim: int, action_dim: int) -> nn.Module:
+    if cfg.latent == "state":
+        return StateWorldModel(feature_dim, action_dim, cfg.hidden_dim)
+    return LatentWorldModel(feature_dim, action_dim, cfg.latent_dim, cfg.hidden_dim, cfg.enc_dim)
+
+
+def model_loss(model: nn.Module, feats: torch.Tensor, actions: torch.Tensor,
+               rewards: torch.Tensor, cfg: FitConfig) -> tuple[torch.Tensor, dict]:
+    """Loss on (H+1, B, F) features, (H, B, A) actions, (H, B, 1) rewards; returns metrics."""
+    H = actions.shape[0]
+    if model.kind == "state":
+        targets = model.encode(feats[1:])
+    else:
+        with torch.no_grad():
+            targets = model.encode(feats[1:])
+    z = model.encode(feats[0])
+    zs, consistency = [z], 0.0
+    for t in range(H):
+        z = model.next(z, actions[t])
+        consistency = consistency + F.mse_loss(z, targets[t]) * cfg.rho**t
+        zs.append(z)
+    consistency = consistency / H
+    if model.kind == "state":
+        return consistency, {"consistency_loss": float(consistency.detach())}
+    rho = (cfg.rho ** torch.arange(H, dtype=torch.float32)).view(H, 1, 1)
+    reward_loss = (soft_ce(model.reward(torch.stack(zs[:-1]), actions), rewards) * rho)
+    reward_loss = reward_loss.mean(dim=(1, 2)).sum() / H
+    total = cfg.consistency_coef * consistency + cfg.reward_coef * reward_loss
+    return total, {"consistency_loss": float(consistency.detach()),
+                   "reward_loss": float(reward_loss.detach())}
+
+
+# ---- data ---------------------------------------------------------------------------------
+
+
+@dataclass
+class Rollouts:
+    """Episodes of the base policy, flattened: features (sum T_i + 1, F), actions (sum T_i, A)."""
+
+    features: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    lengths: np.ndarray
+    """(E,) agent steps per episode."""
+    fell: np.ndarray
+    """(E,) whether the episode ended in a fall."""
+
+    def starts(self, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+        """(feature index, action index) of every subsequence of `horizon` steps in an episode."""
+        f_idx, a_idx = [], []
+        f0 = a0 = 0
+        for T in self.lengths:
+            n = max(int(T) - horizon + 1, 0)
+            f_idx.append(f0 + np.arange(n))
+            a_idx.append(a0 + np.arange(n))
+            f0, a0 = f0 + int(T) + 1, a0 + int(T)
+        return np.concatenate(f_idx), np.concatenate(a_idx)
+
+    def subset(self, episodes: np.ndarray) -> Rollouts:
+        """The given episodes only."""
+        f_off = np.concatenate([[0], np.cumsum(self.lengths + 1)])
+        a_off = np.concatenate([[0], np.cumsum(self.lengths)])
+
+        def pick(x: np.ndarray, off: np.ndarray, extra: int) -> np.ndarray:
+            return np.concatenate([x[off[e]: off[e] + self.lengths[e] + extra] for e in episodes])
+
+        return Rollouts(pick(self.features, f_off, 1), pick(self.actions, a_off, 0),
+                        pick(self.rewards, a_off, 0), self.lengths[episodes], self.fell[episodes])
+
+
+def collect_rollouts(env, controller, steps: int, noise_levels, noise_corr, seed: int,
+                     episode_steps: int = 0, progress=None) -> Rollouts:
+    """Base-policy episodes from standing initial states with AR(1) Gaussian action noise; the
+    episodes cycle through noise_levels x noise_corr. No perturbation."""
+    from rwm_lab.agents.lqr import reset_to_standing, state_features
+
+    rng = np.random.default_rng([seed, 17])
+    feats, acts, rews, lengths, fell = [], [], [], [], []
+    done_steps, episode = 0, 0
+    bound = env.action_bound
+    while done_steps < steps:
+        sigma = noise_levels[episode % len(noise_levels)]
+        corr = noise_corr[(episode // len(noise_levels)) % len(noise_corr)]
+        obs = reset_to_standing(env, seed * 100_003 + episode, controller.q_ref)
+        ep_f, ep_a, ep_r = [state_features(controller, obs)], [], []
+        noise = rng.normal(0.0, sigma, env.action_dim)
+        done, limit = False, episode_steps or env.episode_steps
+        while not done and done_steps < steps and len(ep_a) < limit:
+            a = np.clip(controller.act(obs) + noise, -bound, bound)
+            obs, r, done, _ = env.step(a)
+            ep_f.append(state_features(controller, obs))
+            ep_a.append(a)
+            ep_r.append(r)
+            noise = corr * noise + np.sqrt(1 - corr**2) * rng.normal(0.0, sigma, env.action_dim)
+            done_steps += 1
+            if progress is not None:
+                progress(1)
+        feats.append(np.asarray(ep_f))
+        acts.append(np.asarray(ep_a))
+        rews.append(np.asarray(ep_r))
+        lengths.append(len(ep_a))
+        fell.append(bool(getattr(env, "fell", False)))
+        episode += 1
+    return Rollouts(np.concatenate(feats).astype(np.float32),
+                    np.concatenate(acts).astype(np.float32),
+                    np.concatenate(rews).astype(np.float32), np.asarray(lengths),
+                    np.asarray(fell))
+
+
+def split(data: Rollouts, val_fraction: float, seed: int) -> tuple[Rollouts, Rollouts]:
+    """Whole episodes held out for validation (at least one)."""
+    n = len(data.lengths)
+    order = np.random.default_rng([seed, 23]).permutation(n)
+    n_val = max(1, round(val_fraction * n)) if n > 1 else 0
+    return data.subset(np.sort(order[n_val:])), data.subset(np.sort(order[:n_val]))
+
+
+def _batch(data: Rollouts, f_idx, a_idx, horizon: int):
+    steps_f = f_idx[None, :] + np.arange(horizon + 1)[:, None]
+    steps_a = a_idx[None, :] + np.arange(horizon)[:, None]
+    return (torch.from_numpy(data.features[steps_f]), torch.from_numpy(data.actions[steps_a]),
+            torch.from_numpy(data.rewards[steps_a])[..., None])
+
+
+# ---- fitting and validation -----------------------------------------------------------------
+
+
+def fit(model: nn.Module, train: Rollouts, cfg: FitConfig, progress=None) -> list[dict]:
+    """Adam on the H-step loss; the normaliser comes from the training features."""
+    with torch.no_grad():
+        model.mean.copy_(torch.from_numpy(train.features.mean(0)))
+        # A floor keeps near-constant features (e.g. the aligned heading) from blowing up.
+        std = torch.from_numpy(train.features.std(0))
+        model.std.copy_(std.clamp(min=1e-2 * float(std.max())))
+    groups = [{"params": model._dynamics.parameters()}]
+    if model.kind == "learned":
+        groups += [{"params": model._encoder.parameters(), "lr": cfg.lr * cfg.enc_lr_scale},
+                   {"params": model._reward.parameters()}]
+    opt = torch.optim.Adam(groups, lr=cfg.lr)
+    f_idx, a_idx = train.starts(cfg.horizon)
+    updates = max(1, int(cfg.epochs * len(f_idx) / cfg.batch_size))
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, updates, eta_min=cfg.lr * 0.05)
+    rng = np.random.default_rng([cfg.seed, 31])
+    history = []
+    model.train()
+    for i in range(updates):
+        pick = rng.integers(0, len(f_idx), cfg.batch_size)
+        loss, metrics = model_loss(model, *_batch(train, f_idx[pick], a_idx[pick], cfg.horizon),
+                                   cfg)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        opt.step()
+        sched.step()
+        if i % 200 == 0 or i == updates - 1:
+            history.append({"update": i, **metrics})
+        if progress is not None:
+            progress(1)
+    model.eval()
+    return history
+
+
+def whiten_actions(model: StateWorldModel, train: Rollouts, cfg: FitConfig,
+                   samples: int = 2000) -> list[float]:
+    """`set_action_whitening` on training transitions (all episodes: on humanoid-stand's dev
+    seeds this beat whitening on the standing episodes only, 4 vs 8 falls in 20); the singular
+    values of dF/da before it."""
+    f_idx, a_idx = train.starts(1)
+    pick = np.random.default_rng([cfg.seed, 43]).choice(len(a_idx), min(samples, len(a_idx)),
+                                                        replace=False)
+    eig = model.set_action_whitening(torch.from_numpy(train.features[f_idx[pick]]),
+                                     torch.from_numpy(train.actions[a_idx[pick]]), cfg.whiten)
+    return [float(x) for x in eig[: model.action_dim].clamp(min=0).sqrt()]
+
+
+@torch.no_grad()
+def validate(model: nn.Module, data: Rollouts, horizon: int, max_samples: int = 20_000,
+             seed: int = 0) -> dict:
+    """k-step latent prediction errors (k = 1..horizon), F rolled open-loop with the recorded
+    actions: `mse_k` = mean over dimensions of (zhat_{t+k} - z_{t+k})^2 and `nmse_k` = that over
+    the persistence baseline's (z_t - z_{t+k})^2, which makes the two latents comparable."""
+    f_idx, a_idx = data.starts(horizon)
+    if len(f_idx) > max_samples:
+        pick = np.random.default_rng([seed, 41]).choice(len(f_idx), max_samples, replace=False)
+        f_idx, a_idx = f_idx[pick], a_idx[pick]
+    feats, actions, rewards = _batch(data, f_idx, a_idx, horizon)
+    z = model.encode(feats)
+    out, zhat = {}, z[0]
+    for k in range(1, horizon + 1):
+        zhat = model.next(zhat, actions[k - 1])
+        mse = float(((zhat - z[k]) ** 2).mean())
+        base = float(((z[0] - z[k]) ** 2).mean())
+        out[f"mse_{k}"], out[f"nmse_{k}"] = mse, mse / max(base, 1e-30)
+    if model.kind == "learned":
+        r = two_hot_inv(model.reward(z[0], actions[0]))
+        out["reward_mae"] = float((r - rewards[0]).abs().mean())
+    out["samples"] = len(f_idx)
+    return out
+
+
+# ---- files ------------------------------------------------------------------------------------
+
+
+def save_world_model(path: Path, model: nn.Module, cfg: FitConfig, q_ref: np.ndarray) -> None:
+    """Weights-only safetensors; the config, sizes and the features' reference pose in metadata."""
+    meta = {
+        "kind": model.kind,
+        "config": json.dumps(dataclasses.asdict(cfg)),
+        "feature_dim": str(model.feature_dim),
+        "action_dim": str(model.action_dim),
+        "q_ref": json.dumps([float(x) for x in q_ref]),
+    }
+    tensors = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_file(tensors, str(path), metadata=meta)
+
+
+def load_world_model(path: str | Path) -> tuple[nn.Module, dict]:
+    """(model in eval mode, metadata) from `save_world_model`'s file; no unpickling."""
+    from rwm_lab.agents.tdmpc2 import read_safetensors
+
+    tensors, meta = read_safetensors(path)
+    raw = json.loads(meta["config"])
+    cfg = FitConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
+    model = build_model(cfg, int(meta["feature_dim"]), int(meta["action_dim"]))
+    for key in ("whiten", "unwhiten"):  # files from before the whitening option: identity
+        if model.kind == "state" and key not in tensors:
+            tensors[key] = torch.eye(model.feature_dim)
+    model.load_state_dict(tensors)
+    return model.eval(), meta
+
+
+# ---- the command ------------------------------------------------------------------------------
+
+
+def parser() -> argparse.ArgumentParser:
+    d = FitConfig()
+    p = argparse.ArgumentParser(
+        prog="rwm-lab train world-model",
+        description="Fit RWM's encoder and latent dynamics to rollouts of the scene's base policy "
+        "(LQR stand controller) with Gaussian exploration noise, no perturbation, standing "
+        "initial states. Writes weights (safetensors) and a manifest (.json) beside them.")
+    p.add_argument("scene", metavar="SCENE", help="scene name or .toml path (agent kind lqr)")
+    p.add_argument("--steps", type=int, default=d.steps,
+                   help=f"agent steps of rollouts (default {d.steps})")
+    p.add_argument("--epochs", type=float, default=d.epochs,
+                   help=f"passes over the training transitions (default {d.epochs:g})")
+    p.add_argument("--latent", choices=LATENTS, default=d.latent,
+                   help="state: z = normalised state features, MLP dynamics; learned: "
+                   "TD-MPC2-style SimNorm encoder + latent dynamics + reward head "
+                   f"(default {d.latent})")
+    p.add_argument("--out", type=Path, default=None,
+                   help="weights path (default: the scene's agent.checkpoint); the manifest "
+                   "goes to the same path with .json")
+    p.add_argument("--seed", type=int, default=d.seed, help=f"seed (default {d.seed})")
+    p.add_argument("--noise-levels", default=",".join(f"{x:g}" for x in d.noise_levels),
+                   help="comma-separated std of the action noise, one per episode in turn")
+    p.add_argument("--noise-corr", default=",".join(f"{x:g}" for x in d.noise_corr),
+                   help="comma-separated per-step correlations of the noise (AR(1)); episodes "
+                   "cycle through noise levels x correlations")
+    p.add_argument("--episode-steps", type=int, default=d.episode_steps,
+                   help="agent steps per rollout episode at most (default: the task's 500)")
+    p.add_argument("--hidden-dim", type=int, default=d.hidden_dim, help="dynamics MLP width")
+    p.add_argument("--whiten", type=float, default=d.whiten,
+                   help="state latent: > 0 stretches the weakly actuated directions (regulariser, "
+                   f"e.g. 0.01); 0 = plain normalised state (default {d.whiten:g})")
+    p.add_argument("--latent-dim", type=int, default=d.latent_dim,
+                   help="learned latent size (multiple of 8)")
+    p.add_argument("--horizon", type=int, default=d.horizon, help="H of the rollout loss")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="subsequences per update")
+    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    return p
+
+
+def _git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                              check=True, cwd=Path(__file__).parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def cli(argv: list[str] | None = None) -> int:
+    """Entry point of `rwm-lab train world-model`."""
+    from rwm_lab.agents.lqr import compute_standing_lqr
+    from rwm_lab.loop import build_env
+    from rwm_lab.scene import PROJECT_DIR, SceneError, load_scene
+
+    args = parser().parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)
+    try:
+        scene = load_scene(args.scene)
+        levels = tuple(float(x) for x in args.noise_levels.split(","))
+        corr = tuple(float(x) for x in args.noise_corr.split(","))
+        cfg = FitConfig(latent=args.latent, steps=args.steps, epochs=args.epochs,
+                        noise_levels=levels, noise_corr=corr, episode_steps=args.episode_steps,
+                        whiten=args.whiten, hidden_dim=args.hidden_dim,
+                        latent_dim=args.latent_dim, horizon=args.horizon,
+                        batch_size=args.batch_size, lr=args.lr, seed=args.seed)
+    except (SceneError, ValueError) as exc:
+        print(f"rwm-lab train world-model: error: {exc}", file=sys.stderr)
+        return 2
+    if scene.agent.kind != "lqr" or scene.env.obs_mode != "state":
+        print(f"rwm-lab train world-model: error: scene {scene.name!r} has agent.kind="
+              f"{scene.agent.kind!r}, env.obs_mode={scene.env.obs_mode!r}; accepted: an lqr "
+              "agent on a state-observation humanoid", file=sys.stderr)
+        return 2
+    out = args.out or scene.checkpoint_path()
+    if not args.out and not scene.agent.checkpoint:
+        out = PROJECT_DIR / "checkpoints" / f"{scene.name}-wm.safetensors"
+    torch.manual_seed(cfg.seed)
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
+    env = build_env(scene, cfg.seed)
+    controller = compute_standing_lqr(env)
+    t0 = time.perf_counter()
+    data = collect_rollouts(env, controller, cfg.steps, cfg.noise_levels, cfg.noise_corr,
+                            cfg.seed, cfg.episode_steps)
+    t_collect = time.perf_counter() - t0
+    train, val = split(data, 0.1, cfg.seed)
+    say(f"rollouts: {cfg.steps} agent steps, {len(data.lengths)} episodes "
+        f"({int(data.fell.sum())} falls) in {t_collect:.0f} s")
+    model = build_model(cfg, data.features.shape[1], data.actions.shape[1])
+    t1 = time.perf_counter()
+    history = fit(model, train, cfg)
+    singular_values = None
+    if model.kind == "state" and cfg.whiten > 0:
+        singular_values = whiten_actions(model, train, cfg)
+    t_fit = time.perf_counter() - t1
+    metrics = validate(model, val, cfg.horizon)
+    say(f"fit: {history[-1]['update'] + 1} updates in {t_fit:.0f} s; validation "
+        + ", ".join(f"{k} {v:.3g}" for k, v in metrics.items()))
+    save_world_model(Path(out), model, cfg, controller.q_ref)
+    manifest = {
+        "command": ["rwm-lab", "train", "world-model", *(sys.argv[1:] if argv is None else argv)],
+        "scene": scene.name,
+        "latent": cfg.latent,
+        "seed": cfg.seed,
+        "agent_steps": cfg.steps,
+        "episodes": len(data.lengths),
+        "falls_in_data": int(data.fell.sum()),
+        "train_transitions": int(train.lengths.sum()),
+        "validation_transitions": int(val.lengths.sum()),
+        "updates": history[-1]["update"] + 1,
+        "wall_time_s": {"rollouts": round(t_collect, 1), "fit": round(t_fit, 1)},
+        "validation": metrics,
+        "final_losses": history[-1],
+        "action_singular_values": singular_values,
+        "config": dataclasses.asdict(cfg),
+        "versions": {"python": platform.python_version(), "torch": torch.__version__,
+                     "mujoco": _mujoco_version()},
+        "git_commit": _git_commit(),
+    }
+    Path(out).with_suffix(".json").write_text(json.dumps(manifest, indent=2) + "\n")
+    say(f"wrote {out} and {Path(out).with_suffix('.json')}")
+    return 0
+
+
+def _mujoco_version() -> str:
+    import mujoco
+
+    return mujoco.__version__
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
