@@ -245,11 +245,17 @@ class Session:
             z = agent.encode(obs_t)
             a0 = agent.base_action(obs_t, z)
         ac = self.controller.act(z)
+        events: list[str] = []
+        if not torch.isfinite(ac).all():  # never hand a NaN to the physics
+            self.messages.append(f"{self.controller.name}: non-finite correction a_c; "
+                                 "controller reset, a_c = 0 for this step")
+            self.controller.reset()
+            ac = torch.zeros_like(a0)
+            events.append("controller_reset")
         bound = env.action_bound
         action = torch.clamp(a0 + ac, -bound, bound).numpy()
         pert = self.perturbation.state(self.step_count)
         effective = apply_perturbation(action, pert)
-        events: list[str] = []
         try:
             obs_next, reward, done, info = env.step(effective)
         except SimulationDiverged as exc:
@@ -263,11 +269,11 @@ class Session:
         zhat, grad, jac = self._predict(z, a0, z_next)
         error = z_next - zhat
         latent_error = float((error * error).mean())
-        if not np.isfinite(latent_error) or not torch.isfinite(ac).all():
-            self.messages.append("non-finite controller output or latent error: controller reset")
+        if not np.isfinite(latent_error):
+            self.messages.append("non-finite latent error: controller reset")
             self.controller.reset()
             events.append("controller_reset")
-        else:
+        elif "controller_reset" not in events:
             boundary = bool(done or info.get("boundary", False))
             self.controller.update(Transition(z, a0, z_next, grad, jac, error, boundary))
         record = self._record(obs, z, a0, ac, action, effective, pert, zhat, latent_error,

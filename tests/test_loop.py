@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 
 from rwm_lab.envs import SimulationDiverged
 from rwm_lab.loop import CheckpointError, Session
@@ -65,3 +66,14 @@ def test_missing_and_corrupt_checkpoints_get_clear_errors(tmp_path):
     corrupt.write_bytes(b"not a checkpoint at all")
     with pytest.raises(CheckpointError, match="cannot be read"):
         Session(load_scene(scene_file))
+
+
+def test_a_non_finite_correction_never_reaches_the_physics(session):
+    session.submit("set_controller", name="rwm")
+    session.step()
+    with torch.no_grad():
+        session.controller.net[-1].bias.fill_(float("nan"))
+    r = session.step()
+    assert "controller_reset" in r.events and np.all(np.isfinite(r.action))
+    assert np.isfinite(r.latent_error) and "non-finite correction" in session.messages[-1]
+    assert torch.isfinite(session.controller.act(torch.from_numpy(session.obs))).all()
