@@ -31,8 +31,20 @@ TRAINED_WALKER = {
 }
 
 
+SCENE_CONTROLLER = {
+    "none": ("none", []),
+    "rwm (the scene's controller)": ("rwm", []),
+    "rwm (paper: 2x512 Adam, H=1)": ("rwm", PAPER),
+    "jacobian": ("jacobian", []),
+}
+
+
 def variants(scene_name: str) -> dict[str, tuple[str, list[str]]]:
-    return TRAINED_WALKER if scene_name == "walker-step" else GENERIC
+    if scene_name == "walker-step":
+        return TRAINED_WALKER
+    if scene_name.startswith("humanoid"):
+        return SCENE_CONTROLLER
+    return GENERIC
 
 
 def _session(scene_name: str, controller: str, overrides: list[str]) -> Session:

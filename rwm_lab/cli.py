@@ -98,7 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=2000, help="agent steps per measurement")
     p.add_argument("--repeats", type=int, default=3,
                    help="interleaved repeats per controller (the best is reported)")
-    p.add_argument("--scenes", default="pointmass-aftereffect,walker-untrained,walker-step",
+    p.add_argument("--scenes", default="pointmass-aftereffect,walker-untrained,walker-step,"
+                   "humanoid-stand",
                    help="comma-separated scenes (walker-untrained: the walker wrapper with an "
                    "untrained network of the walker's sizes)")
 

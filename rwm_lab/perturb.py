@@ -25,11 +25,15 @@ class PerturbationState:
     """Whether a perturbation is active (scheduled ON period or manual)."""
     cycle: int
     """Index of the ON/OFF cycle (-1 before the first ON period)."""
+    permutation: np.ndarray | None = None
+    """(A,) actuator j receives command permutation[j] (a swap), or None."""
 
 
 def apply_perturbation(action: np.ndarray, state: PerturbationState) -> np.ndarray:
     """(A,) executed action -> (A,) effective action `G R a`."""
     a = np.asarray(action, dtype=np.float64)
+    if state.permutation is not None:
+        a = a[state.permutation]
     if state.angle_deg != 0.0:
         th = np.deg2rad(state.angle_deg)
         c, s = np.cos(th), np.sin(th)
@@ -47,7 +51,7 @@ class Perturbation:
                 f"perturbation.gains has {len(config.gains)} factors; accepted: one per actuator "
                 f"({', '.join(actuator_names)})"
             )
-        unknown = [n for n in config.actuators if n not in actuator_names]
+        unknown = [n for n in (*config.actuators, *config.swap) if n not in actuator_names]
         if unknown:
             raise ValueError(
                 f"perturbation.actuators: unknown actuator(s) {unknown}; "
@@ -62,6 +66,13 @@ class Perturbation:
             if config.actuators
             else np.ones(n, bool)
         )
+        self.permutation = None
+        if config.swap:
+            perm = np.arange(n)
+            for a, b in zip(config.swap[::2], config.swap[1::2]):
+                i, j = actuator_names.index(a), actuator_names.index(b)
+                perm[i], perm[j] = perm[j], perm[i]
+            self.permutation = perm
         self._manual: PerturbationState | None = None
         self._cycles: list[tuple[int, int, int]] = []  # (on_start, on_end, off_end)
         self._drift = np.zeros(n)
@@ -139,7 +150,7 @@ class Perturbation:
             return PerturbationState(np.ones(n), 0.0, False, k)
         if mode == "rotation":
             return PerturbationState(np.ones(n), self.config.rotation_deg, True, k)
-        return PerturbationState(self.cycle_gains(k), 0.0, True, k)
+        return PerturbationState(self.cycle_gains(k), 0.0, True, k, self.permutation)
 
     # ---- manual override (live panel) ------------------------------------------------------
     def set_manual(self, gains: np.ndarray | None = None, angle_deg: float = 0.0) -> None:

@@ -137,6 +137,9 @@ class PerturbationConfig:
     """Actuators the gains act on (names); empty = all."""
     gains: tuple[float, ...] = ()
     """Step: fixed gain factors 1 + p (one per actuator) for every ON period instead of draws."""
+    swap: tuple[str, ...] = ()
+    """Step: pairs of actuators [a, b, c, d, ...] whose commands are exchanged while ON
+    (a_eff = G P a). RWM's update assumes a positive-definite gain; a swap can break that."""
     offset_steps: int = 0
     """Agent steps OFF before the first ON period."""
     on_steps: int = 2500
@@ -167,6 +170,9 @@ class PerturbationConfig:
             raise ValueError(
                 f"gain_low={self.gain_low} > gain_high={self.gain_high}: accepted: gain_low <= gain_high"
             )
+        if len(self.swap) % 2:
+            raise ValueError(f"swap={list(self.swap)}: accepted: an even number of actuator names "
+                             "(pairs)")
         if any(not 0.0 <= g <= 5.0 for g in self.gains):
             raise ValueError(f"gains={list(self.gains)}: accepted: factors in [0, 5]")
         _in_range(self, "gain_low", -1.0, 10.0)

@@ -92,3 +92,14 @@ def test_actuator_subset_and_unknown_names():
     assert g[0] == 1.0 and g[2] == 1.0 and g[1] != 1.0
     with pytest.raises(ValueError, match="unknown actuator.*accepted: a, b, c"):
         Perturbation(PerturbationConfig(actuators=("z",)), NAMES, 0)
+
+
+def test_actuator_swap_exchanges_commands_while_on():
+    cfg = PerturbationConfig(mode="step", gain_low=0.0, gain_high=0.0, swap=("a", "c"),
+                             on_steps=5, off_steps=5)
+    p = Perturbation(cfg, NAMES, 0)
+    on, off = p.state(0), p.state(7)
+    assert np.allclose(apply_perturbation(np.array([1.0, 2.0, 3.0]), on), [3.0, 2.0, 1.0])
+    assert np.allclose(apply_perturbation(np.array([1.0, 2.0, 3.0]), off), [1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="unknown actuator"):
+        Perturbation(PerturbationConfig(swap=("a", "zz")), NAMES, 0)
