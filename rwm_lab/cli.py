@@ -11,6 +11,28 @@ from pathlib import Path
 from rwm_lab.scene import PROJECT_DIR, SceneError, available_scenes, load_scene
 
 DEFAULT_SCENE = "pointmass-aftereffect"
+
+
+def _count(low: int):
+    """argparse type: an integer >= low (refused with a message otherwise, never clipped)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"{value} is below the accepted minimum {low}")
+        return value
+    return parse
+
+
+def _seed_list(text: str) -> list[int]:
+    """argparse type: comma-separated integer seeds."""
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: accepted: comma-separated integers, e.g. 0,1,2") from None
 RECORDINGS_DIR = PROJECT_DIR / "recordings"
 
 
@@ -29,7 +51,7 @@ def _add_scene_args(p: argparse.ArgumentParser, default: str | None = None) -> N
 
 
 def _add_run_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--steps", type=int, default=None,
+    p.add_argument("--steps", type=_count(1), default=None,
                    help="agent steps to run (default: the scene's run.steps)")
     p.add_argument("--controller", choices=("none", "rwm", "jacobian"), default=None,
                    help="adaptive controller (default: the scene's)")
@@ -55,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default 127.0.0.1; another address exposes the panel, "
                    "which has no authentication, to the network)")
-    p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 picks a free one)")
+    p.add_argument("--port", type=_count(0), default=8080, help="port (default 8080; 0 picks a free one)")
 
     p = sub.add_parser("record", help="run a scene headless and write a rerun .rrd recording",
                        description="Run a scene headless with a progress bar and write an .rrd "
@@ -78,15 +100,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "rwm-paper (2x512, Adam 3e-4, H=1, no leak), rwm-paper-h3, online (TD-MPC2 "
                    "keeps training; dm_control scenes with a TD-MPC2 agent). Default: "
                    "rwm,none,jacobian (point mass) or none,rwm,rwm-paper,online")
-    p.add_argument("--steps", type=int, default=None,
+    p.add_argument("--steps", type=_count(1), default=None,
                    help="agent steps per condition (default: the scene's run.steps)")
     p.add_argument("--reuse", choices=("no", "yes", "only"), default="no",
                    help="dm_control scenes: reuse traces already in --out-dir (yes: run the "
                    "missing ones; only: report what exists, e.g. runs of several processes)")
-    p.add_argument("--unperturbed-steps", type=int, default=0,
+    p.add_argument("--unperturbed-steps", type=_count(0), default=0,
                    help="dm_control scenes: also run each condition this many agent steps with "
                    "the perturbation off and report its reward relative to none (default 0: no)")
-    p.add_argument("--seeds", default=None,
+    p.add_argument("--seeds", type=_seed_list, default=None,
                    help="comma-separated seeds; cycles of all seeds are pooled (default: --seed "
                    "or the scene's)")
     p.add_argument("--out-dir", type=Path, default=RECORDINGS_DIR,
@@ -95,8 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="measure agent steps per second per controller",
                        description="Agent steps/s for none vs rwm vs jacobian, side by side in "
                        "one run, with ratios to none.")
-    p.add_argument("--steps", type=int, default=2000, help="agent steps per measurement")
-    p.add_argument("--repeats", type=int, default=3,
+    p.add_argument("--steps", type=_count(1), default=2000, help="agent steps per measurement")
+    p.add_argument("--repeats", type=_count(1), default=3,
                    help="interleaved repeats per controller (the best is reported)")
     p.add_argument("--scenes", default="pointmass-aftereffect,walker-untrained,walker-step,"
                    "humanoid-stand",
@@ -210,7 +232,7 @@ def _experiment(args) -> int:
         from rwm_lab.protocol import run_step_protocol
 
         conditions = (args.controllers or "none,rwm,rwm-paper,online").split(",")
-        seeds = [int(x) for x in args.seeds.split(",")] if args.seeds else [
+        seeds = args.seeds or [
             args.seed if args.seed is not None else scene.run.seed]
         return run_step_protocol(scene, [c.strip() for c in conditions], seeds,
                                  args.steps or scene.run.steps, args.out_dir, args.reuse,

@@ -295,15 +295,18 @@ class Session:
                 zhat = self.agent.next(z, a0)
                 grad = 2.0 * (zhat - z_next) @ J if c.needs_grad else None
             return zhat, grad, J
-        a = a0.detach().requires_grad_(True)
-        with torch.enable_grad():
-            zhat = self.agent.next(z, a)
-            if c.needs_grad:
-                loss = ((zhat - z_next) ** 2).sum()
-                (grad,) = torch.autograd.grad(loss, a)
+        if c.needs_grad:
+            a = a0.detach().requires_grad_(True)
+            with torch.enable_grad():
+                zhat = self.agent.next(z, a)
+                (grad,) = torch.autograd.grad(((zhat - z_next) ** 2).sum(), a)
+            zhat = zhat.detach()
+        else:  # the Jacobian law needs no graph
+            with torch.no_grad():
+                zhat = self.agent.next(z, a0)
         if c.needs_jacobian:
             jac = fd_action_jacobian(self.agent.next, z, a0)
-        return zhat.detach(), grad, jac
+        return zhat, grad, jac
 
     def _record(self, obs, z, a0, ac, action, effective, pert: PerturbationState, zhat,
                 latent_error, reward, done, info, events) -> StepRecord:
