@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -185,19 +187,32 @@ def _record(args) -> int:
     reaches = _ReachFigureSink() if scene.env.kind == "pointmass" else None
     sinks = [recorder] + ([reaches] if reaches else [])
     bar = tqdm(total=steps, unit="step", disable=args.no_progress, mininterval=0.5)
-    done, interrupted = 0, False
+    done, stop = 0, []
+
+    def on_sigint(signum, frame):  # stop between steps, so every written step is whole
+        if stop:  # a second Ctrl-C: stop now
+            raise KeyboardInterrupt
+        stop.append(signum)
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
     try:
         for _ in range(steps):
+            if stop:
+                break
             record = session.step()
             for sink in sinks:
                 sink(record)
             done += 1
             bar.update(1)
     except KeyboardInterrupt:
-        interrupted = True
+        stop.append(signal.SIGINT)
     finally:
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
         bar.close()
         recorder.close()
+    interrupted = bool(stop)
     if reaches is not None and reaches.collector.errors:
         png = out.with_suffix(".reaches.png")
         reaches.write(png, session.controller.name, scene.name)

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from rwm_lab.envs import SimulationDiverged
+from rwm_lab.fastmlp import fast_dynamics
 from rwm_lab.metrics import Reach, ReachTracker
 from rwm_lab.perturb import Perturbation, PerturbationState, apply_perturbation
 from rwm_lab.rwm import Controller, JacobianController, NoController, RWMController, Transition
@@ -100,6 +101,10 @@ def build_agent(scene: Scene, env):
                 f"scene {scene.name!r}: checkpoint {str(path)!r} cannot be read "
                 f"({type(exc).__name__}: {exc}); re-export it or point agent.checkpoint elsewhere"
             ) from exc
+    if cfg.kind == "sac":
+        from rwm_lab.agents.sac import load_sac_agent
+
+        return load_sac_agent(scene, env)
     from rwm_lab.agents.lqr import load_lqr_agent
 
     return load_lqr_agent(scene, env)
@@ -157,6 +162,7 @@ class Session:
         torch.manual_seed(self.seed)
         self.env = build_env(scene, self.seed)
         self.agent = agent if agent is not None else build_agent(scene, self.env)
+        self._fast_F = fast_dynamics(self.agent)  # F and g = dL/da0 in NumPy, where it can
         self.perturbation = Perturbation(scene.perturbation, self.env.actuator_names, self.seed)
         self._drift_base = (scene.perturbation.drift_tau_steps,
                             scene.perturbation.drift_sin_period_steps)
@@ -237,6 +243,12 @@ class Session:
 
     # ---- the step ---------------------------------------------------------------------------
     def step(self) -> StepRecord:
+        # A diverging controller overflows in NumPy; the guards below report it as a message and
+        # reset the controller, so NumPy's own warnings would only repeat it on stderr.
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            return self._step()
+
+    def _step(self) -> StepRecord:
         self.apply_commands()
         agent, env = self.agent, self.env
         obs = self.obs
@@ -246,7 +258,7 @@ class Session:
             a0 = agent.base_action(obs_t, z)
         ac = self.controller.act(z)
         events: list[str] = []
-        if not torch.isfinite(ac).all():  # never hand a NaN to the physics
+        if not np.isfinite(ac.numpy()).all():  # never hand a NaN to the physics
             self.messages.append(f"{self.controller.name}: non-finite correction a_c; "
                                  "controller reset, a_c = 0 for this step")
             self.controller.reset()
@@ -268,7 +280,8 @@ class Session:
             z_next = agent.encode(torch.from_numpy(model_obs))
         zhat, grad, jac = self._predict(z, a0, z_next)
         error = z_next - zhat
-        latent_error = float((error * error).mean())
+        e = error.numpy()
+        latent_error = float(np.dot(e, e)) / e.size
         if not np.isfinite(latent_error):
             self.messages.append("non-finite latent error: controller reset")
             self.controller.reset()
@@ -286,6 +299,10 @@ class Session:
         """zhat = F(z, a0) and, when the controller needs them, g = dL/da0 and dF/da."""
         c = self.controller
         grad = jac = None
+        fast = self._fast_F
+        if fast is not None and not c.needs_jacobian:  # one forward (+ one VJP), no autograd
+            zhat = fast.predict(z, a0)
+            return zhat, (fast.action_grad(z_next) if c.needs_grad else None), None
         if not (c.needs_grad or c.needs_jacobian):
             with torch.no_grad():
                 return self.agent.next(z, a0), None, None

@@ -84,24 +84,82 @@ def binomial_ci(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]
 
 
 class TrajectoryDensity:
-    """2-D histograms of a pair of observation components, one per condition (paper fig. 4B).
+    """2-D histograms of the trajectory, one per condition (paper fig. 4B).
 
-    Conditions: "unperturbed", "perturbed-<controller>". Values outside the range are clipped
-    into the border bins so that nothing is silently dropped.
+    Axes: `axes="obs"` takes the observation components `pair` over `extent`; `axes="latent-pca"`
+    takes the first two principal components of the latent z, fitted on the first `pca_steps`
+    steps (whatever their condition), whose range, widened by half on each side, sets the extent;
+    those steps are then binned too, so nothing is lost. Conditions: "unperturbed",
+    "perturbed-<controller>". Values outside the range are clipped into the border bins so that
+    nothing is silently dropped.
     """
 
-    def __init__(self, pair: tuple[int, int], bins: int, extent: tuple[float, float, float, float]):
-        self.pair, self.bins, self.extent = pair, bins, extent
+    def __init__(self, pair: tuple[int, int], bins: int, extent: tuple[float, float, float, float],
+                 axes: str = "obs", pca_steps: int = 500):
+        if axes not in ("obs", "latent-pca"):
+            raise ValueError(f"axes={axes!r}; accepted: 'obs', 'latent-pca'")
+        self.pair, self.bins, self.extent, self.axes = pair, bins, extent, axes
+        self.pca_steps = pca_steps
         self.counts: dict[str, np.ndarray] = {}
+        self._pending: list[tuple[np.ndarray, str]] = []
+        self._mean: np.ndarray | None = None
+        self._basis: np.ndarray | None = None  # (2, D) principal directions
+        self.explained: tuple[float, float] | None = None
+        """Fractions of the latent's variance along PC1 and PC2 (latent-pca, once fitted)."""
+
+    @classmethod
+    def from_config(cls, run) -> TrajectoryDensity:
+        """From a scene's `RunConfig`."""
+        return cls(run.density_pair, run.density_bins, run.density_extent, run.density_axes,
+                   run.density_pca_steps)
 
     @staticmethod
     def condition(perturbation_on: bool, controller: str) -> str:
         return f"perturbed-{controller}" if perturbation_on else "unperturbed"
 
-    def add(self, obs: np.ndarray, condition: str) -> None:
+    def axis_labels(self) -> tuple[str, str]:
+        if self.axes == "obs":
+            return f"obs[{self.pair[0]}]", f"obs[{self.pair[1]}]"
+        if self.explained is None:
+            return "PC1 of z", "PC2 of z"
+        return (f"PC1 of z ({100 * self.explained[0]:.0f}% of its variance)",
+                f"PC2 of z ({100 * self.explained[1]:.0f}%)")
+
+    def add(self, obs: np.ndarray, condition: str, z: np.ndarray | None = None) -> None:
+        """One step: its observation and (for latent-pca) its latent."""
+        if self.axes == "obs":
+            self._bin(obs[self.pair[0]], obs[self.pair[1]], condition)
+            return
+        if z is None:
+            raise ValueError("latent-pca density needs the step's latent z")
+        if self._basis is None:
+            self._pending.append((np.asarray(z, np.float64).copy(), condition))
+            if len(self._pending) >= self.pca_steps:
+                self._fit_pca()
+            return
+        x, y = self._basis @ (np.asarray(z, np.float64) - self._mean)
+        self._bin(x, y, condition)
+
+    def _fit_pca(self) -> None:
+        Z = np.stack([z for z, _ in self._pending])
+        self._mean = Z.mean(axis=0)
+        _, sv, vt = np.linalg.svd(Z - self._mean, full_matrices=False)
+        self._basis = vt[:2]
+        var = sv**2
+        self.explained = (float(var[0] / var.sum()), float(var[1] / var.sum()))
+        P = (Z - self._mean) @ self._basis.T
+        lo, hi = P.min(axis=0), P.max(axis=0)
+        pad = 0.5 * np.maximum(hi - lo, 1e-6)
+        self.extent = (float(lo[0] - pad[0]), float(hi[0] + pad[0]),
+                       float(lo[1] - pad[1]), float(hi[1] + pad[1]))
+        for (x, y), (_, cond) in zip(P, self._pending, strict=True):
+            self._bin(x, y, cond)
+        self._pending = []
+
+    def _bin(self, x: float, y: float, condition: str) -> None:
         x0, x1, y0, y1 = self.extent
-        i = int(np.clip((obs[self.pair[0]] - x0) / (x1 - x0) * self.bins, 0, self.bins - 1))
-        j = int(np.clip((obs[self.pair[1]] - y0) / (y1 - y0) * self.bins, 0, self.bins - 1))
+        i = int(np.clip((x - x0) / (x1 - x0) * self.bins, 0, self.bins - 1))
+        j = int(np.clip((y - y0) / (y1 - y0) * self.bins, 0, self.bins - 1))
         grid = self.counts.setdefault(condition, np.zeros((self.bins, self.bins), np.float32))
         grid[self.bins - 1 - j, i] += 1  # image rows run top to bottom
 

@@ -62,7 +62,8 @@ class RerunRecorder:
         self.flush_every = flush_every
         self._buf: dict[str, list] = defaultdict(list)
         run = scene.run
-        self.density = TrajectoryDensity(run.density_pair, run.density_bins, run.density_extent)
+        self.density = TrajectoryDensity.from_config(run)
+        self._density_axes = None
         self.steps_written = 0
         self._log_static()
 
@@ -98,7 +99,7 @@ class RerunRecorder:
             b["task/target"].append(r.task["target"])
         if "head_height" in r.task:
             b["task/head_height"].append(float(r.task["head_height"]))
-        self.density.add(r.obs, TrajectoryDensity.condition(r.perturbation_on, r.controller))
+        self.density.add(r.obs, TrajectoryDensity.condition(r.perturbation_on, r.controller), r.z)
         if r.done or r.reach is not None:
             self._log_event(r)
         if (r.step + 1) % self.scene.run.density_every == 0:
@@ -121,6 +122,12 @@ class RerunRecorder:
 
     def _log_density(self, step: int) -> None:
         self.rec.set_time("step", sequence=step)
+        axes = self.density.axis_labels(), self.density.extent
+        if self.density.counts and axes != self._density_axes:  # once fitted (latent-pca)
+            (x, y), (x0, x1, y0, y1) = axes
+            self.rec.log("density/axes", rr.TextDocument(
+                f"x: {x}, {x0:.3g} to {x1:.3g}; y: {y}, {y0:.3g} to {y1:.3g}"))
+            self._density_axes = axes
         for cond in self.density.counts:
             self.rec.log(f"density/{cond}", rr.Tensor(self.density.normalised(cond),
                                                       dim_names=["y", "x"]))

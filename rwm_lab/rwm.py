@@ -17,6 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -131,13 +132,17 @@ class RWMController:
     ):
         gen = torch.Generator().manual_seed(seed)
         self.net = controller_mlp(latent_dim, hidden, action_dim, init_gain, gen)
+        self._linears = [m for m in self.net if isinstance(m, nn.Linear)]
+        # NumPy views of the parameters (shared memory: optimiser steps and load_state_dict,
+        # which copy in place, show through; so do the in-place SGD steps made here)
+        self._np = [(m.weight.detach().numpy(), m.bias.detach().numpy()) for m in self._linears]
         self._initial = {k: v.clone() for k, v in self.net.state_dict().items()}
         self.dynamics = dynamics
         self.optimizer_name, self.lr = optimizer, lr
         self.horizon, self.rho, self.leak, self.update_every = horizon, rho, leak, update_every
         self.needs_grad = horizon == 1
         self._window: deque[Transition] = deque(maxlen=max(horizon, update_every))
-        self._last: tuple[torch.Tensor, torch.Tensor] | None = None  # (z, a_c with graph)
+        self._last: tuple[torch.Tensor, list[np.ndarray]] | None = None  # (z, activations)
         self._pending = 0
         self.opt = self._make_optimizer()
 
@@ -152,37 +157,37 @@ class RWMController:
             group["lr"] = lr
 
     def act(self, z: torch.Tensor) -> torch.Tensor:
-        # Keep this forward's activations: the H = 1 update back-propagates through them, so a
-        # step costs one controller forward, not two. The backward is written out by hand
-        # (a ReLU MLP's is a few outer products): autograd's engine costs ~0.5 ms per call for
-        # a network this small, several times the arithmetic.
-        with torch.no_grad():
-            acts = [z]
-            for layer in self.net:
-                acts.append(layer(acts[-1]))
+        # One sample through a small ReLU MLP: NumPy on the parameters' own memory (views, no
+        # copy) costs a few microseconds per operator where torch's dispatch costs ~5-10. The
+        # activations are kept: the H = 1 update back-propagates through them, so a step costs
+        # one controller forward, and its backward is a few outer products written out here.
+        x = z.detach().numpy()
+        acts = [x]
+        for i, (W, b) in enumerate(self._np):
+            x = W @ x + b
+            if i < len(self._np) - 1:
+                x = np.maximum(x, 0.0)
+            acts.append(x)
         self._last = (z, acts)
-        return acts[-1]
+        return torch.from_numpy(x)
 
-    def _manual_grads(self, acts: list[torch.Tensor], v: torch.Tensor,
+    def _manual_grads(self, acts: list[np.ndarray], v: np.ndarray,
                       sgd_lr: float | None = None) -> None:
-        """d(v . pi_c(z)) / dp for every layer, given the cached activations: stored in p.grad,
-        or, with `sgd_lr`, applied at once as a plain SGD step (p -= lr * grad)."""
-        layers = list(self.net)
-        for i in range(len(layers) - 1, -1, -1):
-            layer = layers[i]
-            if isinstance(layer, nn.ReLU):
-                v = v * (acts[i + 1] > 0)
-                continue
+        """d(v . pi_c(z)) / dp for every layer, given the cached activations (acts[i] is layer
+        i's input, after the ReLU): stored in p.grad, or, with `sgd_lr`, applied at once as a
+        plain SGD step (p -= lr * grad) on the parameters' memory."""
+        linears = self._linears
+        for i in range(len(self._np) - 1, -1, -1):
+            W, b = self._np[i]
             x, v_out = acts[i], v
             if i > 0:
-                v = v @ layer.weight.detach()  # back through the old weights, before the step
-            with torch.no_grad():
-                if sgd_lr is None:
-                    layer.weight.grad = torch.outer(v_out, x)
-                    layer.bias.grad = v_out.clone()
-                else:
-                    layer.weight.addr_(v_out, x, alpha=-sgd_lr)
-                    layer.bias.add_(v_out, alpha=-sgd_lr)
+                v = (v @ W) * (x > 0)  # back through the old weights, before the step
+            if sgd_lr is None:
+                linears[i].weight.grad = torch.from_numpy(np.outer(v_out, x))
+                linears[i].bias.grad = torch.from_numpy(v_out.copy())
+            else:
+                W -= sgd_lr * np.outer(v_out, x)
+                b -= sgd_lr * v_out
 
     def update(self, tr: Transition) -> None:
         self._window.append(tr)
@@ -204,7 +209,8 @@ class RWMController:
         """Algorithm 1: back-propagate -g (+ the leak's gradient) from this step's a_c."""
         assert self._last is not None, "act() must precede update()"
         _, acts = self._last
-        v = self._ac_gradient(tr.grad, acts[-1])
+        g = tr.grad.numpy()
+        v = -g + (2.0 * self.leak) * acts[-1] if self.leak else -g
         if self.optimizer_name == "sgd":  # plain SGD: no optimiser object in the hot path
             self._manual_grads(acts, v, sgd_lr=self.lr)
             return

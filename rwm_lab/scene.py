@@ -63,11 +63,16 @@ class EnvConfig:
 
 @dataclass(frozen=True)
 class AgentConfig:
-    kind: Literal["pd", "tdmpc2", "lqr"] = "pd"
+    kind: Literal["pd", "tdmpc2", "lqr", "sac"] = "pd"
     """Base policy and world model: PD reaching controller with a linear F fitted to its
-    rollouts, a TD-MPC2 checkpoint, or an LQR stand controller with a fitted world model."""
+    rollouts, a TD-MPC2 checkpoint, an LQR stand controller with a fitted world model, or a
+    SAC policy (`rwm-lab train humanoid-walk`) with a fitted world model."""
     checkpoint: str = ""
-    """Checkpoint path (relative to the project) for `tdmpc2`, or the world model for `lqr`."""
+    """Checkpoint path (relative to the project) for `tdmpc2`, the world model for `lqr`, or
+    the SAC policy for `sac`."""
+    world_model: str = ""
+    """`sac` only: the world model fitted to the policy's rollouts (`rwm-lab train world-model`),
+    relative to the project."""
     kp: float = 60.0
     """Point mass PD: stiffness, N/m."""
     kd: float = 14.0
@@ -79,6 +84,16 @@ class AgentConfig:
         _positive(self, "kp")
         _at_least(self, "kd", 0.0)
         _at_least(self, "fit_steps", 200)
+        if self.kind == "sac" and not (self.checkpoint and self.world_model):
+            raise ValueError(
+                f"kind='sac' needs checkpoint (the policy) and world_model; got checkpoint="
+                f"{self.checkpoint!r}, world_model={self.world_model!r}"
+            )
+        if self.world_model and self.kind != "sac":
+            raise ValueError(
+                f"world_model={self.world_model!r} with kind={self.kind!r}: accepted only with "
+                "kind='sac' (other kinds keep their world model in checkpoint)"
+            )
 
 
 @dataclass(frozen=True)
@@ -205,6 +220,12 @@ class RunConfig:
     """Heatmap range (x_min, x_max, y_min, y_max) of the two components."""
     density_every: int = 500
     """Agent steps between heatmap updates in recordings."""
+    density_axes: Literal["obs", "latent-pca"] = "obs"
+    """Heatmap axes: 'obs' (density_pair over density_extent) or 'latent-pca' (the latent's
+    first two principal components, fitted on the first density_pca_steps steps; their range
+    sets the extent)."""
+    density_pca_steps: int = 500
+    """Steps the latent-pca axes are fitted on (they are binned too, once fitted)."""
 
     def check(self) -> None:
         _at_least(self, "steps", 1)
@@ -214,6 +235,7 @@ class RunConfig:
             )
         _at_least(self, "density_bins", 4)
         _at_least(self, "density_every", 1)
+        _at_least(self, "density_pca_steps", 3)
         x0, x1, y0, y1 = self.density_extent
         if not (x0 < x1 and y0 < y1):
             raise ValueError(
@@ -236,6 +258,11 @@ class Scene:
     def checkpoint_path(self) -> Path:
         """The agent's checkpoint, resolved against the project directory."""
         p = Path(self.agent.checkpoint)
+        return p if p.is_absolute() else PROJECT_DIR / p
+
+    def world_model_path(self) -> Path:
+        """The `sac` agent's world model, resolved against the project directory."""
+        p = Path(self.agent.world_model)
         return p if p.is_absolute() else PROJECT_DIR / p
 
     def replace(self, section: str, **changes) -> Scene:

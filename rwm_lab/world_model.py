@@ -202,6 +202,12 @@ class WorldModel(nn.Module):
         """Latent dynamics zhat_{t+1} = F(z_t, a_t)."""
         return self._dynamics(torch.cat([z, a], dim=-1))
 
+    def fast_dynamics(self):
+        """F in NumPy for one sample (the per-step hot path; same weights, no copy)."""
+        from rwm_lab.fastmlp import FastDynamics
+
+        return FastDynamics(self._dynamics, self.latent_dim, self.action_dim)
+
     def reward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Reward logits (..., 101)."""
         return self._reward(torch.cat([z, a], dim=-1))

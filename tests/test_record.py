@@ -64,3 +64,13 @@ def test_ctrl_c_closes_the_file_cleanly(tmp_path):
     assert rows(out, "/metrics/latent_error") == done
     assert rows(out, "/task/position") == done
     assert os.path.getsize(out) > 0
+
+
+def test_latent_pca_density_axes(tmp_path):
+    out = tmp_path / "pca.rrd"
+    args = ["record", "pointmass-aftereffect", "--steps", "600", "--out", str(out),
+            "--no-progress", "--set", "run.density_axes=latent-pca", "--set",
+            "run.density_pca_steps=200", "--set", "run.density_every=250"]
+    assert main(args) == 0
+    assert rows(out, "/density/unperturbed") == 3  # steps 249, 499 and at the close
+    assert rows(out, "/density/axes") == 1

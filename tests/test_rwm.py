@@ -58,6 +58,7 @@ def test_rwm_drives_latent_error_down_on_weakened_plant():
     assert end < 0.05 * start, (start, end)
 
 
+@pytest.mark.filterwarnings("ignore:overflow:RuntimeWarning")  # it diverges, as it should
 def test_rwm_with_flipped_sign_does_not():
     start, end = start_end(run_linear(make_rwm(), 3000, flip=True))
     assert not end < 0.05 * start, (start, end)
@@ -119,9 +120,10 @@ def test_frozen_world_model_unchanged_by_adaptation(controller):
 def test_hand_written_backward_matches_autograd():
     c = make_rwm(hidden=(32, 16))
     z, v = torch.randn(4), torch.randn(2)
-    c.act(z)
+    ac = c.act(z)
+    torch.testing.assert_close(ac, c.net(z).detach())  # the NumPy forward is the net's
     _, acts = c._last
-    c._manual_grads(acts, v)
+    c._manual_grads(acts, v.numpy())
     manual = [p.grad.clone() for p in c.net.parameters()]
     c.net.zero_grad(set_to_none=True)
     c.net(z).backward(v)
@@ -132,9 +134,9 @@ def test_sgd_fast_path_equals_the_optimiser_step():
     fast, slow = make_rwm(hidden=(16, 16)), make_rwm(hidden=(16, 16))
     z, v = torch.randn(4), torch.randn(2)
     fast.act(z)
-    fast._manual_grads(fast._last[1], v, sgd_lr=0.1)
+    fast._manual_grads(fast._last[1], v.numpy(), sgd_lr=0.1)
     slow.act(z)
-    slow._manual_grads(slow._last[1], v)
+    slow._manual_grads(slow._last[1], v.numpy())
     with torch.no_grad():
         for p in slow.net.parameters():
             p -= 0.1 * p.grad

@@ -2,8 +2,10 @@
 
 Paper section 5.2 and its limitations anticipate it: RWM needs an encoder `z = e(s)` and latent
 dynamics `zhat' = F(z, a)`, but any base policy can supply the data. Here the base policy is the
-scene's LQR stand controller, run from standing initial states without perturbation, with
-Gaussian exploration noise on the action at several levels (white and temporally correlated).
+scene's: the LQR stand controller (agent kind `lqr`) or a SAC policy on the state-observation
+humanoid (kind `sac`, e.g. humanoid-walk's LQR + residual), run from standing initial states
+without perturbation, with Gaussian exploration noise on the action at several levels (white and
+temporally correlated).
 Two latents (`--latent`):
 
 - `state`: z = the state features normalised by the data's mean and std; F is a residual MLP,
@@ -127,6 +129,13 @@ class StateWorldModel(nn.Module):
         u = z @ self.unwhiten
         return (u + self._dynamics(torch.cat([u, a], dim=-1))) @ self.whiten
 
+    def fast_dynamics(self):
+        """F in NumPy for one sample (the per-step hot path; same weights, no copy)."""
+        from rwm_lab.fastmlp import FastDynamics
+
+        return FastDynamics(self._dynamics, self.feature_dim, self.action_dim,
+                            w_in=self.unwhiten, w_out=self.whiten, residual=True)
+
     @torch.no_grad()
     def set_action_whitening(self, features: torch.Tensor, actions: torch.Tensor,
                              reg: float) -> torch.Tensor:
@@ -175,6 +184,12 @@ class LatentWorldModel(nn.Module):
     def next(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Latent dynamics zhat_{t+1} = F(z_t, a_t)."""
         return self._dynamics(torch.cat([z, a], dim=-1))
+
+    def fast_dynamics(self):
+        """F in NumPy for one sample (the per-step hot path; same weights, no copy)."""
+        from rwm_lab.fastmlp import FastDynamics
+
+        return FastDynamics(self._dynamics, self.latent_dim, self.action_dim)
 
     def reward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Reward logits (..., 101)."""
@@ -252,9 +267,13 @@ class Rollouts:
 
 
 def collect_rollouts(env, controller, steps: int, noise_levels, noise_corr, seed: int,
-                     episode_steps: int = 0, progress=None) -> Rollouts:
+                     episode_steps: int = 0, progress=None, policy=None) -> Rollouts:
     """Base-policy episodes from standing initial states with AR(1) Gaussian action noise; the
-    episodes cycle through noise_levels x noise_corr. No perturbation."""
+    episodes cycle through noise_levels x noise_corr. No perturbation.
+
+    `controller` (an `LQRStandController`) gives the standing pose and the features' reference;
+    `policy` (state obs -> action, NumPy) is the base policy, by default `controller.act`."""
+    policy = policy or controller.act
     from rwm_lab.agents.lqr import reset_to_standing, state_features
 
     rng = np.random.default_rng([seed, 17])
@@ -269,7 +288,7 @@ def collect_rollouts(env, controller, steps: int, noise_levels, noise_corr, seed
         noise = rng.normal(0.0, sigma, env.action_dim)
         done, limit = False, episode_steps or env.episode_steps
         while not done and done_steps < steps and len(ep_a) < limit:
-            a = np.clip(controller.act(obs) + noise, -bound, bound)
+            a = np.clip(policy(obs) + noise, -bound, bound)
             obs, r, done, _ = env.step(a)
             ep_f.append(state_features(controller, obs))
             ep_a.append(a)
@@ -421,9 +440,11 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rwm-lab train world-model",
         description="Fit RWM's encoder and latent dynamics to rollouts of the scene's base policy "
-        "(LQR stand controller) with Gaussian exploration noise, no perturbation, standing "
-        "initial states. Writes weights (safetensors) and a manifest (.json) beside them.")
-    p.add_argument("scene", metavar="SCENE", help="scene name or .toml path (agent kind lqr)")
+        "(LQR stand controller, or a SAC policy on the state-observation humanoid) with Gaussian "
+        "exploration noise, no perturbation, standing initial states. Writes weights "
+        "(safetensors) and a manifest (.json) beside them.")
+    p.add_argument("scene", metavar="SCENE",
+                   help="scene name or .toml path (agent kind lqr or sac, state observations)")
     p.add_argument("--steps", type=int, default=d.steps,
                    help=f"agent steps of rollouts (default {d.steps})")
     p.add_argument("--epochs", type=float, default=d.epochs,
@@ -433,8 +454,8 @@ def parser() -> argparse.ArgumentParser:
                    "TD-MPC2-style SimNorm encoder + latent dynamics + reward head "
                    f"(default {d.latent})")
     p.add_argument("--out", type=Path, default=None,
-                   help="weights path (default: the scene's agent.checkpoint); the manifest "
-                   "goes to the same path with .json")
+                   help="weights path (default: the scene's agent.checkpoint for lqr, "
+                   "agent.world_model for sac); the manifest goes to the same path with .json")
     p.add_argument("--seed", type=int, default=d.seed, help=f"seed (default {d.seed})")
     p.add_argument("--noise-levels", default=",".join(f"{x:g}" for x in d.noise_levels),
                    help="comma-separated std of the action noise, one per episode in turn")
@@ -468,7 +489,7 @@ def _git_commit() -> str:
 def cli(argv: list[str] | None = None) -> int:
     """Entry point of `rwm-lab train world-model`."""
     from rwm_lab.agents.lqr import compute_standing_lqr
-    from rwm_lab.loop import build_env
+    from rwm_lab.loop import CheckpointError, build_env
     from rwm_lab.scene import PROJECT_DIR, SceneError, load_scene
 
     args = parser().parse_args(argv)
@@ -486,21 +507,28 @@ def cli(argv: list[str] | None = None) -> int:
     except (SceneError, ValueError) as exc:
         print(f"rwm-lab train world-model: error: {exc}", file=sys.stderr)
         return 2
-    if scene.agent.kind != "lqr" or scene.env.obs_mode != "state":
+    if scene.agent.kind not in ("lqr", "sac") or scene.env.obs_mode != "state":
         print(f"rwm-lab train world-model: error: scene {scene.name!r} has agent.kind="
-              f"{scene.agent.kind!r}, env.obs_mode={scene.env.obs_mode!r}; accepted: an lqr "
-              "agent on a state-observation humanoid", file=sys.stderr)
+              f"{scene.agent.kind!r}, env.obs_mode={scene.env.obs_mode!r}; accepted: an lqr or "
+              "sac agent on a state-observation humanoid", file=sys.stderr)
         return 2
-    out = args.out or scene.checkpoint_path()
-    if not args.out and not scene.agent.checkpoint:
+    wm_key = "checkpoint" if scene.agent.kind == "lqr" else "world_model"
+    out = args.out or (scene.checkpoint_path() if wm_key == "checkpoint"
+                       else scene.world_model_path())
+    if not args.out and not getattr(scene.agent, wm_key):
         out = PROJECT_DIR / "checkpoints" / f"{scene.name}-wm.safetensors"
     torch.manual_seed(cfg.seed)
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
     env = build_env(scene, cfg.seed)
     controller = compute_standing_lqr(env)
+    try:
+        policy, base = _base_policy(scene, env)
+    except (CheckpointError, ValueError) as exc:
+        print(f"rwm-lab train world-model: error: {exc}", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     data = collect_rollouts(env, controller, cfg.steps, cfg.noise_levels, cfg.noise_corr,
-                            cfg.seed, cfg.episode_steps)
+                            cfg.seed, cfg.episode_steps, policy=policy)
     t_collect = time.perf_counter() - t0
     train, val = split(data, 0.1, cfg.seed)
     say(f"rollouts: {cfg.steps} agent steps, {len(data.lengths)} episodes "
@@ -535,10 +563,34 @@ def cli(argv: list[str] | None = None) -> int:
         "versions": {"python": platform.python_version(), "torch": torch.__version__,
                      "mujoco": _mujoco_version()},
         "git_commit": _git_commit(),
+        **base,
     }
     Path(out).with_suffix(".json").write_text(json.dumps(manifest, indent=2) + "\n")
     say(f"wrote {out} and {Path(out).with_suffix('.json')}")
     return 0
+
+
+def _base_policy(scene, env) -> tuple:
+    """(policy: state obs -> action in NumPy, or None for the LQR's own; manifest entries) of
+    the scene's base policy (none for lqr, so humanoid-stand's manifest is unchanged)."""
+    if scene.agent.kind == "lqr":
+        return None, {}
+    from rwm_lab.agents.sac import HumanoidWalkAgent
+    from rwm_lab.loop import load_checked_path
+
+    path = load_checked_path(scene)
+    agent = HumanoidWalkAgent.load(path, env=env)
+    if agent.obs_dim != env.obs_dim:
+        raise ValueError(f"SAC policy {str(path)!r} takes {agent.obs_dim} observations, the "
+                         f"scene's state has {env.obs_dim}; accepted: a --residual-lqr policy")
+
+    @torch.no_grad()
+    def policy(obs: np.ndarray) -> np.ndarray:
+        return agent.base_action(torch.from_numpy(obs)).numpy()
+
+    return policy, {"base_policy": {"kind": "sac", "checkpoint": scene.agent.checkpoint,
+                                    "residual_scale": agent.residual.scale if agent.residual
+                                    else None}}
 
 
 def _mujoco_version() -> str:

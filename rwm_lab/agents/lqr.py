@@ -493,6 +493,10 @@ class LQRAgent:
         """Latent dynamics zhat_{t+1} = F(z_t, a_t)."""
         return self.model.next(z, a)
 
+    def fast_dynamics(self):
+        """F in NumPy for one sample (see rwm_lab.fastmlp)."""
+        return self.model.fast_dynamics()
+
     def frozen_modules(self) -> list[torch.nn.Module]:
         """The world model (encoder, dynamics and, if learned, the reward head)."""
         return [self.model]
@@ -501,17 +505,22 @@ class LQRAgent:
 def load_lqr_agent(scene, env) -> LQRAgent:
     """The scene's LQR base policy (computed from `env`'s model) and its world model, read from
     `scene.agent.checkpoint` (safetensors; no unpickling)."""
+    return lqr_world_model_agent(scene, env, scene.checkpoint_path(), "checkpoint")
+
+
+def lqr_world_model_agent(scene, env, path, key: str) -> LQRAgent:
+    """`LQRAgent` with the world model at `path` (the scene's `agent.<key>`), its features
+    about the pose the model was fitted about; clear errors if it is missing or does not fit."""
     from rwm_lab.agents.fit_world_model import load_world_model
     from rwm_lab.loop import CheckpointError
 
-    path = scene.checkpoint_path()
     target = scene.name if scene.path.parent == _scenes_dir() else str(scene.path)
-    if not scene.agent.checkpoint or not path.is_file():
-        where = repr(str(path)) if scene.agent.checkpoint else "(agent.checkpoint is empty)"
+    if not getattr(scene.agent, key) or not path.is_file():
+        where = repr(str(path)) if getattr(scene.agent, key) else f"(agent.{key} is empty)"
         raise CheckpointError(
             f"scene {scene.name!r}: world model {where} does not exist; create it with "
             f"`rwm-lab train world-model {target}` (a few minutes on a CPU) or point "
-            "agent.checkpoint at an existing file"
+            f"agent.{key} at an existing file"
         )
     controller = compute_standing_lqr(env)
     try:

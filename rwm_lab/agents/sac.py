@@ -24,6 +24,7 @@ from safetensors.torch import save_file
 from torch import nn
 
 from rwm_lab.agents.base import freeze
+from rwm_lab.agents.lqr import LQRStandController
 
 
 @dataclass(frozen=True)
@@ -268,25 +269,95 @@ def read_safetensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[st
         return {k: f.get_tensor(k) for k in names}, dict(f.metadata() or {})
 
 
+@dataclass(frozen=True)
+class ResidualLQR:
+    """pi0 = LQR + residual: the executed action is clip(LQR(s) + scale * r, -bound, bound), r in
+    [-1, 1] the actor's action, which sees the state obs [qpos, qvel] without the root's x and y
+    (they grow without bound as the body walks; nothing else in the dynamics depends on them)."""
+
+    controller: LQRStandController
+    scale: float
+    """The residual's largest contribution to each actuator (the action bound is 2)."""
+
+    DROPPED = 2
+    """Leading state-obs entries the actor does not see (the root's x, y)."""
+
+    def __post_init__(self):
+        if not self.scale > 0:
+            raise ValueError(f"residual scale must be > 0, got {self.scale!r}")
+
+    def policy_obs(self, obs):
+        """(..., nq + nv) state obs -> (..., nq + nv - 2) the actor's input."""
+        return obs[..., self.DROPPED :]
+
+    def action(self, obs: np.ndarray, residual: np.ndarray) -> np.ndarray:
+        """The executed action for the state obs and the actor's residual in [-1, 1] (NumPy)."""
+        bound = self.controller.action_bound
+        return np.clip(self.controller.act(obs) + self.scale * residual, -bound, bound)
+
+    @classmethod
+    def from_metadata(cls, meta: dict[str, str], env) -> ResidualLQR | None:
+        """The residual of an exported policy (metadata from `TrainConfig.policy_metadata`; the
+        LQR computed from `env`'s model), or None."""
+        if meta.get("residual_lqr") != "1":
+            return None
+        from rwm_lab.agents.lqr import compute_standing_lqr
+
+        return cls(compute_standing_lqr(env), float(meta["residual_scale"]))
+
+
+class ResidualLQREnv:
+    """A state-obs `DMCEnv` seen through `ResidualLQR`: `step` takes the residual in [-1, 1] and
+    observations are the actor's input; every other attribute is the wrapped env's."""
+
+    def __init__(self, env, residual: ResidualLQR):
+        if env.obs_mode != "state":
+            raise ValueError(f"ResidualLQREnv needs obs_mode='state', got {env.obs_mode!r}")
+        self.env, self.residual = env, residual
+        self.obs_dim = env.obs_dim - ResidualLQR.DROPPED
+        self._state: np.ndarray | None = None
+
+    def __getattr__(self, name: str):
+        return getattr(self.env, name)
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        self._state = self.env.reset(seed)
+        return self.residual.policy_obs(self._state)
+
+    def step(self, residual: np.ndarray) -> tuple[np.ndarray, float, bool, dict]:
+        self._state, r, done, info = self.env.step(self.residual.action(self._state, residual))
+        return self.residual.policy_obs(self._state), r, done, info
+
+
 class HumanoidWalkAgent:
-    """The frozen SAC walking policy pi0 on the humanoid's 67 observation features.
+    """The frozen SAC walking policy pi0: on the humanoid's 67 observation features, or, with
+    `residual`, LQR + the actor's residual on the state obs (`ResidualLQR`).
 
     pi0 acts on the observation, so `base_action` ignores z. The encoder and the latent dynamics
     RWM needs are not part of SAC: pass a world model (anything with `encode`, `next` and
     `latent_dim`, e.g. one fitted to pi0's rollouts by `rwm-lab train world-model`).
     """
 
-    def __init__(self, actor: Actor, world_model=None):
-        self.actor, self.world_model = actor, world_model
+    def __init__(self, actor: Actor, world_model=None, residual: ResidualLQR | None = None):
+        self.actor, self.world_model, self.residual = actor, world_model, residual
         self.action_dim = actor.net[-1].out_features // 2
-        self.obs_dim = actor.net[0].in_features
+        self.obs_dim = actor.net[0].in_features + (ResidualLQR.DROPPED if residual else 0)
         self.latent_dim = int(getattr(world_model, "latent_dim", self.obs_dim))
         freeze(self.actor)
 
     @classmethod
-    def load(cls, path: str | Path, world_model=None, device="cpu") -> HumanoidWalkAgent:
-        """Load exported safetensors weights (only the actor is used)."""
-        return cls(SAC.from_checkpoint(path, device=device).actor, world_model)
+    def load(cls, path: str | Path, world_model=None, env=None, device="cpu") -> HumanoidWalkAgent:
+        """Load exported safetensors weights (only the actor is used); a residual policy's LQR is
+        computed from `env` (a state-obs humanoid `DMCEnv`), which it then needs."""
+        _, meta = read_safetensors(path)
+        residual = None
+        if meta.get("residual_lqr") == "1":
+            if env is None or getattr(env, "obs_mode", None) != "state":
+                raise ValueError(f"{str(path)!r} is a residual-LQR policy: pass env= (a "
+                                 "state-obs humanoid DMCEnv) to compute its LQR")
+            residual = ResidualLQR.from_metadata(meta, env)
+        actor = SAC.from_checkpoint(path, device=device).actor
+        return cls(actor, world_model, residual)
 
     def _need_world_model(self, what: str):
         if self.world_model is None:
@@ -301,14 +372,47 @@ class HumanoidWalkAgent:
         return self._need_world_model("encode").encode(obs)
 
     def base_action(self, obs: torch.Tensor, z: torch.Tensor | None = None) -> torch.Tensor:
-        """a0 = pi0(s): tanh of the actor's mean, in [-1, 1] (z is not used)."""
-        return self.actor.mean_action(obs)
+        """a0 = pi0(s): tanh of the actor's mean, in [-1, 1], or with `residual` the clipped
+        LQR(s) + scale * that (z is not used)."""
+        if self.residual is None:
+            return self.actor.mean_action(obs)
+        r = self.actor.mean_action(self.residual.policy_obs(obs))
+        a = self.residual.action(obs.detach().cpu().numpy(), r.detach().cpu().numpy())
+        return torch.as_tensor(a, dtype=obs.dtype, device=obs.device)
 
     def next(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Latent dynamics zhat_{t+1} = F(z_t, a_t), from the attached world model."""
         return self._need_world_model("next").next(z, a)
 
+    def fast_dynamics(self):
+        """F in NumPy for one sample, from the attached world model (see rwm_lab.fastmlp)."""
+        return self._need_world_model("fast_dynamics").fast_dynamics()
+
     def frozen_modules(self) -> list[nn.Module]:
         """The actor, plus the world model's modules when attached."""
         extra = self.world_model.frozen_modules() if self.world_model is not None else []
         return [self.actor, *extra]
+
+
+def load_sac_agent(scene, env) -> HumanoidWalkAgent:
+    """The scene's SAC policy (`agent.checkpoint`) with the world model fitted to its rollouts
+    (`agent.world_model`, read as `lqr.LQRAgent` reads it: features about the standing pose);
+    both safetensors, no unpickling. A residual-LQR policy needs a state-obs scene."""
+    from rwm_lab.agents.lqr import lqr_world_model_agent
+    from rwm_lab.loop import CheckpointError, load_checked_path
+
+    path = load_checked_path(scene)
+    try:
+        pi0 = HumanoidWalkAgent.load(path, env=env)
+    except Exception as exc:  # any failure to parse the file is the checkpoint's fault
+        raise CheckpointError(
+            f"scene {scene.name!r}: SAC policy {str(path)!r} cannot be used here "
+            f"({type(exc).__name__}: {exc})"
+        ) from exc
+    if pi0.obs_dim != env.obs_dim or pi0.action_dim != env.action_dim:
+        raise CheckpointError(
+            f"scene {scene.name!r}: SAC policy {str(path)!r} takes {pi0.obs_dim} observations and "
+            f"{pi0.action_dim} actions, the environment has {env.obs_dim}/{env.action_dim}"
+        )
+    wm = lqr_world_model_agent(scene, env, scene.world_model_path(), "world_model")
+    return HumanoidWalkAgent(pi0.actor, wm, pi0.residual)

@@ -290,6 +290,10 @@ class TDMPC2Agent:
         """Latent dynamics zhat_{t+1} = F(z_t, a_t)."""
         return self.model.next(z, a)
 
+    def fast_dynamics(self):
+        """F in NumPy for one sample (see rwm_lab.fastmlp)."""
+        return self.model.fast_dynamics()
+
     def frozen_modules(self) -> list[nn.Module]:
         """The world model (all of e, pi0, F and the heads)."""
         return [self.model]

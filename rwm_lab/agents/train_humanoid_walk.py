@@ -16,6 +16,13 @@ action cost. Evaluations run 500 agent steps (1000 env steps) without early term
 mean action and report the true task return (no costs), the upright fraction (head above 1 m;
 the torso_upright > 0.9 fraction too) and the mean forward speed (centre-of-mass v_x).
 
+`--residual-lqr`: pi0 = LQR stand + residual (`sac.ResidualLQR`): the env observes the state
+[qpos, qvel], the actor sees it without the root's x, y, and the executed action is
+clip(LQR(s) + residual_scale * a, -2, 2) with a the actor's action in [-1, 1] (the action cost
+above is on a). The LQR is computed from the env's model (`lqr.compute_standing_lqr`); the
+actor's mean output starts at zero, so pi0 starts as the LQR stand (with SAC's default output
+layer its mean residual fell within ~10 agent steps at the first evaluation).
+
 Run folder (git-ignored, default `runs/humanoid-walk/`): `replay/chunk_N.npz` (append-only),
 `ckpt/step_N/` (learner + optimisers + RNG, replay tail, loop state; written to a temp folder
 then renamed), `latest.json`, `best.safetensors` + `best.json`, `metrics.jsonl`.
@@ -39,8 +46,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from rwm_lab.agents.lqr import FOOT_GEOMS, standing_pose
-from rwm_lab.agents.sac import SAC, SACConfig, read_safetensors
+from rwm_lab.agents.lqr import FOOT_GEOMS, compute_standing_lqr, standing_pose
+from rwm_lab.agents.sac import SAC, ResidualLQR, ResidualLQREnv, SACConfig, read_safetensors
 from rwm_lab.envs.dmc import DMCEnv
 
 UPRIGHT_HEAD_HEIGHT = 1.0
@@ -85,6 +92,25 @@ class TrainConfig:
     """Standard deviation of the initial joint and root-tilt noise (rad)."""
     velocity_noise: float = 0.1
     """Standard deviation of the initial velocity noise."""
+    residual_lqr: bool = False
+    """pi0 = LQR stand + residual_scale * the actor's action, on the state obs (module doc)."""
+    residual_scale: float = 1.0
+    """The residual's largest contribution per actuator (half the bound). The LQR is stiff: a
+    0.3 rad hip error or 0.5 m/s of v_x asks for ~2.6 (saturated), so 0.3-0.5 would leave the
+    residual ~0.06 rad of hip swing; larger makes exploration fall (white noise of std 0.22,
+    SAC's initial one at this scale, topples the stand within 30-80 agent steps; 0.1 rarely)."""
+
+    def __post_init__(self):
+        if self.residual_lqr and not self.residual_scale > 0:
+            raise ValueError(f"residual_scale must be > 0, got {self.residual_scale!r}")
+
+    def policy_metadata(self) -> dict[str, str]:
+        """Exported weights' metadata that rebuilds pi0 (`HumanoidWalkAgent.load`)."""
+        meta = {"env": "humanoid-walk"}
+        if self.residual_lqr:
+            meta.update(residual_lqr="1", residual_scale=repr(self.residual_scale),
+                        policy_obs="state obs [qpos, qvel] without the root's x, y")  # fmt: skip
+        return meta
 
 
 def action_cost(a: np.ndarray, lam: float, c: float) -> float:
@@ -136,13 +162,18 @@ def standing_start(env: DMCEnv, seed: int, pose_noise: float, velocity_noise: fl
         physics.data.qvel[:] = rng.normal(0.0, velocity_noise, model.nv)
 
 
-def make_env(cfg: TrainConfig, seed: int, fall_height: float) -> DMCEnv:
-    """Humanoid-walk, action repeat 2, bound [-2, 2], standing starts."""
+def make_env(cfg: TrainConfig, seed: int, fall_height: float) -> DMCEnv | ResidualLQREnv:
+    """Humanoid-walk, action repeat 2, bound [-2, 2], standing starts; with `residual_lqr` the
+    state-obs env behind `ResidualLQREnv`."""
     hook = functools.partial(
         standing_start, pose_noise=cfg.pose_noise, velocity_noise=cfg.velocity_noise
     )
-    return DMCEnv("humanoid", "walk", action_repeat=2, action_bound=2.0, seed=seed,
-                  initial_state=hook, fall_height=fall_height)  # fmt: skip
+    env = DMCEnv("humanoid", "walk", action_repeat=2, action_bound=2.0, seed=seed,
+                 initial_state=hook, fall_height=fall_height,
+                 obs_mode="state" if cfg.residual_lqr else "features")  # fmt: skip
+    if not cfg.residual_lqr:
+        return env
+    return ResidualLQREnv(env, ResidualLQR(compute_standing_lqr(env), cfg.residual_scale))
 
 
 class Replay:
@@ -284,6 +315,10 @@ def train(run: Path, cfg: TrainConfig, sac_cfg: SACConfig, resume: bool, command
     env = make_env(cfg, cfg.seed, cfg.fall_height)
     eval_env = make_env(cfg, cfg.seed + 10_000, 0.0)
     learner = SAC(env.obs_dim, env.action_dim, sac_cfg)
+    if cfg.residual_lqr:  # the mean residual starts at exactly 0: pi0 starts as the LQR stand
+        with torch.no_grad():
+            learner.actor.net[-1].weight[: env.action_dim].zero_()
+            learner.actor.net[-1].bias[: env.action_dim].zero_()
     replay = Replay(cfg.steps + env.episode_steps, env.obs_dim, env.action_dim)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -362,7 +397,7 @@ def train(run: Path, cfg: TrainConfig, sac_cfg: SACConfig, resume: bool, command
             )
             if ev["mean_return"] > state["best_return"]:
                 state["best_return"] = ev["mean_return"]
-                learner.export(run / "best.safetensors.tmp")
+                learner.export(run / "best.safetensors.tmp", cfg.policy_metadata())
                 os.replace(run / "best.safetensors.tmp", run / "best.safetensors")
                 _atomic_write_json(run / "best.json", {**ev, "updates": state["updates"]})
         log.flush()
@@ -378,6 +413,7 @@ def train(run: Path, cfg: TrainConfig, sac_cfg: SACConfig, resume: bool, command
 def export(run: Path, dest: Path, which: str = "best") -> dict:
     """Copy the best (or latest) weights to `dest` and write the manifest `dest.json`."""
     lstate, _, state = load_checkpoint(run)
+    cfg = TrainConfig(**state["train_config"])
     if which == "best" and (run / "best.safetensors").exists():
         weights, meta = read_safetensors(run / "best.safetensors")
         ev = json.loads((run / "best.json").read_text())
@@ -385,12 +421,14 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
                       SACConfig(**json.loads(meta["config"])))  # fmt: skip
         learner.load_weights(weights)
     else:
-        learner = SAC(67, 21, SACConfig(**state["sac_config"]))
+        obs_dim, action_dim = lstate["weights"]["actor.net.0.weight"].shape[::-1]
+        learner = SAC(obs_dim, action_dim // 2, SACConfig(**state["sac_config"]))
         learner.load_state_dict(lstate)
         ev = state["evals"][-1] if state["evals"] else {}
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = dest.with_name(dest.name + ".tmp")
-    learner.export(tmp, {"env": "humanoid-walk", "agent_steps": str(ev.get("step", state["step"]))})
+    steps_meta = {"agent_steps": str(ev.get("step", state["step"]))}
+    learner.export(tmp, {**cfg.policy_metadata(), **steps_meta})
     os.replace(tmp, dest)
     agent_steps = int(ev.get("step", state["step"]))
     updates = max(state["updates"], 1)
@@ -401,6 +439,14 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
         "env": "humanoid-walk",
         "action_repeat": 2,
         "which": which,
+        "policy": (
+            f"LQR stand + {cfg.residual_scale} * SAC residual, clipped to [-2, 2]; the actor sees "
+            "the state obs [qpos, qvel] without the root's x, y"
+            if cfg.residual_lqr
+            else "SAC on the suite's 67 observation features"
+        ),
+        "residual_lqr": cfg.residual_lqr,
+        "residual_scale": cfg.residual_scale if cfg.residual_lqr else None,
         "agent_steps": agent_steps,
         "env_steps": 2 * agent_steps,
         "agent_steps_run": state["step"],
@@ -487,6 +533,17 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-noise", type=float, default=d.pose_noise, help="initial pose noise")
     p.add_argument(
         "--velocity-noise", type=float, default=d.velocity_noise, help="initial velocity noise"
+    )
+    p.add_argument(
+        "--residual-lqr",
+        action="store_true",
+        help="pi0 = LQR stand + residual-scale * the actor's action, on the state obs",
+    )
+    p.add_argument(
+        "--residual-scale",
+        type=float,
+        default=d.residual_scale,
+        help=f"largest residual per actuator with --residual-lqr ({d.residual_scale})",
     )
     p.add_argument("--hidden-dim", type=int, default=s.hidden_dim, help="MLP hidden units")
     p.add_argument("--lr", type=float, default=s.lr, help="Adam learning rate (actor, critics)")

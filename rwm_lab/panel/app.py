@@ -365,15 +365,15 @@ class LabApp:
                 self._install_scene(old, geom_specs(old.env.model))
                 self.scene_dd.value = old.scene.name
                 return
-            self.runner.replace_session(session)
-            self._sync_widgets(session)
-            if demo:
+            if demo:  # pace first: whoever sees the new session sees the demo's speed with it
                 p = session.scene.perturbation
                 self._demo_end = p.offset_steps + p.on_steps + (p.off_steps or p.on_steps)
                 self.demo_md.content = "demo running: baseline"
                 self.speed.value = MAX_SPEED_MARK
                 self.runner.set_speed_now(math.inf)
                 self.runner.set_playing_now(True)
+            self.runner.replace_session(session)
+            self._sync_widgets(session)
         finally:
             done.set()
 
@@ -399,7 +399,7 @@ class LabApp:
         self._demo_end = None
         self._base_perturbation = session.scene.perturbation
         run = session.scene.run
-        self._density = TrajectoryDensity(run.density_pair, run.density_bins, run.density_extent)
+        self._density = TrajectoryDensity.from_config(run)
         self._last_gains = None
         self._place_camera(session)
 
@@ -555,13 +555,13 @@ class LabApp:
             tiles += [np.kron(rgb, np.ones((4, 4, 1), np.uint8)),
                       np.full((rgb.shape[0] * 4, 4, 3), 255, np.uint8)]
         self.density_img.image = np.concatenate(tiles[:-1], axis=1)
-        pair = s.scene.run.density_pair
+        x_label, y_label = self._density.axis_labels()
         steps = ", ".join(f"{c}: {int(self._density.counts[c].sum())} steps" for c in order)
-        self._show(self.density_md, f"obs[{pair[0]}] (x) vs obs[{pair[1]}] (y), left to right: "
-                   f"{steps}")
+        self._show(self.density_md, f"{x_label} (x) vs {y_label} (y), left to right: {steps}")
 
     def _add_record(self, r: StepRecord) -> None:
-        self._density.add(r.obs, TrajectoryDensity.condition(r.perturbation_on, r.controller))
+        self._density.add(r.obs, TrajectoryDensity.condition(r.perturbation_on, r.controller),
+                          r.z)
         gains = np.asarray(r.gains, np.float64)
         ac = float(np.linalg.norm(r.ac))
         self._metrics.append([r.step, r.reward, r.latent_error, ac, r.angle_deg, *gains])

@@ -1,0 +1,85 @@
+"""The NumPy F of the hot path equals the torch F and its autograd gradient."""
+
+import pytest
+import torch
+
+from rwm_lab.agents.fit_world_model import LatentWorldModel, StateWorldModel
+from rwm_lab.fastmlp import FastDynamics
+from rwm_lab.world_model import WorldModel
+
+
+def _autograd(model, z, a, z_next):
+    a = a.clone().requires_grad_(True)
+    zhat = model.next(z, a)
+    (g,) = torch.autograd.grad(((zhat - z_next) ** 2).sum(), a)
+    return zhat.detach(), g
+
+
+def _randomise(model, gen):
+    with torch.no_grad():  # away from the zero-initialised heads, so every layer matters
+        for p in model.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen) * 0.3)
+
+
+@pytest.mark.parametrize("act", ["silu", "mish"])
+def test_tdmpc2_dynamics(act):
+    gen = torch.Generator().manual_seed(0)
+    model = WorldModel(24, 6, latent_dim=32, hidden_dim=64, enc_dim=64, act=act).eval()
+    _randomise(model, gen)
+    z = model.encode(torch.randn(24, generator=gen)).detach()
+    z_next = model.encode(torch.randn(24, generator=gen)).detach()
+    a = torch.rand(6, generator=gen) * 2 - 1
+    fast = model.fast_dynamics()
+    zhat, g = _autograd(model, z, a, z_next)
+    torch.testing.assert_close(fast.predict(z, a), zhat, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(fast.action_grad(z_next), g, rtol=1e-4, atol=1e-6)
+    assert g.abs().max() > 1e-3  # a real gradient, not two zeros agreeing
+
+
+def test_latent_and_whitened_state_models():
+    gen = torch.Generator().manual_seed(1)
+    latent = LatentWorldModel(20, 5, latent_dim=16, hidden_dim=32, enc_dim=32)
+    state = StateWorldModel(20, 5, hidden_dim=32)
+    for model in (latent, state):
+        _randomise(model, gen)
+    q, _ = torch.linalg.qr(torch.randn(20, 20, generator=gen))
+    scale = torch.rand(20, generator=gen) + 0.5
+    state.whiten.copy_(q @ torch.diag(scale) @ q.T)
+    state.unwhiten.copy_(q @ torch.diag(1 / scale) @ q.T)
+    for model in (latent, state):
+        z = model.encode(torch.randn(20, generator=gen)).detach()
+        z_next = model.encode(torch.randn(20, generator=gen)).detach()
+        a = torch.rand(5, generator=gen) * 2 - 1
+        fast = model.fast_dynamics()
+        zhat, g = _autograd(model, z, a, z_next)
+        torch.testing.assert_close(fast.predict(z, a), zhat, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(fast.action_grad(z_next), g, rtol=1e-4, atol=1e-5)
+
+
+def test_the_mirror_follows_in_place_weight_changes():
+    model = WorldModel(8, 2, latent_dim=16, hidden_dim=16, enc_dim=16).eval()
+    fast = model.fast_dynamics()
+    z, a = model.encode(torch.randn(8)).detach(), torch.zeros(2)
+    before = fast.predict(z, a).clone()
+    with torch.no_grad():
+        model._dynamics[0].weight.add_(torch.randn_like(model._dynamics[0].weight))  # a step
+    after = fast.predict(z, a)
+    torch.testing.assert_close(after, model.next(z, a).detach(), rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(before, after)
+
+
+def test_refuses_what_it_cannot_mirror():
+    with pytest.raises(ValueError, match="Tanh"):
+        FastDynamics(torch.nn.Sequential(_TanhLayer()), 2, 1)
+    model = WorldModel(8, 2, latent_dim=16, hidden_dim=16, enc_dim=16).to(torch.float64)
+    with pytest.raises(ValueError, match="float32"):
+        model.fast_dynamics()
+    with pytest.raises(RuntimeError, match="predict"):
+        WorldModel(8, 2, latent_dim=16, hidden_dim=16, enc_dim=16).fast_dynamics().action_grad(
+            torch.zeros(16))
+
+
+class _TanhLayer(torch.nn.Linear):
+    def __init__(self):
+        super().__init__(3, 2)
+        self.act = torch.nn.Tanh()
