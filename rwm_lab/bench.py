@@ -16,7 +16,7 @@ from rwm_lab.scene import load_scene
 PAPER = ["controller.hidden=[512, 512]", "controller.optimizer=adam", "controller.lr=3e-4",
          "controller.horizon=1", "controller.leak=0.0"]
 LEAKY = ["controller.hidden=[64, 64]", "controller.optimizer=sgd", "controller.lr=0.3",
-         "controller.leak=0.03"]
+         "controller.leak=0.01"]
 GENERIC = {
     "none": ("none", []),
     "rwm (paper: 2x512 Adam, H=1)": ("rwm", PAPER),
@@ -88,3 +88,38 @@ def run_bench(scenes: list[str], steps: int, repeats: int) -> dict[str, dict[str
         for name, sps in best.items():
             print(f"  {name:32s} {sps:9.1f} steps/s   {best['none'] / sps:5.2f}x the time of none")
     return results
+
+
+def update_times(repeats: int, updates: int = 20, batch: int = 128) -> dict[str, float]:
+    """ms per TD-MPC2 update of the walker's size (random data: the cost does not depend on
+    it), for fp32/bf16 x SiLU/Mish, measured in interleaved rounds (best round reported)."""
+    import dataclasses
+
+    import torch
+
+    from rwm_lab.agents.tdmpc2 import TDMPC2, TDMPC2Config
+
+    torch.set_num_threads(1)
+    gen = torch.Generator().manual_seed(0)
+    base = TDMPC2Config()
+    H = base.horizon
+    obs = torch.randn(H + 1, batch, 24, generator=gen)
+    action = torch.rand(H, batch, 6, generator=gen) * 2 - 1
+    reward = torch.rand(H, batch, 1, generator=gen)
+    learners = {f"{dtype} {act}": TDMPC2(24, 6, dataclasses.replace(base, dtype=dtype, act=act))
+                for dtype in ("fp32", "bf16") for act in ("silu", "mish")}
+    best = dict.fromkeys(learners, float("inf"))
+    for learner in learners.values():  # warm-up: first calls allocate
+        for _ in range(3):
+            learner.update(obs, action, reward)
+    for _ in range(repeats):
+        for name, learner in learners.items():
+            t = time.perf_counter()
+            for _ in range(updates):
+                learner.update(obs, action, reward)
+            best[name] = min(best[name], (time.perf_counter() - t) / updates * 1e3)
+    print(f"\nTD-MPC2 update, walker sizes, batch {batch}, horizon {H}, 1 thread "
+          f"(best of {repeats} interleaved rounds of {updates}):")
+    for name, ms in best.items():
+        print(f"  {name:12s} {ms:7.1f} ms per update")
+    return best

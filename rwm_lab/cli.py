@@ -126,6 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "humanoid-stand",
                    help="comma-separated scenes (walker-untrained: the walker wrapper with an "
                    "untrained network of the walker's sizes)")
+    p.add_argument("--update-times", action="store_true",
+                   help="instead: the walker's TD-MPC2 pre-training update (batch 128, horizon "
+                   "3) in fp32/bf16 with SiLU/Mish, ms per update")
 
     p = sub.add_parser("train", help="train an agent or world model (reproduces checkpoints)",
                        description="rwm-lab train walker | world-model SCENE | humanoid-walk "
@@ -270,8 +273,11 @@ def _experiment(args) -> int:
 
 
 def _bench(args) -> int:
-    from rwm_lab.bench import run_bench
+    from rwm_lab.bench import run_bench, update_times
 
+    if args.update_times:
+        update_times(args.repeats)
+        return 0
     run_bench([s.strip() for s in args.scenes.split(",")], args.steps, args.repeats)
     return 0
 

@@ -1,11 +1,12 @@
 """NumPy mirrors of small frozen networks for the per-step hot path.
 
 RWM needs, every agent step, `zhat = F(z, a0)` and `g = dL/da0` for one sample. Through torch
-that is a forward with a graph and an autograd backward: ~0.48 ms for the walker's F, almost all of
-it per-operator dispatch, not arithmetic. The same forward and vector-Jacobian product written in
-NumPy on the same weights (shared memory, no copy) costs ~0.12 ms (`rwm-lab bench`; the
-equivalence with autograd is a test). The mirror reads the torch parameters in place, so an agent
-that keeps training (the online baseline) is mirrored as it changes.
+that is a forward with a graph and an autograd backward of a few dozen tiny operators, each paying
+torch's per-operator dispatch, which costs more than the arithmetic at these sizes. The same
+forward and vector-Jacobian product written in NumPy on the same weights (shared memory, no copy)
+took RWM's overhead on the walker from 1.48x to ~1.1x the time of No Adaptation (`rwm-lab bench`,
+README "Speed"); that it equals autograd is a test. The mirror reads the torch parameters in
+place, so an agent that keeps training (the online baseline) is mirrored as it changes.
 """
 
 from __future__ import annotations

@@ -7,6 +7,8 @@ and one seed's reward trace) and the raw traces as `.npz`.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 from pathlib import Path
 
@@ -58,6 +60,29 @@ def condition_session(scene: Scene, condition: str, seed: int) -> Session:
     return Session(scene, controller=condition, seed=seed)
 
 
+def trace_digest(scene: Scene, condition: str, seed: int, steps: int) -> str:
+    """What a saved trace was made with: the scene's env, agent and perturbation, the
+    controller settings (not for `none`, which ignores them), the condition, seed and steps."""
+    parts = {k: dataclasses.asdict(getattr(scene, k)) for k in ("env", "agent", "perturbation")}
+    if condition != "none":
+        parts["controller"] = dataclasses.asdict(scene.controller)
+    parts["run"] = [condition, seed, steps]
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _load_trace(path: Path, digest: str) -> Trace | None:
+    """A saved trace, or None (with a note) when it was made with other settings."""
+    with np.load(path) as d:
+        saved = str(d["digest"]) if "digest" in d.files else None
+        trace = Trace(**{k: d[k] for k in d.files if k != "digest"})
+    if saved is None:
+        print(f"note: {path} predates trace fingerprints; reused as it is")
+    elif saved != digest:
+        print(f"note: {path} was made with other scene settings, seed or steps: not reused")
+        return None
+    return trace
+
+
 def pooled_table(per_seed: dict[int, dict[str, Trace]]) -> dict[str, dict]:
     """Normalise per cycle within each seed, then pool the cycles of all seeds."""
     from rwm_lab.metrics import median_ci
@@ -102,10 +127,12 @@ def run_step_protocol(scene: Scene, conditions: list[str], seeds: list[int], ste
         per_seed[seed] = {}
         for cond in conditions:
             saved = out_dir / f"{scene.name}-seed{seed}-{cond}.npz"
+            digest = trace_digest(scene, cond, seed, steps)
             if reuse != "no" and saved.exists():
-                with np.load(saved) as d:
-                    per_seed[seed][cond] = Trace(**{k: d[k] for k in d.files})
-                continue
+                trace = _load_trace(saved, digest)
+                if trace is not None:
+                    per_seed[seed][cond] = trace
+                    continue
             if reuse == "only":
                 continue
             session = condition_session(scene, cond, seed)
@@ -113,7 +140,7 @@ def run_step_protocol(scene: Scene, conditions: list[str], seeds: list[int], ste
             trace = Trace.collect_with_progress(session, steps, bar)
             bar.close()
             per_seed[seed][cond] = trace
-            np.savez(saved, **trace.__dict__)
+            np.savez(saved, digest=digest, **trace.__dict__)
     if unperturbed_steps:
         unperturbed_check(scene, conditions, seeds[0], unperturbed_steps, out_dir)
     if scene.perturbation.mode == "drift":

@@ -139,7 +139,9 @@ def test_base_action_batched_torch(env: DMCEnv, controller: lqr.LQRStandControll
 
 
 def test_deterministic(env: DMCEnv, controller: lqr.LQRStandController) -> None:
-    again = lqr.compute_standing_lqr(env)
+    n = round(env.control_dt / env.model.opt.timestep)  # computed afresh, past the cache
+    again = lqr._compute_standing_lqr(env, env.model, lqr.LQRWeights(), n)
+    assert again is not controller
     np.testing.assert_array_equal(again.q_ref, controller.q_ref)
     np.testing.assert_array_equal(again.K, controller.K)
 
