@@ -138,11 +138,13 @@ def build_controller(name: str, cfg: ControllerConfig, agent, seed: int) -> Cont
     if name == "none":
         return NoController(agent.action_dim)
     if name == "jacobian":
-        return JacobianController(agent.action_dim, cfg.eta, cfg.jacobian_mode, cfg.jacobian_leak)
+        return JacobianController(agent.action_dim, cfg.eta, cfg.jacobian_mode, cfg.jacobian_leak,
+                                  cfg.damping)
     if name == "rwm":
         return RWMController(agent.latent_dim, agent.action_dim, agent.next, cfg.hidden, cfg.lr,
                              cfg.optimizer, cfg.horizon, cfg.rho, cfg.leak, cfg.init_gain,
-                             cfg.update_every, seed=seed)
+                             cfg.update_every, seed=seed, precondition=cfg.precondition,
+                             damping=cfg.damping)
     raise ValueError(f"unknown controller {name!r}; accepted: {', '.join(CONTROLLERS)}")
 
 
@@ -298,7 +300,6 @@ class Session:
     def _predict(self, z, a0, z_next):
         """zhat = F(z, a0) and, when the controller needs them, g = dL/da0 and dF/da."""
         c = self.controller
-        grad = jac = None
         fast = self._fast_F
         if fast is not None and not c.needs_jacobian:  # one forward (+ one VJP), no autograd
             zhat = fast.predict(z, a0)
@@ -312,18 +313,17 @@ class Session:
                 zhat = self.agent.next(z, a0)
                 grad = 2.0 * (zhat - z_next) @ J if c.needs_grad else None
             return zhat, grad, J
-        if c.needs_grad:
-            a = a0.detach().requires_grad_(True)
-            with torch.enable_grad():
-                zhat = self.agent.next(z, a)
-                (grad,) = torch.autograd.grad(((zhat - z_next) ** 2).sum(), a)
-            zhat = zhat.detach()
-        else:  # the Jacobian law needs no graph
+        if c.needs_jacobian:  # g from the same Jacobian: 2 (zhat - z') J, no autograd
             with torch.no_grad():
-                zhat = self.agent.next(z, a0)
-        if c.needs_jacobian:
-            jac = fd_action_jacobian(self.agent.next, z, a0)
-        return zhat, grad, jac
+                zhat = fast.predict(z, a0) if fast is not None else self.agent.next(z, a0)
+                jac = fd_action_jacobian(self.agent.next, z, a0)
+                grad = 2.0 * (zhat - z_next) @ jac if c.needs_grad else None
+            return zhat, grad, jac
+        a = a0.detach().requires_grad_(True)  # g through a torch F
+        with torch.enable_grad():
+            zhat = self.agent.next(z, a)
+            (grad,) = torch.autograd.grad(((zhat - z_next) ** 2).sum(), a)
+        return zhat.detach(), grad, None
 
     def _record(self, obs, z, a0, ac, action, effective, pert: PerturbationState, zhat,
                 latent_error, reward, done, info, events) -> StepRecord:

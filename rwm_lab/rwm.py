@@ -113,7 +113,6 @@ class RWMController:
     """
 
     name = "rwm"
-    needs_jacobian = False
 
     def __init__(
         self,
@@ -129,6 +128,8 @@ class RWMController:
         init_gain: float = 1e-3,
         update_every: int = 1,
         seed: int = 0,
+        precondition: str = "none",
+        damping: float = 0.1,
     ):
         gen = torch.Generator().manual_seed(seed)
         self.net = controller_mlp(latent_dim, hidden, action_dim, init_gain, gen)
@@ -141,6 +142,10 @@ class RWMController:
         self.optimizer_name, self.lr = optimizer, lr
         self.horizon, self.rho, self.leak, self.update_every = horizon, rho, leak, update_every
         self.needs_grad = horizon == 1
+        if precondition not in ("none", "gauss-newton"):
+            raise ValueError(f"precondition={precondition!r}; accepted: 'none', 'gauss-newton'")
+        self.precondition, self.damping = precondition, damping
+        self.needs_jacobian = precondition == "gauss-newton"
         self._window: deque[Transition] = deque(maxlen=max(horizon, update_every))
         self._last: tuple[torch.Tensor, list[np.ndarray]] | None = None  # (z, activations)
         self._pending = 0
@@ -210,6 +215,8 @@ class RWMController:
         assert self._last is not None, "act() must precede update()"
         _, acts = self._last
         g = tr.grad.numpy()
+        if self.precondition == "gauss-newton":
+            g = gauss_newton(tr.jacobian.numpy(), g, self.damping)
         v = -g + (2.0 * self.leak) * acts[-1] if self.leak else -g
         if self.optimizer_name == "sgd":  # plain SGD: no optimiser object in the hot path
             self._manual_grads(acts, v, sgd_lr=self.lr)
@@ -253,13 +260,25 @@ class RWMController:
         self._pending = 0
 
 
+def gauss_newton(J: np.ndarray, g: np.ndarray, damping: float) -> np.ndarray:
+    """(J^T J + damping ||J||_2^2 I)^-1 g for J (D, A): the action step that would cancel the
+    error if F were linear, damped in the directions the actuators barely move."""
+    JtJ = J.T @ J
+    scale = float(np.linalg.eigvalsh(JtJ)[-1])
+    x = np.linalg.solve(JtJ + damping * max(scale, 1e-12) * np.eye(len(g), dtype=J.dtype), g)
+    return x.astype(J.dtype, copy=False)
+
+
 class JacobianController:
     """Theorem 1's law a_c = -eta (dF/da)^T e, with eta = eta_frac / ||dF/da||_2^2.
 
     The theorem needs eta < 1/L^2 (L bounds ||dF/da||); the bound is taken at each step from
     the current Jacobian. `integral` accumulates the law over steps, `a_c <- (1 - leak) a_c -
     eta J^T e` (a discrete gradient flow on ||e||^2 that cancels a persistent perturbation);
-    `proportional` applies it to the last error only (partial compensation, no memory).
+    `proportional` applies it to the last error only (partial compensation, no memory);
+    `gauss-newton` accumulates `-eta (J^T J + damping ||J||^2 I)^-1 J^T e` instead, which moves
+    every action direction at the same rate (the plain law corrects a direction in proportion to
+    its squared singular value, so weak actuators adapt slowly).
     """
 
     name = "jacobian"
@@ -267,8 +286,11 @@ class JacobianController:
     needs_jacobian = True
 
     def __init__(self, action_dim: int, eta: float = 0.5, mode: str = "integral",
-                 leak: float = 0.01):
-        self.eta_frac, self.mode, self.leak = eta, mode, leak
+                 leak: float = 0.01, damping: float = 0.1):
+        if mode not in ("integral", "proportional", "gauss-newton"):
+            raise ValueError(f"mode={mode!r}; accepted: 'integral', 'proportional', "
+                             "'gauss-newton'")
+        self.eta_frac, self.mode, self.leak, self.damping = eta, mode, leak, damping
         self.ac = torch.zeros(action_dim)
 
     def act(self, z: torch.Tensor) -> torch.Tensor:
@@ -276,9 +298,13 @@ class JacobianController:
 
     def update(self, tr: Transition) -> None:
         J = tr.jacobian
-        norm2 = float(torch.linalg.matrix_norm(J, ord=2)) ** 2
-        step = -(self.eta_frac / max(norm2, 1e-12)) * (J.T @ tr.error)
-        if self.mode == "integral":
+        if self.mode == "gauss-newton":
+            Jn, gte = J.numpy(), (J.T @ tr.error).numpy()
+            step = torch.from_numpy(-self.eta_frac * gauss_newton(Jn, gte, self.damping))
+        else:
+            norm2 = float(torch.linalg.matrix_norm(J, ord=2)) ** 2
+            step = -(self.eta_frac / max(norm2, 1e-12)) * (J.T @ tr.error)
+        if self.mode in ("integral", "gauss-newton"):
             self.ac = (1.0 - self.leak) * self.ac + step
         else:
             self.ac = step

@@ -118,10 +118,17 @@ class ControllerConfig:
     """RWM: Xavier gain of the last layer (near zero, so a_c starts at ~0)."""
     update_every: int = 1
     """RWM: update every N agent steps (on the last N transitions)."""
+    precondition: Literal["none", "gauss-newton"] = "none"
+    """RWM: 'gauss-newton' replaces g by (J^T J + damping ||J||^2 I)^-1 g, J = dF/da at the step
+    (every action direction then adapts at the same rate; costs a Jacobian per step); 'none' is
+    the paper's plain gradient. Needs horizon = 1 and update_every = 1."""
+    damping: float = 0.1
+    """Gauss-Newton (RWM and the Jacobian law): Levenberg damping, relative to ||J||^2."""
     eta: float = 0.5
     """Jacobian: step size as a fraction of Theorem 1's bound 1 / ||dF/da||^2 (must be < 1)."""
-    jacobian_mode: Literal["proportional", "integral"] = "integral"
-    """Jacobian: a_c = -eta J^T e from the last error only, or accumulated over steps."""
+    jacobian_mode: Literal["proportional", "integral", "gauss-newton"] = "integral"
+    """Jacobian: a_c = -eta J^T e from the last error only, or accumulated over steps; or
+    accumulated Gauss-Newton steps a_c <- (1 - leak) a_c - eta (J^T J + damping ||J||^2 I)^-1 J^T e."""
     jacobian_leak: float = 0.01
     """Jacobian (integral): fraction of a_c forgotten per step, keeps it bounded."""
 
@@ -136,6 +143,10 @@ class ControllerConfig:
         _at_least(self, "update_every", 1)
         _in_range(self, "eta", 1e-6, 0.999)
         _in_range(self, "jacobian_leak", 0.0, 1.0)
+        _positive(self, "damping")
+        if self.precondition != "none" and (self.horizon != 1 or self.update_every != 1):
+            raise ValueError(f"precondition={self.precondition!r} needs horizon = 1 and "
+                             f"update_every = 1, got {self.horizon} and {self.update_every}")
 
 
 @dataclass(frozen=True)

@@ -4,26 +4,28 @@ import numpy as np
 import pytest
 import torch
 
-from rwm_lab.rwm import JacobianController, RWMController, Transition
+from rwm_lab.rwm import JacobianController, RWMController, Transition, gauss_newton
 
 
-def linear_plant(seed: int = 0):
-    """A 2-D oscillator (the reference drive) plus a 2-D controlled state."""
+def linear_plant(seed: int = 0, weak: float | None = None):
+    """A 2-D oscillator (the reference drive) plus a 2-D controlled state; `weak`: the second
+    actuator moves the state only this much (an ill-conditioned dF/da)."""
     rng = np.random.default_rng(seed)
     th = 2 * np.pi / 50
     A = np.zeros((4, 4))
     A[:2, :2] = [[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]]
     A[2:, 2:] = 0.8 * np.eye(2)
     B = np.zeros((4, 2))
-    B[2:, :] = rng.normal(size=(2, 2)) * 0.5 + np.eye(2)
+    B[2:, :] = rng.normal(size=(2, 2)) * 0.5 + np.eye(2) if weak is None else np.diag([1, weak])
     K = np.concatenate([np.eye(2), -0.3 * np.eye(2)], axis=1)  # a0 = drive - feedback
     return (torch.tensor(A, dtype=torch.float32), torch.tensor(B, dtype=torch.float32),
             torch.tensor(K, dtype=torch.float32))
 
 
-def run_linear(controller, steps: int, flip: bool = False, gain: float = 0.5, seed: int = 0):
+def run_linear(controller, steps: int, flip: bool = False, gain: float = 0.5, seed: int = 0,
+               weak: float | None = None):
     """Latent error ||z' - F(z, a0)||^2 per step under gain G; `flip` inverts RWM's sign."""
-    A, B, K = linear_plant(seed)
+    A, B, K = linear_plant(seed, weak)
     F = lambda z, a: z @ A.T + a @ B.T
     z = torch.tensor([1.0, 0.0, 0.0, 0.0])
     errors = []
@@ -46,8 +48,8 @@ def start_end(errors: np.ndarray, n: int = 100) -> tuple[float, float]:
     return errors[:n].mean(), errors[-n:].mean()
 
 
-def make_rwm(horizon=1, optimizer="sgd", lr=0.3, hidden=(64, 64), **kw):
-    A, B, _ = linear_plant()
+def make_rwm(horizon=1, optimizer="sgd", lr=0.3, hidden=(64, 64), weak=None, **kw):
+    A, B, _ = linear_plant(weak=weak)
     F = lambda z, a: z @ A.T + a @ B.T
     return RWMController(4, 2, F, hidden=hidden, lr=lr, optimizer=optimizer, horizon=horizon,
                          seed=0, **kw)
@@ -78,7 +80,8 @@ def test_rwm_horizon_three_also_adapts():
     assert end < 0.1 * start, (start, end)
 
 
-@pytest.mark.parametrize("mode,bound", [("integral", 0.1), ("proportional", 0.3)])
+@pytest.mark.parametrize("mode,bound", [("integral", 0.1), ("proportional", 0.3),
+                                        ("gauss-newton", 0.1)])
 def test_jacobian_law_reduces_error(mode, bound):
     """Theorem 1's law: the integral form nearly cancels the gain, the proportional one only
     partly (it has no memory of the perturbation)."""
@@ -153,3 +156,30 @@ def test_finite_difference_jacobian_matches_autograd():
     z, a = torch.randn(5), torch.randn(2)
     exact = torch.autograd.functional.jacobian(lambda x: F(z, x), a)
     assert torch.allclose(fd_action_jacobian(F, z, a), exact, atol=1e-3)
+
+
+def test_gauss_newton_solves_the_damped_normal_equations():
+    rng = np.random.default_rng(0)
+    J, g = rng.normal(size=(6, 3)).astype(np.float32), rng.normal(size=3).astype(np.float32)
+    x = gauss_newton(J, g, 0.1)
+    s2 = np.linalg.norm(J, 2) ** 2
+    np.testing.assert_allclose((J.T @ J + 0.1 * s2 * np.eye(3)) @ x, g, rtol=1e-4, atol=1e-5)
+    assert x.dtype == np.float32
+
+
+def test_gauss_newton_adapts_the_weak_actuator_faster():
+    """dF/da with singular values 1 and 0.1: the plain gradient corrects the weak direction
+    ~100x more slowly; preconditioned, both directions adapt alike."""
+    steps = 1500
+    plain = run_linear(make_rwm(lr=0.3, weak=0.1), steps, weak=0.1)
+    gn = run_linear(make_rwm(lr=0.03, weak=0.1, precondition="gauss-newton", damping=0.01),
+                    steps, weak=0.1)
+    assert gn[-100:].mean() < 0.2 * plain[-100:].mean(), (plain[-100:].mean(), gn[-100:].mean())
+
+
+def test_gauss_newton_needs_one_step_windows():
+    from rwm_lab.scene import SceneError, load_scene
+
+    with pytest.raises(SceneError, match="horizon = 1"):
+        load_scene("walker-step", ["controller.precondition=gauss-newton",
+                                   "controller.horizon=3"])
