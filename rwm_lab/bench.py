@@ -14,7 +14,7 @@ from rwm_lab.loop import Session
 from rwm_lab.scene import load_scene
 
 PAPER = ["controller.hidden=[512, 512]", "controller.optimizer=adam", "controller.lr=3e-4",
-         "controller.horizon=1", "controller.leak=0.0"]
+         "controller.horizon=1", "controller.leak=0.0", "controller.precondition=none"]
 LEAKY = ["controller.hidden=[64, 64]", "controller.optimizer=sgd", "controller.lr=0.3",
          "controller.leak=0.01"]
 GENERIC = {
@@ -29,11 +29,12 @@ TRAINED_WALKER = {
     "rwm (paper: 2x512 Adam, H=1)": ("rwm", PAPER),
     "online TD-MPC2 (no planning)": ("online", []),
 }
-
-
+PLAIN = ["controller.precondition=none", "controller.lr=3e-5", "controller.leak=3.0"]
+"""The humanoid's rwm before Gauss-Newton: the plain gradient at its stable step (README)."""
 SCENE_CONTROLLER = {
     "none": ("none", []),
     "rwm (the scene's controller)": ("rwm", []),
+    "rwm (plain gradient, 2x64 SGD)": ("rwm", PLAIN),
     "rwm (paper: 2x512 Adam, H=1)": ("rwm", PAPER),
     "jacobian": ("jacobian", []),
 }

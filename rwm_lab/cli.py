@@ -116,6 +116,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out-dir", type=Path, default=RECORDINGS_DIR,
                    help="where the figure and summary go (default: recordings/)")
 
+    p = sub.add_parser("density", help="trajectory density unperturbed / perturbed / perturbed "
+                       "with adaptation (the paper's figure 4B)",
+                       description="Run No Adaptation and each controller on the scene's "
+                       "perturbation schedule (same seed) and histogram the scene's density "
+                       "axes: OFF steps of No Adaptation = unperturbed, ON steps = "
+                       "perturbed-<controller>. Writes a figure and a JSON summary with each "
+                       "condition's Bhattacharyya overlap with the unperturbed density.")
+    _add_scene_args(p, default=DEFAULT_SCENE)
+    p.add_argument("--controllers", default="rwm",
+                   help="comma-separated controllers besides none (default rwm)")
+    p.add_argument("--steps", type=_count(1), default=None,
+                   help="agent steps per controller (default: the scene's run.steps)")
+    p.add_argument("--out-dir", type=Path, default=RECORDINGS_DIR,
+                   help="where the figure and summary go (default: recordings/)")
+
     p = sub.add_parser("bench", help="measure agent steps per second per controller",
                        description="Agent steps/s for none vs rwm vs jacobian, side by side in "
                        "one run, with ratios to none.")
@@ -272,6 +287,20 @@ def _experiment(args) -> int:
     return 0
 
 
+def _density(args) -> int:
+    from rwm_lab.density_study import run_density
+
+    scene = _load(args)
+    seed = args.seed if args.seed is not None else scene.run.seed
+    try:
+        run_density(scene, [c.strip() for c in args.controllers.split(",") if c.strip()],
+                    args.steps or scene.run.steps, seed, args.out_dir)
+    except ValueError as exc:
+        print(f"rwm-lab: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def _bench(args) -> int:
     from rwm_lab.bench import run_bench, update_times
 
@@ -298,7 +327,8 @@ def _train(what: str, rest: list[str]) -> int:
     return importlib.import_module(modules[what]).cli(rest)
 
 
-COMMANDS = {"serve": _serve, "scenes": _scenes, "record": _record, "experiment": _experiment, "bench": _bench}
+COMMANDS = {"serve": _serve, "scenes": _scenes, "record": _record, "experiment": _experiment,
+            "density": _density, "bench": _bench}
 
 if __name__ == "__main__":
     sys.exit(main())

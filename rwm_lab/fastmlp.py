@@ -73,6 +73,25 @@ class _Layer:
             return s.reshape(-1), (h, xh, rstd, s)
         return h, (h, xh, rstd, None)
 
+    def tangent(self, T: np.ndarray, cache: tuple, cols: slice | None = None) -> np.ndarray:
+        """d out = (d out / d x) T for the k tangent columns of T (in, k): (out, k); with
+        `cols`, T is the identity's columns `cols` and is not formed."""
+        h, xh, rstd, s = cache
+        T = self.W[:, cols] if cols is not None else self.W @ T
+        if self.ln is not None:
+            T = rstd * (T - T.mean(axis=0) - xh[:, None] * (xh @ T) * self.inv_n)
+            T = T * self.ln[0][:, None]
+        if self.act == "silu":
+            return T * (s * (1.0 + h * (1.0 - s)))[:, None]
+        if self.act == "mish":
+            sig = 1.0 / (1.0 + np.exp(-h))
+            return T * (s + h * sig * (1.0 - s * s))[:, None]
+        if self.act == "simnorm":
+            Tg = T.reshape(-1, self.group, T.shape[1])
+            sg = s[:, :, None]
+            return (sg * (Tg - (Tg * sg).sum(axis=1, keepdims=True))).reshape(T.shape)
+        return T
+
     def backward(self, v: np.ndarray, cache: tuple, cols: slice | None) -> np.ndarray:
         """v . d out / d x (only the input columns `cols`, when given)."""
         h, xh, rstd, s = cache
@@ -105,6 +124,14 @@ class MLPMirror:
             x, cache = layer.forward(x)
             self._caches.append(cache)
         return x
+
+    def jacobian(self, cols: slice) -> np.ndarray:
+        """d out / d x[cols] at the last `forward` (forward mode: the k columns ride along):
+        (out, k)."""
+        T = self.layers[0].tangent(None, self._caches[0], cols)
+        for layer, cache in zip(self.layers[1:], self._caches[1:], strict=True):
+            T = layer.tangent(T, cache)
+        return T
 
     def vjp(self, v: np.ndarray, cols: slice | None = None) -> np.ndarray:
         """v . d out / d x at the last `forward`, restricted to the input columns `cols`."""
@@ -151,6 +178,16 @@ class FastDynamics:
         if self._w_out is not None:
             v = self._w_out @ v
         return torch.from_numpy(self.mlp.vjp(v, self._cols))
+
+
+    def action_jacobian(self) -> torch.Tensor:
+        """dF/da at the last `predict`: (D, A)."""
+        if self._zhat is None:
+            raise RuntimeError("predict() must precede action_jacobian()")
+        J = self.mlp.jacobian(self._cols)
+        if self._w_out is not None:
+            J = self._w_out.T @ J
+        return torch.from_numpy(np.ascontiguousarray(J))
 
 
 def fast_dynamics(agent) -> FastDynamics | None:

@@ -315,8 +315,12 @@ class Session:
             return zhat, grad, J
         if c.needs_jacobian:  # g from the same Jacobian: 2 (zhat - z') J, no autograd
             with torch.no_grad():
-                zhat = fast.predict(z, a0) if fast is not None else self.agent.next(z, a0)
-                jac = fd_action_jacobian(self.agent.next, z, a0)
+                if fast is not None:  # exact, forward mode in NumPy
+                    zhat = fast.predict(z, a0)
+                    jac = fast.action_jacobian()
+                else:
+                    zhat = self.agent.next(z, a0)
+                    jac = fd_action_jacobian(self.agent.next, z, a0)
                 grad = 2.0 * (zhat - z_next) @ jac if c.needs_grad else None
             return zhat, grad, jac
         a = a0.detach().requires_grad_(True)  # g through a torch F

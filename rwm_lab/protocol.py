@@ -19,7 +19,7 @@ from rwm_lab.loop import Session, load_checked_path
 from rwm_lab.scene import Scene
 
 PAPER = {"hidden": (512, 512), "optimizer": "adam", "lr": 3e-4, "horizon": 1, "leak": 0.0,
-         "update_every": 1, "init_gain": 1e-3}
+         "update_every": 1, "init_gain": 1e-3, "precondition": "none"}
 CONDITIONS = ("none", "rwm", "jacobian", "rwm-paper", "rwm-paper-h3", "online")
 
 

@@ -34,6 +34,8 @@ def test_tdmpc2_dynamics(act):
     torch.testing.assert_close(fast.predict(z, a), zhat, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(fast.action_grad(z_next), g, rtol=1e-4, atol=1e-6)
     assert g.abs().max() > 1e-3  # a real gradient, not two zeros agreeing
+    J = torch.func.jacrev(model.next, argnums=1)(z, a)
+    torch.testing.assert_close(fast.action_jacobian(), J, rtol=1e-4, atol=1e-6)
 
 
 def test_latent_and_whitened_state_models():
@@ -54,6 +56,8 @@ def test_latent_and_whitened_state_models():
         zhat, g = _autograd(model, z, a, z_next)
         torch.testing.assert_close(fast.predict(z, a), zhat, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(fast.action_grad(z_next), g, rtol=1e-4, atol=1e-5)
+        J = torch.func.jacrev(model.next, argnums=1)(z, a)
+        torch.testing.assert_close(fast.action_jacobian(), J, rtol=1e-4, atol=1e-5)
 
 
 def test_the_mirror_follows_in_place_weight_changes():

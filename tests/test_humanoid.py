@@ -146,3 +146,68 @@ def test_lqr_cache_matches_a_fresh_computation() -> None:
                                       round(env.control_dt / env.model.opt.timestep))
     np.testing.assert_array_equal(cached.K, fresh.K)
     assert lqr.compute_standing_lqr(env) is cached
+
+
+# ---- humanoid-walk: a SAC residual-LQR policy with its own world model ------------------------
+
+
+@pytest.fixture(scope="module")
+def walk_scene(tmp_path_factory) -> Path:
+    """humanoid-walk's scene file pointed at a smoke-trained residual policy and a tiny world
+    model fitted to it by the CLI."""
+    from rwm_lab.agents.train_humanoid_walk import cli as train_cli
+
+    tmp = tmp_path_factory.mktemp("walk")
+    policy, wm = tmp / "walk.safetensors", tmp / "walk-wm.safetensors"
+    assert train_cli(["--smoke", "--residual-lqr", "--steps", "120", "--out", str(tmp / "run"),
+                      "--export-to", str(policy)]) == 0  # fmt: skip
+    text = (Path(__file__).parent.parent / "scenes" / "humanoid-walk.toml").read_text()
+    text = text.replace('"checkpoints/humanoid-walk.safetensors"', json.dumps(str(policy)))
+    text = text.replace('"checkpoints/humanoid-walk-wm.safetensors"', json.dumps(str(wm)))
+    path = tmp / "humanoid-walk.toml"
+    path.write_text(text)
+    assert fwm.cli([str(path), *TINY]) == 0  # default output: the scene's agent.world_model
+    return path
+
+
+def test_walk_world_model_is_fitted_to_the_sac_policy(walk_scene) -> None:
+    scene = load_scene(walk_scene)
+    manifest = json.loads(scene.world_model_path().with_suffix(".json").read_text())
+    assert manifest["base_policy"]["kind"] == "sac" and manifest["agent_steps"] == 240
+    assert manifest["base_policy"]["residual_scale"] == 0.5
+    model, _ = fwm.load_world_model(scene.world_model_path())
+    assert model.feature_dim == 2 * 27 - 2 and model.action_dim == 21
+
+
+@pytest.mark.parametrize("controller", ["rwm", "jacobian"])
+def test_walk_scene_session_adapts_around_the_residual_policy(walk_scene, controller) -> None:
+    session = Session(load_scene(walk_scene, ["perturbation.offset_steps=0"]),  # ON at once
+                      controller=controller, seed=0)
+    assert session.agent.residual is not None and session._fast_F is not None
+    records = []
+    session.run(8, sinks=[records.append])
+    assert records[0].task["head_height"] > 1.4 and records[0].perturbation_on
+    assert records[-1].z.shape == (session.agent.latent_dim,)
+    assert np.all(np.isfinite([r.latent_error for r in records]))
+    assert np.abs(records[-1].ac).max() > 0
+    # a0 is pi0 = clip(LQR + scale * residual) on the observed state.
+    obs = records[-1].obs
+    r = session.agent.actor.mean_action(torch.from_numpy(obs[2:])).numpy()
+    np.testing.assert_allclose(records[-1].a0, session.agent.residual.action(obs, r),
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_walk_scene_validation_names_the_bad_agent_fields(walk_scene, tmp_path) -> None:
+    from rwm_lab.scene import SceneError
+
+    with pytest.raises(SceneError, match="kind='sac' needs checkpoint"):
+        load_scene("humanoid-walk", ["agent.world_model="])
+    with pytest.raises(SceneError, match="world_model='x.safetensors' with kind='lqr'"):
+        load_scene("humanoid-stand", ["agent.world_model='x.safetensors'"])
+    scene = load_scene(walk_scene)
+    missing = scene.replace("agent", world_model=str(tmp_path / "none.safetensors"))
+    with pytest.raises(CheckpointError, match="agent.world_model at an existing file"):
+        Session(missing, controller="none")
+    stand_policy = scene.replace("agent", checkpoint=load_scene("humanoid-stand").agent.checkpoint)
+    with pytest.raises(CheckpointError, match="SAC policy"):  # a world model, not a policy
+        Session(stand_policy, controller="none")

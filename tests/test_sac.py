@@ -8,8 +8,18 @@ import numpy as np
 import pytest
 import torch
 
-from rwm_lab.agents.sac import SAC, Actor, HumanoidWalkAgent, SACConfig, TwinQ
+from rwm_lab.agents.lqr import compute_standing_lqr
+from rwm_lab.agents.sac import (
+    SAC,
+    Actor,
+    HumanoidWalkAgent,
+    ResidualLQR,
+    ResidualLQREnv,
+    SACConfig,
+    TwinQ,
+)
 from rwm_lab.agents.train_humanoid_walk import Replay, action_cost, cli
+from rwm_lab.envs.dmc import DMCEnv
 
 
 @pytest.fixture(autouse=True)
@@ -62,6 +72,18 @@ def test_update_lowers_the_critic_loss_on_a_fixed_batch(dtype):
     assert set(first) >= {"critic_loss", "actor_loss", "alpha", "entropy", "q_mean"}
 
 
+def test_critic_warmup_update_leaves_the_policy_and_temperature_alone():
+    sac = SAC(5, 2, SACConfig(hidden_dim=16))
+    actor = {k: v.clone() for k, v in sac.actor.state_dict().items()}
+    alpha, target = sac.log_alpha.item(), sac.target_critic.weights[0].clone()
+    metrics = sac.update(*_batch(), actor=False)
+    assert set(metrics) == {"critic_loss", "q_mean"}
+    for k, v in sac.actor.state_dict().items():
+        torch.testing.assert_close(v, actor[k], rtol=0, atol=0)
+    assert sac.log_alpha.item() == alpha
+    assert not torch.equal(sac.target_critic.weights[0], target)  # the targets still track
+
+
 def test_terminal_transitions_are_not_bootstrapped():
     sac = SAC(5, 2, SACConfig(hidden_dim=16, lr=3e-3))
     obs, act, _, nxt, _ = _batch(32)
@@ -112,7 +134,14 @@ def test_trainer_smoke_resume_export_and_agent(tmp_path):
                 "learning_curve", "evaluation", "pi0_frac_abs_action_above_0.95"):  # fmt: skip
         assert key in manifest
     assert len(manifest["learning_curve"]) == 2
+    assert (tmp_path / "humanoid-walk-learning-curve.png").stat().st_size > 10_000
     assert {"mean_upright_frac", "mean_forward_speed"} <= set(manifest["evaluation"])
+
+    latest_dest = tmp_path / "latest.safetensors"  # the last checkpoint's weights, not the best
+    assert cli(["--export-only", "--out", str(run), "--export-to", str(latest_dest),
+                "--export-which", "latest"]) == 0  # fmt: skip
+    assert json.loads(latest_dest.with_suffix(".json").read_text())["which"] == "latest"
+    assert HumanoidWalkAgent.load(latest_dest).action_dim == 21
 
     agent = HumanoidWalkAgent.load(dest)
     assert agent.action_dim == 21 and agent.obs_dim == 67
@@ -124,3 +153,57 @@ def test_trainer_smoke_resume_export_and_agent(tmp_path):
     with pytest.raises(NotImplementedError, match="world_model"):
         agent.encode(obs)
     assert np.isfinite(SAC.from_checkpoint(dest).update(*_batch(8, 67, 21))["critic_loss"])
+
+
+def _state_env() -> DMCEnv:
+    return DMCEnv("humanoid", "walk", obs_mode="state")
+
+
+def test_residual_action_is_the_clipped_sum_of_lqr_and_the_scaled_residual():
+    env = _state_env()
+    lqr = compute_standing_lqr(env)
+    res = ResidualLQR(lqr, 0.5)
+    obs = env.reset(seed=0)
+    r = np.random.default_rng(0).uniform(-1, 1, 21)
+    np.testing.assert_allclose(res.action(obs, r), np.clip(lqr.act(obs) + 0.5 * r, -2, 2))
+    np.testing.assert_allclose(res.action(obs, np.zeros(21)), lqr.act(obs))
+    assert np.abs(res.action(obs, np.full(21, 1e3))).max() == 2.0  # clipped to the bound
+    np.testing.assert_array_equal(res.policy_obs(obs), obs[2:])  # no root x, y
+    with pytest.raises(ValueError, match="scale must be > 0"):
+        ResidualLQR(lqr, 0.0)
+
+
+def test_residual_env_executes_lqr_plus_residual():
+    wrapped, plain = ResidualLQREnv(_state_env(), ResidualLQR(compute_standing_lqr(_state_env()),
+                                                               0.5)), _state_env()
+    assert wrapped.obs_dim == plain.obs_dim - 2 == 53 and wrapped.action_dim == 21
+    obs, state = wrapped.reset(seed=1), plain.reset(seed=1)
+    np.testing.assert_array_equal(obs, state[2:])
+    r = np.full(21, 0.3)
+    nxt, *_ = wrapped.step(r)
+    expect, *_ = plain.step(wrapped.residual.action(state, r))
+    np.testing.assert_array_equal(nxt, expect[2:])
+    with pytest.raises(ValueError, match="obs_mode='state'"):
+        ResidualLQREnv(DMCEnv("humanoid", "walk"), wrapped.residual)
+
+
+def test_residual_trainer_exports_a_policy_the_agent_rebuilds(tmp_path):
+    run, dest = tmp_path / "run", tmp_path / "walk.safetensors"
+    assert cli(["--smoke", "--residual-lqr", "--residual-scale", "0.4", "--steps", "120",
+                "--pose-noise", "0.02", "--critic-warmup", "10", "--out", str(run),
+                "--export-to", str(dest)]) == 0  # fmt: skip
+    manifest = json.loads(dest.with_suffix(".json").read_text())
+    assert manifest["residual_lqr"] is True and manifest["residual_scale"] == 0.4
+    # The mean residual starts at 0: the untrained policy is the LQR stand, upright throughout.
+    assert manifest["learning_curve"][0]["mean_upright_frac"] == 1.0
+    with pytest.raises(ValueError, match="pass env="):
+        HumanoidWalkAgent.load(dest)
+    env = _state_env()
+    agent = HumanoidWalkAgent.load(dest, env=env)
+    assert agent.obs_dim == 55 and agent.residual.scale == 0.4
+    obs = env.reset(seed=2)
+    r = agent.actor.mean_action(torch.from_numpy(obs[2:])).numpy()
+    np.testing.assert_allclose(agent.base_action(torch.from_numpy(obs)).numpy(),
+                               agent.residual.action(obs, r), rtol=1e-6, atol=1e-6)
+    with pytest.raises(NotImplementedError, match="world_model"):
+        agent.fast_dynamics()

@@ -445,6 +445,9 @@ def parser() -> argparse.ArgumentParser:
         "(safetensors) and a manifest (.json) beside them.")
     p.add_argument("scene", metavar="SCENE",
                    help="scene name or .toml path (agent kind lqr or sac, state observations)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scene value, e.g. --set agent.checkpoint=runs/x.safetensors "
+                   "(repeatable; validated like the scene file)")
     p.add_argument("--steps", type=int, default=d.steps,
                    help=f"agent steps of rollouts (default {d.steps})")
     p.add_argument("--epochs", type=float, default=d.epochs,
@@ -496,7 +499,7 @@ def cli(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     try:
-        scene = load_scene(args.scene)
+        scene = load_scene(args.scene, args.overrides)
         levels = tuple(float(x) for x in args.noise_levels.split(","))
         corr = tuple(float(x) for x in args.noise_corr.split(","))
         cfg = FitConfig(latent=args.latent, steps=args.steps, epochs=args.epochs,

@@ -34,19 +34,21 @@ from rwm_lab.loop import Session
 from rwm_lab.metrics import binomial_ci
 from rwm_lab.scene import Scene, load_scene
 
+# The rwm-* settings are plain-gradient ones (the paper's update): precondition "none", whatever
+# the scene says.
 VARIANTS: dict[str, tuple[str, dict]] = {
     "none": ("none", {}),
     "rwm": ("rwm", {}),  # the scene's controller settings
     "jacobian": ("jacobian", {}),
     "jacobian-prop": ("jacobian", {"jacobian_mode": "proportional"}),
     "rwm-paper": ("rwm", {"hidden": (512, 512), "lr": 3e-4, "optimizer": "adam", "horizon": 1,
-                          "leak": 0.0}),
+                          "leak": 0.0, "precondition": "none"}),
     "rwm-paper-h3": ("rwm", {"hidden": (512, 512), "lr": 3e-4, "optimizer": "adam",
-                             "horizon": 3, "leak": 0.0}),
+                             "horizon": 3, "leak": 0.0, "precondition": "none"}),
     "rwm-adam-1e-3": ("rwm", {"hidden": (512, 512), "lr": 1e-3, "optimizer": "adam",
-                              "horizon": 1, "leak": 0.0}),
+                              "horizon": 1, "leak": 0.0, "precondition": "none"}),
     "rwm-sgd": ("rwm", {"hidden": (64, 64), "lr": 0.3, "optimizer": "sgd", "horizon": 1,
-                        "leak": 0.03}),
+                        "leak": 0.03, "precondition": "none"}),
 }
 
 

@@ -157,14 +157,15 @@ class SAC:
         a = self.actor.mean_action(o) if deterministic else self.actor.sample(o)[0]
         return a[0].cpu().numpy()
 
-    def update(self, obs, action, reward, next_obs, discount) -> dict[str, float]:
-        """One critic, actor and temperature step on (B, obs), (B, act), (B,), (B, obs), (B,).
+    def update(self, obs, action, reward, next_obs, discount, actor: bool = True) -> dict:
+        """One critic, actor and temperature step on (B, obs), (B, act), (B,), (B, obs), (B,);
+        with `actor=False` the critic's only (a warm-up: the policy stays as it is).
 
         `discount` is gamma for transitions that continue (time limits included) and 0 where
         the episode terminated, so a fall is not bootstrapped.
         """
         with self._autocast():
-            return self._update(obs, action, reward, next_obs, discount)
+            return self._update(obs, action, reward, next_obs, discount, actor)
 
     def _autocast(self):
         """bf16 autocast on the CPU when asked for, else nothing."""
@@ -172,7 +173,7 @@ class SAC:
             return torch.autocast("cpu", dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def _update(self, obs, action, reward, next_obs, discount) -> dict[str, float]:
+    def _update(self, obs, action, reward, next_obs, discount, actor: bool) -> dict:
         alpha = self.log_alpha.detach().exp()
         with torch.no_grad():
             next_a, next_logp = self.actor.sample(next_obs)
@@ -183,6 +184,9 @@ class SAC:
         self.critic_optim.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optim.step()
+        if not actor:
+            self._polyak()
+            return {"critic_loss": float(critic_loss.detach()), "q_mean": float(q.detach().mean())}
 
         self.critic.requires_grad_(False)  # the actor's gradient flows through Q's input only
         a, logp = self.actor.sample(obs)
@@ -198,9 +202,7 @@ class SAC:
         alpha_loss.backward()
         self.alpha_optim.step()
 
-        with torch.no_grad():
-            for p, tp in zip(self.critic.parameters(), self.target_critic.parameters()):
-                tp.lerp_(p, self.cfg.tau)
+        self._polyak()
         return {
             "critic_loss": float(critic_loss.detach()),
             "actor_loss": float(actor_loss.detach()),
@@ -208,6 +210,11 @@ class SAC:
             "entropy": float(-logp.detach().mean()),
             "q_mean": float(q.detach().mean()),
         }
+
+    @torch.no_grad()
+    def _polyak(self) -> None:
+        for p, tp in zip(self.critic.parameters(), self.target_critic.parameters()):
+            tp.lerp_(p, self.cfg.tau)
 
     def weights(self) -> dict[str, torch.Tensor]:
         """Actor, critics, targets and log(alpha), detached and contiguous."""

@@ -14,14 +14,15 @@ bounds (1, inf) and margin 1) on the forward centre-of-mass velocity v_x instead
 horizontal speed, so that pi0 walks along +x, and the last is paper appendix B's thresholded
 action cost. Evaluations run 500 agent steps (1000 env steps) without early termination with the
 mean action and report the true task return (no costs), the upright fraction (head above 1 m;
-the torso_upright > 0.9 fraction too) and the mean forward speed (centre-of-mass v_x).
+the torso_upright > 0.9 fraction too) and the mean forward speed (centre-of-mass v_x); an
+episode whose physics diverges counts as fallen and still for its remaining steps.
 
 `--residual-lqr`: pi0 = LQR stand + residual (`sac.ResidualLQR`): the env observes the state
 [qpos, qvel], the actor sees it without the root's x, y, and the executed action is
 clip(LQR(s) + residual_scale * a, -2, 2) with a the actor's action in [-1, 1] (the action cost
-above is on a). The LQR is computed from the env's model (`lqr.compute_standing_lqr`); the
-actor's mean output starts at zero, so pi0 starts as the LQR stand (with SAC's default output
-layer its mean residual fell within ~10 agent steps at the first evaluation).
+above is on a). The LQR is computed from the env's model (`lqr.compute_standing_lqr`). The
+actor's output layer starts at zero: the mean residual is 0, so pi0 starts as the LQR stand, and
+the exploration std is the same for every actuator (0.22 before tanh).
 
 Run folder (git-ignored, default `runs/humanoid-walk/`): `replay/chunk_N.npz` (append-only),
 `ckpt/step_N/` (learner + optimisers + RNG, replay tail, loop state; written to a temp folder
@@ -48,6 +49,7 @@ from tqdm import tqdm
 
 from rwm_lab.agents.lqr import FOOT_GEOMS, compute_standing_lqr, standing_pose
 from rwm_lab.agents.sac import SAC, ResidualLQR, ResidualLQREnv, SACConfig, read_safetensors
+from rwm_lab.envs import SimulationDiverged
 from rwm_lab.envs.dmc import DMCEnv
 
 UPRIGHT_HEAD_HEIGHT = 1.0
@@ -66,6 +68,9 @@ class TrainConfig:
     """Stop (checkpointed, resumable) after this much training wall time in all (0: no cap)."""
     seed_steps: int = 5_000
     """Uniform random agent steps in [-1, 1] before updates start."""
+    critic_warmup: int = 0
+    """Agent steps after `seed_steps` in which only the critics learn (the policy acts as it
+    started: with `residual_lqr`, the LQR stand plus exploration noise)."""
     batch_size: int = 256
     """Transitions per update."""
     updates_per_step: int = 1
@@ -94,11 +99,11 @@ class TrainConfig:
     """Standard deviation of the initial velocity noise."""
     residual_lqr: bool = False
     """pi0 = LQR stand + residual_scale * the actor's action, on the state obs (module doc)."""
-    residual_scale: float = 1.0
-    """The residual's largest contribution per actuator (half the bound). The LQR is stiff: a
-    0.3 rad hip error or 0.5 m/s of v_x asks for ~2.6 (saturated), so 0.3-0.5 would leave the
-    residual ~0.06 rad of hip swing; larger makes exploration fall (white noise of std 0.22,
-    SAC's initial one at this scale, topples the stand within 30-80 agent steps; 0.1 rarely)."""
+    residual_scale: float = 0.5
+    """The residual's largest contribution per actuator (a quarter of the bound). Larger makes
+    exploration fall: white noise of std 0.22 (SAC's initial std at scale 1) topples the stand
+    within 30-80 agent steps, 0.1 rarely. The LQR is stiff (a 0.3 rad hip error or 0.5 m/s of
+    v_x asks for ~2.6, saturated), so this leaves the residual little authority to walk."""
 
     def __post_init__(self):
         if self.residual_lqr and not self.residual_scale > 0:
@@ -235,13 +240,17 @@ class Replay:
 def evaluate(learner: SAC, env: DMCEnv, episodes: int, seed: int) -> dict:
     """Mean-action episodes of full length: task return, upright fraction, forward speed."""
     returns, upright, torso_up, speed, hspeed, first_fall, actions = [], [], [], [], [], [], []
+    diverged = []
     for i in range(episodes):
         obs, total, done, t = env.reset(seed=seed + i), 0.0, False, 0
         up, tu, vx, vh, fall = [], [], [], [], env.episode_steps
         while not done:
             a = learner.act(obs, deterministic=True)
             actions.append(a)
-            obs, r, done, _ = env.step(a)
+            try:
+                obs, r, done, _ = env.step(a)
+            except SimulationDiverged:  # fallen (LQR + residual can shake a body on the floor)
+                break
             phys = env.physics
             head, vel = phys.head_height(), phys.center_of_mass_velocity()
             up.append(head > UPRIGHT_HEAD_HEIGHT)
@@ -251,6 +260,10 @@ def evaluate(learner: SAC, env: DMCEnv, episodes: int, seed: int) -> dict:
             if head <= UPRIGHT_HEAD_HEIGHT and fall == env.episode_steps:
                 fall = t
             total, t = total + r, t + 1
+        rest = env.episode_steps - t  # after a divergence: fallen and still for the rest
+        diverged.append(rest > 0)
+        fall = min(fall, t)
+        up, tu, vx, vh = up + [False] * rest, tu + [False] * rest, vx + [0.0] * rest, vh + [0.0] * rest
         returns.append(total)
         upright.append(float(np.mean(up)))
         torso_up.append(float(np.mean(tu)))
@@ -268,6 +281,7 @@ def evaluate(learner: SAC, env: DMCEnv, episodes: int, seed: int) -> dict:
         "mean_forward_speed": float(np.mean(speed)),
         "horizontal_speed": hspeed,
         "first_fall_step": first_fall,
+        "diverged": diverged,
         "frac_above_0.5": float((acts > 0.5).mean()),
         "frac_above_0.95": float((acts > 0.95).mean()),
     }
@@ -315,10 +329,10 @@ def train(run: Path, cfg: TrainConfig, sac_cfg: SACConfig, resume: bool, command
     env = make_env(cfg, cfg.seed, cfg.fall_height)
     eval_env = make_env(cfg, cfg.seed + 10_000, 0.0)
     learner = SAC(env.obs_dim, env.action_dim, sac_cfg)
-    if cfg.residual_lqr:  # the mean residual starts at exactly 0: pi0 starts as the LQR stand
+    if cfg.residual_lqr:  # mean residual 0 (pi0 starts as the LQR stand), log-std mid-range
         with torch.no_grad():
-            learner.actor.net[-1].weight[: env.action_dim].zero_()
-            learner.actor.net[-1].bias[: env.action_dim].zero_()
+            learner.actor.net[-1].weight.zero_()
+            learner.actor.net[-1].bias.zero_()
     replay = Replay(cfg.steps + env.episode_steps, env.obs_dim, env.action_dim)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -354,7 +368,11 @@ def train(run: Path, cfg: TrainConfig, sac_cfg: SACConfig, resume: bool, command
                 a = rng.uniform(-1.0, 1.0, env.action_dim).astype(np.float32)
             else:
                 a = learner.act(obs, deterministic=False)
-            next_obs, r, done, info = env.step(a)
+            try:
+                next_obs, r, done, info = env.step(a)
+            except SimulationDiverged:  # a fall the physics could not integrate: no transition
+                fell = True
+                break
             fell = bool(info.get("fell", False))
             r_train = training_reward(env, a, cfg)
             replay.add(obs, a, r_train, next_obs, 0.0 if fell else gamma)
@@ -362,8 +380,9 @@ def train(run: Path, cfg: TrainConfig, sac_cfg: SACConfig, resume: bool, command
             ep_return, ep_train, ep_len = ep_return + r, ep_train + r_train, ep_len + 1
             if state["step"] >= cfg.seed_steps:
                 t0 = time.perf_counter()
+                actor = state["step"] >= cfg.seed_steps + cfg.critic_warmup
                 for _ in range(cfg.updates_per_step):
-                    metrics = learner.update(*replay.sample(rng, cfg.batch_size))
+                    metrics = learner.update(*replay.sample(rng, cfg.batch_size), actor=actor)
                 state["update_time_s"] += time.perf_counter() - t0
                 state["updates"] += cfg.updates_per_step
             state["step"] += 1
@@ -421,8 +440,11 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
                       SACConfig(**json.loads(meta["config"])))  # fmt: skip
         learner.load_weights(weights)
     else:
-        obs_dim, action_dim = lstate["weights"]["actor.net.0.weight"].shape[::-1]
-        learner = SAC(obs_dim, action_dim // 2, SACConfig(**state["sac_config"]))
+        w = lstate["weights"]
+        layers = sorted(int(k.split(".")[2]) for k in w if k.startswith("actor.net.") and k.endswith(".weight"))
+        obs_dim = w["actor.net.0.weight"].shape[1]
+        action_dim = w[f"actor.net.{layers[-1]}.weight"].shape[0] // 2  # mean and log-std
+        learner = SAC(obs_dim, action_dim, SACConfig(**state["sac_config"]))
         learner.load_state_dict(lstate)
         ev = state["evals"][-1] if state["evals"] else {}
     dest.parent.mkdir(parents=True, exist_ok=True)
@@ -433,6 +455,12 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
     agent_steps = int(ev.get("step", state["step"]))
     updates = max(state["updates"], 1)
     goal = ev.get("mean_upright_frac", 0) >= 0.999 and ev.get("mean_forward_speed", 0) >= 0.5
+    # The actor is first updated after the random steps and the critic warm-up.
+    trained = agent_steps > cfg.seed_steps + cfg.critic_warmup
+    untrained_note = "" if trained else (
+        "; the exported actor was never updated (pi0 = the LQR stand: zero residual)"
+        if cfg.residual_lqr else "; the exported actor was never updated"
+    )
     manifest = {
         "command": " ".join(state["command"]),
         "seed": state["train_config"]["seed"],
@@ -462,7 +490,9 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
             if goal
             else f"goal not reached: upright {ev.get('mean_upright_frac', 0):.1%} of the steps, "
             f"v_x {ev.get('mean_forward_speed', 0):.2f} m/s (exported by best eval return)"
+            + untrained_note
         ),
+        "actor_trained": trained,
         "reward_for_training": (
             f"{state['train_config']['alive_bonus']} * [head >= "
             f"{state['train_config']['fall_height']} m] + {state['train_config']['speed_weight']}"
@@ -484,7 +514,48 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
         "threads": torch.get_num_threads(),
     }
     _atomic_write_json(dest.with_suffix(".json"), manifest)
+    if manifest["learning_curve"]:
+        plot_learning_curve(manifest, learning_curve_path(dest))
     return manifest
+
+
+def learning_curve_path(dest: Path) -> Path:
+    """Where `export` puts the learning-curve figure: beside the weights."""
+    return dest.with_name(dest.stem + "-learning-curve.png")
+
+
+def plot_learning_curve(manifest: dict, path: Path) -> None:
+    """Evaluation return, upright fraction and forward speed vs agent steps (wall time on top)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curve = manifest["learning_curve"]
+    steps = np.array([e["step"] for e in curve], float)
+    wall_h = np.array([e["wall_time_s"] for e in curve], float) / 3600
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    series = (("mean_return", "evaluation return (500 agent steps)"),
+              ("mean_upright_frac", "upright fraction (head > 1 m)"),
+              ("mean_forward_speed", "forward speed (m/s)"))  # fmt: skip
+    for ax, (key, label) in zip(axes, series, strict=True):
+        ax.plot(steps / 1e3, [e[key] for e in curve], marker=".")
+        ax.set_xlabel("agent steps (thousands)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        if len(steps) < 2:  # one evaluation: no wall-time axis to interpolate
+            continue
+        top = ax.secondary_xaxis(
+            "top", functions=(lambda k: np.interp(k, steps / 1e3, wall_h),
+                              lambda h: np.interp(h, wall_h, steps / 1e3)))  # fmt: skip
+        top.set_xlabel("training wall time (h)")
+    axes[2].axhline(0.5, color="grey", ls="--", lw=1)  # the goal speed
+    kind = "LQR stand + SAC residual" if manifest.get("residual_lqr") else "SAC"
+    fig.suptitle(f"humanoid-walk, {kind}, seed {manifest['seed']} (exported: {manifest['which']} "
+                 f"at {manifest['agent_steps']} agent steps)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -508,6 +579,12 @@ def parser() -> argparse.ArgumentParser:
         help=f"stop after this much training wall time, resumes included ({d.max_wall_s}: no cap)",
     )
     p.add_argument("--seed-steps", type=int, default=d.seed_steps, help="random steps first")
+    p.add_argument(
+        "--critic-warmup",
+        type=int,
+        default=d.critic_warmup,
+        help="agent steps after the random ones in which only the critics learn",
+    )
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="transitions per update")
     p.add_argument(
         "--updates-per-step", type=int, default=d.updates_per_step, help="updates per agent step"

@@ -1,0 +1,115 @@
+"""`rwm-lab density SCENE`: the paper's figure 4B, trajectory density in three conditions.
+
+One run per controller on the scene's own perturbation schedule, the same seed: the steps with
+the perturbation OFF of the No Adaptation run give the `unperturbed` density, the steps with it
+ON of each run give `perturbed-<controller>`. The axes are the scene's (`run.density_pair` of the
+observation over `run.density_extent`, or with `run.density_axes = "latent-pca"` the first two
+principal components of the latent, fitted on the first steps of the first run). How well a
+condition keeps the unperturbed movement pattern is measured by the Bhattacharyya coefficient of
+the two occupancy histograms (1: the same distribution, 0: disjoint) and by the share of its steps
+that fall in bins the unperturbed run never visited.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from rwm_lab.loop import Session
+from rwm_lab.metrics import TrajectoryDensity
+from rwm_lab.scene import Scene
+
+
+def bhattacharyya(p: np.ndarray, q: np.ndarray) -> float:
+    """sum sqrt(p q) of two normalised histograms: 1 for equal ones, 0 for disjoint ones."""
+    return float(np.sqrt(p * q).sum())
+
+
+def collect(scene: Scene, controllers: list[str], steps: int, seed: int,
+            progress: bool = True) -> tuple[TrajectoryDensity, dict[str, dict]]:
+    """Run each controller `steps` agent steps on the scene's schedule; bin every step."""
+    # No Adaptation first: its OFF steps are the unperturbed reference (and fit the PCA).
+    controllers = ["none", *[c for c in controllers if c != "none"]]
+    density = TrajectoryDensity.from_config(scene.run)
+    runs: dict[str, dict] = {}
+    for controller in controllers:
+        session = Session(scene, controller=controller, seed=seed)
+        on_steps = falls = 0
+        for _ in tqdm(range(steps), desc=f"{scene.name} {controller}", unit="step",
+                      disable=not progress, mininterval=1.0):
+            r = session.step()
+            if r.perturbation_on:
+                density.add(r.obs, TrajectoryDensity.condition(True, controller), r.z)
+                on_steps += 1
+            elif controller == "none":
+                density.add(r.obs, "unperturbed", r.z)
+            falls += "fell" in r.events
+        runs[controller] = {"steps": steps, "on_steps": on_steps, "falls": falls,
+                            "messages": list(session.messages)}
+    if density._pending:  # fewer steps than the PCA needs: fit on what there is
+        density._fit_pca()
+    return density, runs
+
+
+def summarise(density: TrajectoryDensity, runs: dict[str, dict]) -> dict:
+    ref = density.normalised("unperturbed")
+    out = {"axes": density.axis_labels(), "extent": list(density.extent), "conditions": {}}
+    for cond in sorted(density.counts, key=lambda c: c != "unperturbed"):
+        p = density.normalised(cond)
+        out["conditions"][cond] = {
+            "steps": int(density.counts[cond].sum()),
+            "bhattacharyya_vs_unperturbed": bhattacharyya(p, ref),
+            "share_outside_unperturbed_support": float(p[ref == 0].sum()),
+        }
+    out["runs"] = runs
+    return out
+
+
+def plot(density: TrajectoryDensity, summary: dict, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    conds = sorted(density.counts, key=lambda c: c != "unperturbed")  # the reference first
+    fig, axes = plt.subplots(1, len(conds), figsize=(4.2 * len(conds), 4.0), squeeze=False)
+    x0, x1, y0, y1 = density.extent
+    xlabel, ylabel = density.axis_labels()
+    vmax = max(float(density.normalised(c).max()) for c in conds)
+    for ax, cond in zip(axes[0], conds, strict=True):
+        s = summary["conditions"][cond]
+        ax.imshow(np.sqrt(density.normalised(cond)), extent=(x0, x1, y0, y1), aspect="auto",
+                  cmap="magma", vmin=0.0, vmax=np.sqrt(vmax))
+        label = f"{cond}\n{s['steps']} steps"
+        if cond != "unperturbed":
+            label += f", overlap {s['bhattacharyya_vs_unperturbed']:.2f}"
+        ax.set_title(label, fontsize=10)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+    fig.suptitle(f"{title} (colour: sqrt of occupancy)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_density(scene: Scene, controllers: list[str], steps: int, seed: int,
+                out_dir: Path) -> dict:
+    density, runs = collect(scene, controllers, steps, seed)
+    if "unperturbed" not in density.counts or len(density.counts) < 2:
+        raise ValueError(f"scene {scene.name!r}: {steps} steps held no OFF or no ON period of the "
+                         "perturbation; raise --steps or use a scene with a step schedule")
+    summary = {"scene": scene.name, "seed": seed, **summarise(density, runs)}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    png = out_dir / f"{scene.name}-density.png"
+    plot(density, summary, png, f"{scene.name}, seed {seed}")
+    (out_dir / f"{scene.name}-density.json").write_text(json.dumps(summary, indent=2))
+    print(f"\n{scene.name}: trajectory density, axes {summary['axes'][0]} x {summary['axes'][1]}")
+    for cond, s in summary["conditions"].items():
+        print(f"  {cond:24s} {s['steps']:7d} steps   overlap with unperturbed "
+              f"{s['bhattacharyya_vs_unperturbed']:.3f}   outside its support "
+              f"{s['share_outside_unperturbed_support']:.3f}")
+    print(f"figure: {png}")
+    return summary
