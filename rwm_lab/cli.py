@@ -138,7 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=_count(1), default=3,
                    help="interleaved repeats per controller (the best is reported)")
     p.add_argument("--scenes", default="pointmass-aftereffect,walker-untrained,walker-step,"
-                   "humanoid-stand",
+                   "humanoid-stand,humanoid-walk",
                    help="comma-separated scenes (walker-untrained: the walker wrapper with an "
                    "untrained network of the walker's sizes)")
     p.add_argument("--update-times", action="store_true",

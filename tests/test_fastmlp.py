@@ -87,3 +87,24 @@ class _TanhLayer(torch.nn.Linear):
     def __init__(self):
         super().__init__(3, 2)
         self.act = torch.nn.Tanh()
+
+
+def test_numpy_blas_runs_one_thread_and_threads_do_not_change_the_jacobian():
+    import numpy as np
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    import rwm_lab  # noqa: F401  (sets the limit)
+
+    blas = [i for i in threadpool_info() if i["user_api"] == "blas"]
+    assert blas and all(i["num_threads"] == 1 for i in blas)
+    gen = torch.Generator().manual_seed(2)
+    model = StateWorldModel(60, 21, hidden_dim=256)  # the humanoid's sizes
+    _randomise(model, gen)
+    z, a = model.encode(torch.randn(60, generator=gen)).detach(), torch.rand(21, generator=gen)
+    fast = model.fast_dynamics()
+    fast.predict(z, a)
+    one = fast.action_jacobian().numpy().copy()
+    with threadpool_limits(2, user_api="blas"):
+        fast.predict(z, a)
+        two = fast.action_jacobian().numpy()
+    np.testing.assert_array_equal(one, two)
