@@ -14,7 +14,7 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-from threadpoolctl import threadpool_limits  # noqa: E402
+from threadpoolctl import threadpool_limits
 
 threadpool_limits(1, user_api="blas")
 
