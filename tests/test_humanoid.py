@@ -64,8 +64,10 @@ def test_lqr_agent_through_the_session_records_head_height(checkpoints, controll
     assert records[0].perturbation_on and records[0].gains.max() < 0.71  # the default: weakened
     assert records[-1].z.shape == (session.agent.latent_dim,)
     assert np.all(np.isfinite([r.latent_error for r in records]))
-    if controller != "none":
-        assert np.abs(records[-1].ac).max() > 0
+    if controller != "none":  # it acts (a tiny F can make it diverge: then it is reset, said)
+        assert max(np.abs(r.ac).max() for r in records) > 0
+        resets = sum("controller_reset" in r.events for r in records)
+        assert resets == sum("non-finite" in m for m in session.messages)
 
 
 def test_learned_latent_agent_runs(checkpoints) -> None:
