@@ -83,6 +83,9 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+UPRIGHT_HEAD_HEIGHT = 1.0
+"""A step counts as upright while the head is above this (m), as in the walk trainer's eval."""
+
 STUDY_KEYS = ("grad_clip",)
 """Variant keys the study applies itself (proposals for rwm.py, emulated here): `grad_clip`
 scales RWM's g = dL/da0 down to at most this norm before the controller's update."""
@@ -126,7 +129,9 @@ def run_episode(scene: Scene, controller: str, seed: int,
     if grad_clip > 0:
         _clip_grad(session, grad_clip)
     steps = session.env.episode_steps
-    rewards, heights, errors, ac_norms, on = [], [], [], [], []
+    rewards, heights, errors, ac_norms, on, vx = [], [], [], [], [], []
+    physics = getattr(session.env, "physics", None)
+    com_velocity = getattr(physics, "center_of_mass_velocity", None)  # the humanoid's
     t0 = time.perf_counter()
     events: tuple[str, ...] = ()
     while True:
@@ -136,6 +141,7 @@ def run_episode(scene: Scene, controller: str, seed: int,
         errors.append(r.latent_error)
         ac_norms.append(float(np.linalg.norm(r.ac)))
         on.append(r.perturbation_on)
+        vx.append(float(com_velocity()[0]) if com_velocity is not None else np.nan)
         if r.done or len(rewards) >= steps:
             events = r.events
             fell = bool(r.task.get("fell", False)) or "diverged" in events
@@ -154,6 +160,9 @@ def run_episode(scene: Scene, controller: str, seed: int,
                                if i < n],
         "head_height_per10": [float(np.nanmean(heights[i: i + 10])) for i in range(0, 100, 10)
                               if i < n],
+        # Over the whole episode length: after a fall, not upright and not moving.
+        "upright_frac": float(np.sum(np.asarray(heights) > UPRIGHT_HEAD_HEIGHT)) / steps,
+        "forward_speed": float(np.nansum(vx)) / steps,
         "ac_norm_mean": float(np.mean(ac_norms)),
         "ac_norm_max": float(np.max(ac_norms)),
         "gains": [float(g) for g in session.perturbation.state(0).gains],
@@ -171,6 +180,8 @@ def summarise(episodes: list[dict]) -> dict:
         "fall_step_median": float(np.median(fall_steps)) if fall_steps else None,
         "fall_steps": fall_steps,
         "latent_error": float(np.mean([e["latent_error"] for e in episodes])),
+        "upright_frac": float(np.mean([e["upright_frac"] for e in episodes])),
+        "forward_speed": float(np.mean([e["forward_speed"] for e in episodes])),
         "ac_norm_max": float(np.max([e["ac_norm_max"] for e in episodes])),
         "steps_per_s": float(np.mean([e["steps_per_s"] for e in episodes])),
     }
@@ -203,6 +214,7 @@ def cmd_episodes(args) -> int:
         lo, hi = summary["fall_ci95"]
         print(f"{label:40s} falls {summary['falls']:2d}/{summary['episodes']} "
               f"[{lo:.2f}, {hi:.2f}]  reward/step {summary['reward_per_step']:.3f}  "
+              f"upright {summary['upright_frac']:.3f}  v_x {summary['forward_speed']:.3f} m/s  "
               f"median fall step {summary['fall_step_median']}  latent err "
               f"{summary['latent_error']:.4g}  max|ac| {summary['ac_norm_max']:.2f}  "
               f"{summary['steps_per_s']:.0f} steps/s", flush=True)
