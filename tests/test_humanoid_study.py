@@ -24,7 +24,7 @@ def test_the_lqr_stands_unperturbed_and_falls_with_dead_actuators():
 def test_variants_and_seeds_parse():
     assert parse_seeds("0-2,7") == [0, 1, 2, 7]
     label, controller, fields = parse_variant('rwm[precondition="none";lr=3e-5]')
-    assert controller == "rwm" and fields == {"precondition": "none", "lr": 3e-5}
+    assert label.startswith("rwm[") and controller == "rwm" and fields == {"precondition": "none", "lr": 3e-5}
     assert parse_variant("rwm-paper")[2]["precondition"] == "none"  # the paper's plain gradient
     with pytest.raises(ValueError, match="unknown variant"):
         parse_variant("bogus")
