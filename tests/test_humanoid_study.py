@@ -16,6 +16,7 @@ def test_the_lqr_stands_unperturbed_and_falls_with_dead_actuators():
     assert limp["fell"] and limp["steps"] < 200
     # After the fall the episode counts as not upright for the rest of its length.
     assert limp["upright_frac"] < limp["steps"] / 500
+    assert limp["forward_speed"] != 0.0  # the centre of mass moves as it falls: measured
     summary = summarise([stand, limp])
     assert summary["falls"] == 1 and summary["upright_frac"] == pytest.approx(
         (1.0 + limp["upright_frac"]) / 2)
