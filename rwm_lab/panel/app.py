@@ -569,7 +569,10 @@ class LabApp:
             pos = np.asarray(r.task["position"], np.float64)
             self._pos.append(pos)
             self._pred.append(np.asarray(r.zhat[:2], np.float64))
-        if r.reach is not None:
+        # A frame at max speed holds many steps: reaches that end after the demo's schedule
+        # (in the frame that finishes it) are not the demo's.
+        past_demo = self._demo_end is not None and r.step >= self._demo_end
+        if r.reach is not None and not past_demo:
             self._reaches.append([r.reach.index, r.reach.directional_error_deg, r.angle_deg])
             self._reach_phases.append(reach_phase(r))
 
