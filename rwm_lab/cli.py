@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scene_args(p, default=DEFAULT_SCENE)
     p.add_argument("--controllers", default=None,
                    help="comma-separated conditions to compare: none, rwm, jacobian, "
-                   "rwm-paper (2x512, Adam 3e-4, H=1, no leak), rwm-paper-h3, online (TD-MPC2 "
+                   "rwm-paper (2x512, Adam 3e-4, H=1, no leak, plain gradient), rwm-paper-h3, online (TD-MPC2 "
                    "keeps training; dm_control scenes with a TD-MPC2 agent). Default: "
                    "rwm,none,jacobian (point mass) or none,rwm,rwm-paper,online")
     p.add_argument("--steps", type=_count(1), default=None,
