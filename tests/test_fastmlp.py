@@ -21,21 +21,27 @@ def _randomise(model, gen):
             p.copy_(torch.randn(p.shape, generator=gen) * 0.3)
 
 
+def _check_against_autograd(model, gen, obs_dim: int, action_dim: int, atol: float) -> None:
+    """The NumPy F's prediction, gradient and Jacobian equal torch's at a random point."""
+    z = model.encode(torch.randn(obs_dim, generator=gen)).detach()
+    z_next = model.encode(torch.randn(obs_dim, generator=gen)).detach()
+    a = torch.rand(action_dim, generator=gen) * 2 - 1
+    fast = model.fast_dynamics()
+    zhat, g = _autograd(model, z, a, z_next)
+    torch.testing.assert_close(fast.predict(z, a), zhat, rtol=1e-5, atol=atol)
+    torch.testing.assert_close(fast.action_grad(z_next), g, rtol=1e-4, atol=atol)
+    assert g.abs().max() > 1e-3  # a real gradient, not two zeros agreeing
+    J = torch.func.jacrev(model.next, argnums=1)(z, a)
+    torch.testing.assert_close(fast.action_jacobian(), J, rtol=1e-4, atol=atol)
+    assert J.abs().max() > 1e-3
+
+
 @pytest.mark.parametrize("act", ["silu", "mish"])
 def test_tdmpc2_dynamics(act):
     gen = torch.Generator().manual_seed(0)
     model = WorldModel(24, 6, latent_dim=32, hidden_dim=64, enc_dim=64, act=act).eval()
     _randomise(model, gen)
-    z = model.encode(torch.randn(24, generator=gen)).detach()
-    z_next = model.encode(torch.randn(24, generator=gen)).detach()
-    a = torch.rand(6, generator=gen) * 2 - 1
-    fast = model.fast_dynamics()
-    zhat, g = _autograd(model, z, a, z_next)
-    torch.testing.assert_close(fast.predict(z, a), zhat, rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(fast.action_grad(z_next), g, rtol=1e-4, atol=1e-6)
-    assert g.abs().max() > 1e-3  # a real gradient, not two zeros agreeing
-    J = torch.func.jacrev(model.next, argnums=1)(z, a)
-    torch.testing.assert_close(fast.action_jacobian(), J, rtol=1e-4, atol=1e-6)
+    _check_against_autograd(model, gen, 24, 6, atol=1e-6)
 
 
 def test_latent_and_whitened_state_models():
@@ -49,15 +55,7 @@ def test_latent_and_whitened_state_models():
     state.whiten.copy_(q @ torch.diag(scale) @ q.T)
     state.unwhiten.copy_(q @ torch.diag(1 / scale) @ q.T)
     for model in (latent, state):
-        z = model.encode(torch.randn(20, generator=gen)).detach()
-        z_next = model.encode(torch.randn(20, generator=gen)).detach()
-        a = torch.rand(5, generator=gen) * 2 - 1
-        fast = model.fast_dynamics()
-        zhat, g = _autograd(model, z, a, z_next)
-        torch.testing.assert_close(fast.predict(z, a), zhat, rtol=1e-5, atol=1e-5)
-        torch.testing.assert_close(fast.action_grad(z_next), g, rtol=1e-4, atol=1e-5)
-        J = torch.func.jacrev(model.next, argnums=1)(z, a)
-        torch.testing.assert_close(fast.action_jacobian(), J, rtol=1e-4, atol=1e-5)
+        _check_against_autograd(model, gen, 20, 5, atol=1e-5)
 
 
 def test_the_mirror_follows_in_place_weight_changes():
