@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from rwm_lab.loop import Session
+from rwm_lab.loop import CONTROLLERS, Session
 from rwm_lab.metrics import TrajectoryDensity
 from rwm_lab.scene import Scene
 
@@ -31,6 +31,9 @@ def bhattacharyya(p: np.ndarray, q: np.ndarray) -> float:
 def collect(scene: Scene, controllers: list[str], steps: int, seed: int,
             progress: bool = True) -> tuple[TrajectoryDensity, dict[str, dict]]:
     """Run each controller `steps` agent steps on the scene's schedule; bin every step."""
+    unknown = [c for c in controllers if c not in CONTROLLERS]
+    if unknown:  # before any run: refused at once, not after No Adaptation's
+        raise ValueError(f"unknown controller {unknown[0]!r}; accepted: {', '.join(CONTROLLERS)}")
     # No Adaptation first: its OFF steps are the unperturbed reference (and fit the PCA).
     controllers = ["none", *[c for c in controllers if c != "none"]]
     density = TrajectoryDensity.from_config(scene.run)
@@ -49,8 +52,7 @@ def collect(scene: Scene, controllers: list[str], steps: int, seed: int,
             falls += "fell" in r.events
         runs[controller] = {"steps": steps, "on_steps": on_steps, "falls": falls,
                             "messages": list(session.messages)}
-    if density._pending:  # fewer steps than the PCA needs: fit on what there is
-        density._fit_pca()
+    density.finish()  # fewer steps than the PCA needs: fit on what there is
     return density, runs
 
 

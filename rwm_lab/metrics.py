@@ -140,6 +140,11 @@ class TrajectoryDensity:
         x, y = self._basis @ (np.asarray(z, np.float64) - self._mean)
         self._bin(x, y, condition)
 
+    def finish(self) -> None:
+        """Bin what is still waiting for the PCA (a run shorter than `pca_steps`)."""
+        if self._pending:
+            self._fit_pca()
+
     def _fit_pca(self) -> None:
         Z = np.stack([z for z, _ in self._pending])
         self._mean = Z.mean(axis=0)

@@ -47,3 +47,9 @@ def test_density_cli_writes_figure_and_summary_and_refuses_a_run_without_on_step
     assert main(["density", "pointmass-aftereffect", *sets, "--steps", "200", "--out-dir",
                  str(tmp_path / "short")]) == 2  # fmt: skip
     assert "no OFF or no ON period" in capsys.readouterr().err
+
+
+def test_density_refuses_an_unknown_controller_before_running():
+    scene = load_scene("pointmass-aftereffect", SHORT)
+    with pytest.raises(ValueError, match="unknown controller 'online'; accepted: none, rwm"):
+        collect(scene, ["rwm", "online"], 900, seed=0, progress=False)

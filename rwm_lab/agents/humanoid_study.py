@@ -162,7 +162,7 @@ def run_episode(scene: Scene, controller: str, seed: int,
                               if i < n],
         # Over the whole episode length: after a fall, not upright and not moving.
         "upright_frac": float(np.sum(np.asarray(heights) > UPRIGHT_HEAD_HEIGHT)) / steps,
-        "forward_speed": float(np.nansum(vx)) / steps,
+        "forward_speed": float(np.sum(vx)) / steps,  # NaN where the body has no CoM velocity
         "ac_norm_mean": float(np.mean(ac_norms)),
         "ac_norm_max": float(np.max(ac_norms)),
         "gains": [float(g) for g in session.perturbation.state(0).gains],
