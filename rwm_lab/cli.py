@@ -10,7 +10,8 @@ import threading
 import time
 from pathlib import Path
 
-from rwm_lab.scene import PROJECT_DIR, SceneError, available_scenes, load_scene
+from rwm_lab.config.scene import PROJECT_DIR, SceneError, available_scenes, load_scene
+from rwm_lab.sim.conditions import CONDITIONS
 
 DEFAULT_SCENE = "pointmass-aftereffect"
 
@@ -98,10 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "intervals, a per-cycle figure and a JSON summary.")
     _add_scene_args(p, default=DEFAULT_SCENE)
     p.add_argument("--controllers", default=None,
-                   help="comma-separated conditions to compare: none, rwm, jacobian, "
-                   "rwm-paper (2x512, Adam 3e-4, H=1, no leak, plain gradient), rwm-paper-h3, online (TD-MPC2 "
-                   "keeps training; dm_control scenes with a TD-MPC2 agent). Default: "
-                   "rwm,none,jacobian (point mass) or none,rwm,rwm-paper,online")
+                   help="comma-separated conditions to compare: "
+                   + "; ".join(f"{n} ({c.help})" for n, c in CONDITIONS.items())
+                   + ". Default: rwm,none,jacobian (point mass) or none,rwm,rwm-paper,online")
     p.add_argument("--steps", type=_count(1), default=None,
                    help="agent steps per condition (default: the scene's run.steps)")
     p.add_argument("--reuse", choices=("no", "yes", "only"), default="no",
@@ -154,6 +154,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from rwm_lab.config.process import configure_process
+
+    configure_process()
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) >= 2 and argv[0] == "train" and argv[1] in TRAINERS:  # trainers own their options
         return _train(argv[1], argv[2:])
@@ -191,10 +194,10 @@ def _load(args):
 
 
 def _record(args) -> int:
-    from tqdm import tqdm
-
-    from rwm_lab.loop import Session
-    from rwm_lab.record import RerunRecorder
+    from rwm_lab.sim.run import run
+    from rwm_lab.sim.session import Session
+    from rwm_lab.sinks.progress import ProgressBar
+    from rwm_lab.sinks.record import RerunRecorder
 
     scene = _load(args)
     session = Session(scene, controller=args.controller, perturbation=args.perturbation,
@@ -203,9 +206,9 @@ def _record(args) -> int:
     out = args.out or RECORDINGS_DIR / f"{scene.name}-{time.strftime('%Y%m%d-%H%M%S')}.rrd"
     recorder = RerunRecorder(out, session.scene, session.env.actuator_names)
     reaches = _ReachFigureSink() if scene.env.kind == "pointmass" else None
-    sinks = [recorder] + ([reaches] if reaches else [])
-    bar = tqdm(total=steps, unit="step", disable=args.no_progress, mininterval=0.5)
-    done, stop = 0, []
+    bar = ProgressBar(steps, disable=args.no_progress)
+    sinks = [recorder, *([reaches] if reaches else []), bar]
+    stop: list[int] = []
 
     def on_sigint(signum, frame):  # stop between steps, so every written step is whole
         if stop:  # a second Ctrl-C: stop now
@@ -214,17 +217,12 @@ def _record(args) -> int:
 
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
+    done = 0
     try:
-        for _ in range(steps):
-            if stop:
-                break
-            record = session.step()
-            for sink in sinks:
-                sink(record)
-            done += 1
-            bar.update(1)
+        done = run(session, steps, sinks, stop=lambda: bool(stop))
     except KeyboardInterrupt:
         stop.append(signal.SIGINT)
+        done = recorder.steps_seen
     finally:
         if main_thread:
             signal.signal(signal.SIGINT, previous)
@@ -244,7 +242,7 @@ def _record(args) -> int:
 
 class _ReachFigureSink:
     def __init__(self):
-        from rwm_lab.aftereffect import ReachCollector
+        from rwm_lab.sinks.reaches import ReachCollector
 
         self.collector = ReachCollector()
 
@@ -252,17 +250,17 @@ class _ReachFigureSink:
         self.collector(record)
 
     def write(self, path: Path, controller: str, title: str) -> None:
-        from rwm_lab.aftereffect import plot_learning_curves
+        from rwm_lab.studies.aftereffect import plot_learning_curves
 
         plot_learning_curves([self.collector.series(controller)], path, title)
 
 
 def _experiment(args) -> int:
-    from rwm_lab.aftereffect import plot_learning_curves, run_aftereffect, summarise
+    from rwm_lab.studies.aftereffect import plot_learning_curves, run_aftereffect, summarise
 
     scene = _load(args)
     if scene.env.kind != "pointmass":
-        from rwm_lab.protocol import run_step_protocol
+        from rwm_lab.studies.protocol import run_step_protocol
 
         conditions = (args.controllers or "none,rwm,rwm-paper,online").split(",")
         seeds = args.seeds or [
@@ -288,7 +286,7 @@ def _experiment(args) -> int:
 
 
 def _density(args) -> int:
-    from rwm_lab.density_study import run_density
+    from rwm_lab.studies.density import run_density
 
     scene = _load(args)
     seed = args.seed if args.seed is not None else scene.run.seed
@@ -302,7 +300,7 @@ def _density(args) -> int:
 
 
 def _bench(args) -> int:
-    from rwm_lab.bench import run_bench, update_times
+    from rwm_lab.studies.bench import run_bench, update_times
 
     if args.update_times:
         update_times(args.repeats)
@@ -317,9 +315,9 @@ TRAINERS = ("walker", "world-model", "humanoid-walk")
 def _train(what: str, rest: list[str]) -> int:
     import importlib
 
-    modules = {"walker": "rwm_lab.agents.train_walker",
-               "world-model": "rwm_lab.agents.fit_world_model",
-               "humanoid-walk": "rwm_lab.agents.train_humanoid_walk"}
+    modules = {"walker": "rwm_lab.training.walker",
+               "world-model": "rwm_lab.training.fit_world_model",
+               "humanoid-walk": "rwm_lab.training.humanoid_walk"}
     if what not in modules:
         print(f"rwm-lab: error: unknown training target {what!r}; accepted: "
               f"{', '.join(TRAINERS)}", file=sys.stderr)

@@ -1,5 +1,5 @@
-import torch
+from rwm_lab.config.process import configure_process
 
-# Tests run beside other work on 2 cores; the per-step networks are tiny, and more than one
-# intra-op thread only adds contention (measured ~30x slower on a loaded machine).
-torch.set_num_threads(1)
+# What every entry point of the lab does: one BLAS and one torch thread (the per-step networks
+# are tiny, and more threads only add contention on 2 cores), denormals flushed.
+configure_process()

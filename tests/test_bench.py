@@ -1,6 +1,7 @@
 """`rwm-lab bench` runs every controller variant of a scene side by side (not a speed test)."""
 
-from rwm_lab.bench import SCENE_CONTROLLER, run_bench, variants
+from rwm_lab.sim.conditions import CONDITIONS
+from rwm_lab.studies.bench import SCENE_CONTROLLER, run_bench, variants
 
 
 def test_bench_measures_every_variant_of_a_scene(capsys):
@@ -14,5 +15,5 @@ def test_bench_measures_every_variant_of_a_scene(capsys):
 def test_humanoid_scenes_compare_the_scene_controller_with_the_plain_gradient():
     table = variants("humanoid-walk")
     assert table is SCENE_CONTROLLER and variants("humanoid-stand") is SCENE_CONTROLLER
-    assert "controller.precondition=none" in table["rwm (plain gradient, 2x64 SGD)"][1]
-    assert "controller.precondition=none" in table["rwm (paper: 2x512 Adam, H=1)"][1]
+    for label in ("rwm (plain gradient, 2x64 SGD)", "rwm (paper: 2x512 Adam, H=1)"):
+        assert CONDITIONS[table[label]].fields["precondition"] == "none"

@@ -14,8 +14,8 @@ import pytest
 
 sync_api = pytest.importorskip("playwright.sync_api")
 
+from rwm_lab.config.scene import PROJECT_DIR
 from rwm_lab.panel import serve
-from rwm_lab.scene import PROJECT_DIR
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 TIMEOUT_MS = 30_000

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from rwm_lab.cli import main
-from rwm_lab.density_study import bhattacharyya, collect, summarise
-from rwm_lab.scene import load_scene
+from rwm_lab.config.scene import load_scene
+from rwm_lab.studies.density import bhattacharyya, collect, summarise
 
 SHORT = ["perturbation.offset_steps=300", "perturbation.on_steps=600",
          "perturbation.off_steps=600"]
@@ -51,5 +51,5 @@ def test_density_cli_writes_figure_and_summary_and_refuses_a_run_without_on_step
 
 def test_density_refuses_an_unknown_controller_before_running():
     scene = load_scene("pointmass-aftereffect", SHORT)
-    with pytest.raises(ValueError, match="unknown controller 'online'; accepted: none, rwm"):
-        collect(scene, ["rwm", "online"], 900, seed=0, progress=False)
+    with pytest.raises(ValueError, match="unknown condition 'pid'; accepted: none, rwm"):
+        collect(scene, ["rwm", "pid"], 900, seed=0, progress=False)

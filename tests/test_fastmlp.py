@@ -3,9 +3,9 @@
 import pytest
 import torch
 
-from rwm_lab.agents.fit_world_model import LatentWorldModel, StateWorldModel
-from rwm_lab.fastmlp import FastDynamics
-from rwm_lab.world_model import WorldModel
+from rwm_lab.core.fastmlp import FastDynamics
+from rwm_lab.core.world_model import WorldModel
+from rwm_lab.agents.world_models import LatentWorldModel, StateWorldModel
 
 
 def _autograd(model, z, a, z_next):
@@ -26,7 +26,7 @@ def _check_against_autograd(model, gen, obs_dim: int, action_dim: int, atol: flo
     z = model.encode(torch.randn(obs_dim, generator=gen)).detach()
     z_next = model.encode(torch.randn(obs_dim, generator=gen)).detach()
     a = torch.rand(action_dim, generator=gen) * 2 - 1
-    fast = model.fast_dynamics()
+    fast = FastDynamics.from_model(model)
     zhat, g = _autograd(model, z, a, z_next)
     torch.testing.assert_close(fast.predict(z, a), zhat, rtol=1e-5, atol=atol)
     torch.testing.assert_close(fast.action_grad(z_next), g, rtol=1e-4, atol=atol)
@@ -60,7 +60,7 @@ def test_latent_and_whitened_state_models():
 
 def test_the_mirror_follows_in_place_weight_changes():
     model = WorldModel(8, 2, latent_dim=16, hidden_dim=16, enc_dim=16).eval()
-    fast = model.fast_dynamics()
+    fast = FastDynamics.from_model(model)
     z, a = model.encode(torch.randn(8)).detach(), torch.zeros(2)
     before = fast.predict(z, a).clone()
     with torch.no_grad():
@@ -75,9 +75,9 @@ def test_refuses_what_it_cannot_mirror():
         FastDynamics(torch.nn.Sequential(_TanhLayer()), 2, 1)
     model = WorldModel(8, 2, latent_dim=16, hidden_dim=16, enc_dim=16).to(torch.float64)
     with pytest.raises(ValueError, match="float32"):
-        model.fast_dynamics()
+        FastDynamics.from_model(model)
     with pytest.raises(RuntimeError, match="predict"):
-        WorldModel(8, 2, latent_dim=16, hidden_dim=16, enc_dim=16).fast_dynamics().action_grad(
+        FastDynamics.from_model(WorldModel(8, 2, latent_dim=16, hidden_dim=16, enc_dim=16)).action_grad(
             torch.zeros(16))
 
 
@@ -99,7 +99,7 @@ def test_numpy_blas_runs_one_thread_and_threads_do_not_change_the_jacobian():
     model = StateWorldModel(60, 21, hidden_dim=256)  # the humanoid's sizes
     _randomise(model, gen)
     z, a = model.encode(torch.randn(60, generator=gen)).detach(), torch.rand(21, generator=gen)
-    fast = model.fast_dynamics()
+    fast = FastDynamics.from_model(model)
     fast.predict(z, a)
     one = fast.action_jacobian().numpy().copy()
     with threadpool_limits(2, user_api="blas"):

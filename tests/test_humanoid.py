@@ -9,11 +9,16 @@ import numpy as np
 import pytest
 import torch
 
-from rwm_lab.agents import fit_world_model as fwm
 from rwm_lab.agents import lqr
+from rwm_lab.agents.checkpoint import CheckpointError
+from rwm_lab.config.scene import load_scene
+from rwm_lab.envs import standing
 from rwm_lab.envs.dmc import DMCEnv
-from rwm_lab.loop import CheckpointError, Session
-from rwm_lab.scene import load_scene
+from rwm_lab.sim.run import run
+from rwm_lab.sim.session import Session
+from rwm_lab.agents.world_models import load_world_model
+from rwm_lab.core.dynamics import NumpyF
+from rwm_lab.training import fit_world_model as fwm
 
 TINY = ["--steps", "240", "--episode-steps", "60", "--epochs", "2", "--hidden-dim", "32",
         "--latent-dim", "16", "--batch-size", "32", "--quiet"]
@@ -37,7 +42,7 @@ def _scene(checkpoint: str, **perturbation):
 
 @pytest.mark.parametrize("latent", fwm.LATENTS)
 def test_fit_writes_a_loadable_checkpoint_and_manifest(checkpoints, latent) -> None:
-    model, meta = fwm.load_world_model(checkpoints[latent])
+    model, meta = load_world_model(checkpoints[latent])
     assert meta["kind"] == latent == model.kind
     manifest = json.loads(Path(checkpoints[latent]).with_suffix(".json").read_text())
     assert manifest["command"][:3] == ["rwm-lab", "train", "world-model"]
@@ -55,7 +60,7 @@ def test_fit_writes_a_loadable_checkpoint_and_manifest(checkpoints, latent) -> N
 def test_lqr_agent_through_the_session_records_head_height(checkpoints, controller) -> None:
     session = Session(_scene(checkpoints["state"]), controller=controller, seed=0)
     records = []
-    session.run(15, sinks=[records.append])
+    run(session, 15, [records.append])
     assert len(records) == 15
     # A tiny model may well topple it: check what is recorded, not how well it stands.
     assert all(isinstance(r.task["head_height"], float) for r in records)
@@ -73,13 +78,13 @@ def test_lqr_agent_through_the_session_records_head_height(checkpoints, controll
 def test_learned_latent_agent_runs(checkpoints) -> None:
     session = Session(_scene(checkpoints["learned"]), controller="rwm", seed=1)
     records = []
-    session.run(5, sinks=[records.append])
+    run(session, 5, [records.append])
     assert records[-1].z.shape == (16,) and np.isfinite(records[-1].latent_error)
 
 
 def test_a_fall_ends_the_episode_with_fell(checkpoints) -> None:
     session = Session(_scene(checkpoints["state"], mode="off"), controller="none", seed=0)
-    session.submit("set_gains", gains=[0.0] * len(session.env.actuator_names))  # limp
+    session.apply("set_gains", gains=[0.0] * len(session.env.actuator_names))  # limp
     for _ in range(100):
         record = session.step()
         if record.done:
@@ -107,14 +112,14 @@ def test_unreadable_checkpoint_is_a_checkpoint_error(tmp_path) -> None:
 def test_frozen_world_model_is_unchanged_by_adaptation(checkpoints) -> None:
     session = Session(_scene(checkpoints["state"]), controller="rwm", seed=2)
     before = {k: v.clone() for k, v in session.agent.model.state_dict().items()}
-    session.run(10)
+    run(session, 10)
     for k, v in session.agent.model.state_dict().items():
         torch.testing.assert_close(v, before[k], rtol=0, atol=0)
     assert not any(p.requires_grad for p in session.agent.model.parameters())
 
 
 def test_standing_initial_state_hook_never_calls_reset() -> None:
-    env = DMCEnv("humanoid", "stand", obs_mode="state", initial_state=lqr.standing_initial_state)
+    env = DMCEnv("humanoid", "stand", obs_mode="state", initial_state=standing.standing_initial_state)
     a = env.reset(seed=3)
     assert env.head_height() > 1.4
     np.testing.assert_array_equal(a, env.reset(seed=3))
@@ -124,21 +129,21 @@ def test_standing_initial_state_hook_never_calls_reset() -> None:
         raise AssertionError("the hook must not call env.reset")
 
     env.reset = no_reset
-    lqr.standing_initial_state(env, 5)  # must set the state by itself
+    standing.standing_initial_state(env, 5)  # must set the state by itself
     assert env.physics.head_height() > 1.4
 
 
 def test_features_ignore_position_and_heading() -> None:
     env = DMCEnv("humanoid", "stand", obs_mode="state")
     c = lqr.compute_standing_lqr(env)
-    obs = lqr.reset_to_standing(env, 0, c.q_ref).astype(np.float64)
+    obs = standing.reset_to_standing(env, 0, c.q_ref).astype(np.float64)
     moved = obs.copy()
     moved[:2] += (2.0, -1.0)
     moved[3:7] = lqr._quat_mul(lqr._yaw_quat(np.array(1.0)), obs[3:7])
     moved[28:31] = lqr._rotate_z(obs[28:31], np.array(1.0))
-    np.testing.assert_allclose(lqr.state_features(c, moved), lqr.state_features(c, obs),
+    np.testing.assert_allclose(standing.state_features(c, moved), standing.state_features(c, obs),
                                atol=1e-6)  # float32 observations
-    assert lqr.state_features(c, obs).shape == (2 * env.model.nv - 2,)
+    assert standing.state_features(c, obs).shape == (2 * env.model.nv - 2,)
 
 
 def test_lqr_cache_matches_a_fresh_computation() -> None:
@@ -157,7 +162,7 @@ def test_lqr_cache_matches_a_fresh_computation() -> None:
 def walk_scene(tmp_path_factory) -> Path:
     """humanoid-walk's scene file pointed at a smoke-trained residual policy and a tiny world
     model fitted to it by the CLI."""
-    from rwm_lab.agents.train_humanoid_walk import cli as train_cli
+    from rwm_lab.training.humanoid_walk import cli as train_cli
 
     tmp = tmp_path_factory.mktemp("walk")
     policy, wm = tmp / "walk.safetensors", tmp / "walk-wm.safetensors"
@@ -177,7 +182,7 @@ def test_walk_world_model_is_fitted_to_the_sac_policy(walk_scene) -> None:
     manifest = json.loads(scene.world_model_path().with_suffix(".json").read_text())
     assert manifest["base_policy"]["kind"] == "sac" and manifest["agent_steps"] == 240
     assert manifest["base_policy"]["residual_scale"] == 0.5
-    model, _ = fwm.load_world_model(scene.world_model_path())
+    model, _ = load_world_model(scene.world_model_path())
     assert model.feature_dim == 2 * 27 - 2 and model.action_dim == 21
 
 
@@ -185,9 +190,9 @@ def test_walk_world_model_is_fitted_to_the_sac_policy(walk_scene) -> None:
 def test_walk_scene_session_adapts_around_the_residual_policy(walk_scene, controller) -> None:
     session = Session(load_scene(walk_scene, ["perturbation.offset_steps=0"]),  # ON at once
                       controller=controller, seed=0)
-    assert session.agent.residual is not None and session._fast_F is not None
+    assert session.agent.residual is not None and isinstance(session.dynamics, NumpyF)
     records = []
-    session.run(8, sinks=[records.append])
+    run(session, 8, [records.append])
     assert records[0].task["head_height"] > 1.4 and records[0].perturbation_on
     assert records[-1].z.shape == (session.agent.latent_dim,)
     assert np.all(np.isfinite([r.latent_error for r in records]))
@@ -200,7 +205,7 @@ def test_walk_scene_session_adapts_around_the_residual_policy(walk_scene, contro
 
 
 def test_walk_scene_validation_names_the_bad_agent_fields(walk_scene, tmp_path) -> None:
-    from rwm_lab.scene import SceneError
+    from rwm_lab.config.scene import SceneError
 
     with pytest.raises(SceneError, match="kind='sac' needs checkpoint"):
         load_scene("humanoid-walk", ["agent.world_model="])

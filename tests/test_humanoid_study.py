@@ -2,8 +2,9 @@
 
 import pytest
 
-from rwm_lab.agents.humanoid_study import parse_seeds, parse_variant, run_episode, summarise
-from rwm_lab.scene import load_scene
+from rwm_lab.config.scene import load_scene
+from rwm_lab.sim.conditions import parse_condition, split_conditions
+from rwm_lab.studies.humanoid import parse_seeds, run_episode, summarise
 
 
 def test_the_lqr_stands_unperturbed_and_falls_with_dead_actuators():
@@ -24,8 +25,11 @@ def test_the_lqr_stands_unperturbed_and_falls_with_dead_actuators():
 
 def test_variants_and_seeds_parse():
     assert parse_seeds("0-2,7") == [0, 1, 2, 7]
-    label, controller, fields = parse_variant('rwm[precondition="none";lr=3e-5]')
-    assert label.startswith("rwm[") and controller == "rwm" and fields == {"precondition": "none", "lr": 3e-5}
-    assert parse_variant("rwm-paper")[2]["precondition"] == "none"  # the paper's plain gradient
-    with pytest.raises(ValueError, match="unknown variant"):
-        parse_variant("bogus")
+    cond, label = parse_condition('rwm[precondition="none";lr=3e-5]')
+    assert label.startswith("rwm[") and cond.controller == "rwm"
+    assert cond.fields == {"precondition": "none", "lr": 3e-5}
+    assert parse_condition("rwm-paper")[0].fields["precondition"] == "none"  # the plain gradient
+    assert split_conditions("none,rwm[lr=1;leak=2],jacobian") == ["none", "rwm[lr=1;leak=2]",
+                                                                  "jacobian"]
+    with pytest.raises(ValueError, match="unknown condition"):
+        parse_condition("bogus")

@@ -4,9 +4,12 @@ import numpy as np
 import pytest
 import torch
 
+from rwm_lab.agents.checkpoint import CheckpointError
+from rwm_lab.config.scene import load_scene
 from rwm_lab.envs import SimulationDiverged
-from rwm_lab.loop import CheckpointError, Session
-from rwm_lab.scene import load_scene
+from rwm_lab.sim.commands import CommandQueue
+from rwm_lab.sim.run import run
+from rwm_lab.sim.session import Session
 
 
 @pytest.fixture
@@ -15,20 +18,23 @@ def session():
 
 
 def test_commands_are_validated_at_once_and_applied_between_steps(session):
+    queue = CommandQueue(lambda: session, print)
     with pytest.raises(ValueError, match="accepted: none, rwm, jacobian"):
-        session.submit("set_controller", name="fancy")
+        queue.submit("set_controller", name="fancy")
     with pytest.raises(ValueError, match=r"lr=-1.0; accepted: a number in"):
-        session.submit("set_lr", lr=-1.0)
+        queue.submit("set_lr", lr=-1.0)
     with pytest.raises(ValueError, match="unknown command"):
-        session.submit("explode")
+        queue.submit("explode")
     with pytest.raises(ValueError, match="2 gain factors"):
-        session.submit("set_gains", gains=[1.0, float("nan")])
-    session.submit("set_controller", name="rwm")
-    session.submit("set_gains", gains=[0.5, 1.5])
+        session.apply("set_gains", gains=[1.0, float("nan")])
+    queue.submit("set_controller", name="rwm")
+    queue.submit("set_gains", gains=[0.5, 1.5])
     assert session.controller.name == "none"  # nothing happens until the loop steps
-    r = session.step()
+    records = []
+    run(session, 1, [records.append], commands=queue)
+    r = records[0]
     assert r.controller == "rwm" and np.allclose(r.gains, [0.5, 1.5]) and r.perturbation_on
-    session.submit("remove_perturbation")
+    session.apply("remove_perturbation")
     assert not session.step().perturbation_on
 
 
@@ -69,7 +75,7 @@ def test_missing_and_corrupt_checkpoints_get_clear_errors(tmp_path):
 
 
 def test_a_non_finite_correction_never_reaches_the_physics(session):
-    session.submit("set_controller", name="rwm")
+    session.apply("set_controller", name="rwm")
     session.step()
     with torch.no_grad():
         session.controller.net[-1].bias.fill_(float("nan"))

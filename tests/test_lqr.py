@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from rwm_lab.agents import lqr
+from rwm_lab.envs import standing
 from rwm_lab.envs.dmc import DMCEnv
 
 
@@ -67,7 +68,7 @@ def test_pose_is_an_equilibrium_with_flat_feet(env: DMCEnv, controller: lqr.LQRS
     d.ctrl[:] = controller.u_ref
     mujoco.mj_forward(m, d)
     weight = m.body_subtreemass[1] * 9.81
-    feet = [m.geom(n).id for n in lqr.FOOT_GEOMS]
+    feet = [m.geom(n).id for n in standing.FOOT_GEOMS]
     assert np.abs(d.qacc).max() < 1e-2  # the holding controls hold it
     assert np.abs(d.geom_xmat[feet, 8]).max() < 1e-3  # capsules horizontal
     assert np.ptp(d.geom_xpos[feet, 2]) < 1e-4  # and at one height
@@ -79,13 +80,13 @@ def test_pose_is_an_equilibrium_with_flat_feet(env: DMCEnv, controller: lqr.LQRS
 
 
 def test_stands_200_agent_steps(env: DMCEnv, controller: lqr.LQRStandController) -> None:
-    obs = lqr.reset_to_standing(env, seed=0, q_ref=controller.q_ref)
+    obs = standing.reset_to_standing(env, seed=0, q_ref=controller.q_ref)
     heights, rewards = [], []
     for _ in range(200):
         obs, reward, _, _ = env.step(controller.act(obs))
         heights.append(env.physics.head_height())
         rewards.append(reward)
-    assert min(heights) > lqr.FALL_HEAD_HEIGHT
+    assert min(heights) > standing.FALL_HEAD_HEIGHT
     assert min(heights) > 1.4
     assert np.mean(rewards) > 1.95  # out of 2 (two control steps per agent step)
 
@@ -131,7 +132,7 @@ def test_actions_are_clipped(env: DMCEnv, controller: lqr.LQRStandController) ->
 
 
 def test_base_action_batched_torch(env: DMCEnv, controller: lqr.LQRStandController) -> None:
-    obs = np.stack([lqr.reset_to_standing(env, seed=s, q_ref=controller.q_ref) for s in range(3)])
+    obs = np.stack([standing.reset_to_standing(env, seed=s, q_ref=controller.q_ref) for s in range(3)])
     a = controller.base_action(torch.as_tensor(obs), torch.zeros(3, 8))
     assert a.shape == (3, env.action_dim) and a.dtype == torch.float32
     np.testing.assert_allclose(a.numpy(), controller.act(obs), atol=1e-6)
@@ -147,9 +148,9 @@ def test_deterministic(env: DMCEnv, controller: lqr.LQRStandController) -> None:
 
 
 def test_reset_to_standing_is_seeded(env: DMCEnv, controller: lqr.LQRStandController) -> None:
-    a = lqr.reset_to_standing(env, seed=5, q_ref=controller.q_ref)
-    b = lqr.reset_to_standing(env, seed=5, q_ref=controller.q_ref)
-    c = lqr.reset_to_standing(env, seed=6, q_ref=controller.q_ref)
+    a = standing.reset_to_standing(env, seed=5, q_ref=controller.q_ref)
+    b = standing.reset_to_standing(env, seed=5, q_ref=controller.q_ref)
+    c = standing.reset_to_standing(env, seed=6, q_ref=controller.q_ref)
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
     assert env.physics.head_height() > 1.4

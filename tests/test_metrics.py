@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from rwm_lab.metrics import TrajectoryDensity
+from rwm_lab.core.metrics import TrajectoryDensity
 
 
 def test_obs_axes_bin_the_chosen_components():

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import viser
 
+from rwm_lab.config.scene import load_scene
 from rwm_lab.panel.app import LabApp, Rolling, clamp, speed_from_slider
 from rwm_lab.panel.geometry import (
     GEOM_KINDS,
@@ -21,7 +22,6 @@ from rwm_lab.panel.geometry import (
     mesh_arrays,
 )
 from rwm_lab.panel.runner import LabRunner
-from rwm_lab.scene import load_scene
 
 ALL_GEOMS = """
 <mujoco>
@@ -154,7 +154,7 @@ def _scene(**kw):
 
 @pytest.fixture(scope="module")
 def session_factory():
-    from rwm_lab.loop import Session
+    from rwm_lab.sim.session import Session
 
     return lambda **kw: Session(_scene(**kw))
 

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from rwm_lab.perturb import Perturbation, apply_perturbation
-from rwm_lab.scene import PerturbationConfig
+from rwm_lab.config.scene import PerturbationConfig
+from rwm_lab.core.perturb import Perturbation, apply_perturbation
 
 NAMES = ("a", "b", "c")
 
@@ -48,8 +48,8 @@ def test_seeded_and_reproducible():
 
 @pytest.mark.parametrize("mode", ["step", "drift"])
 def test_same_seed_same_perturbation_whatever_the_controller(mode):
-    from rwm_lab.loop import Session
-    from rwm_lab.scene import load_scene
+    from rwm_lab.config.scene import load_scene
+    from rwm_lab.sim.session import Session
 
     scene = load_scene("pointmass-aftereffect", [f"perturbation.mode={mode}",
                                                  "perturbation.on_steps=50", "perturbation.offset_steps=0",

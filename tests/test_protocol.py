@@ -2,8 +2,8 @@
 
 import json
 
-from rwm_lab.protocol import run_step_protocol
-from rwm_lab.scene import load_scene
+from rwm_lab.config.scene import load_scene
+from rwm_lab.studies.protocol import run_step_protocol
 
 SHORT = ["perturbation.offset_steps=60", "perturbation.on_steps=60", "perturbation.off_steps=60"]
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from rwm_lab.rwm import JacobianController, RWMController, Transition, gauss_newton
+from rwm_lab.core.controllers import JacobianController, RWMController, Transition, gauss_newton
 
 
 def linear_plant(seed: int = 0, weak: float | None = None):
@@ -106,8 +106,8 @@ def test_last_layer_starts_near_zero():
 
 @pytest.mark.parametrize("controller", ["rwm", "jacobian"])
 def test_frozen_world_model_unchanged_by_adaptation(controller):
-    from rwm_lab.loop import Session
-    from rwm_lab.scene import load_scene
+    from rwm_lab.config.scene import load_scene
+    from rwm_lab.sim.session import Session
 
     scene = load_scene("pointmass-aftereffect", ["perturbation.offset_steps=0"])
     s = Session(scene, controller=controller)
@@ -148,7 +148,7 @@ def test_sgd_fast_path_equals_the_optimiser_step():
 
 
 def test_finite_difference_jacobian_matches_autograd():
-    from rwm_lab.loop import fd_action_jacobian
+    from rwm_lab.core.dynamics import fd_action_jacobian
 
     torch.manual_seed(0)
     net = torch.nn.Sequential(torch.nn.Linear(7, 32), torch.nn.Tanh(), torch.nn.Linear(32, 5))
@@ -178,7 +178,7 @@ def test_gauss_newton_adapts_the_weak_actuator_faster():
 
 
 def test_gauss_newton_needs_one_step_windows():
-    from rwm_lab.scene import SceneError, load_scene
+    from rwm_lab.config.scene import SceneError, load_scene
 
     with pytest.raises(SceneError, match="horizon = 1"):
         load_scene("walker-step", ["controller.precondition=gauss-newton",

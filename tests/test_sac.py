@@ -18,8 +18,8 @@ from rwm_lab.agents.sac import (
     SACConfig,
     TwinQ,
 )
-from rwm_lab.agents.train_humanoid_walk import Replay, action_cost, cli
 from rwm_lab.envs.dmc import DMCEnv
+from rwm_lab.training.humanoid_walk import Replay, action_cost, cli
 
 
 @pytest.fixture(autouse=True)

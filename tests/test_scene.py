@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from rwm_lab.scene import SceneError, available_scenes, load_scene
+from rwm_lab.config.scene import SceneError, available_scenes, load_scene
 
 
 def write(tmp_path: Path, text: str) -> Path:

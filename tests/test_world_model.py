@@ -9,8 +9,7 @@ import pytest
 import torch
 
 from rwm_lab.agents.tdmpc2 import TDMPC2, TDMPC2Agent, TDMPC2Config
-from rwm_lab.agents.train_walker import Replay, action_cost, cli
-from rwm_lab.world_model import (
+from rwm_lab.core.world_model import (
     NUM_BINS,
     SimNorm,
     WorldModel,
@@ -20,6 +19,7 @@ from rwm_lab.world_model import (
     two_hot,
     two_hot_inv,
 )
+from rwm_lab.training.walker import Replay, action_cost, cli
 
 SMALL = {"latent_dim": 16, "hidden_dim": 32, "enc_dim": 32}
 

@@ -3,20 +3,27 @@
 An agent provides the encoder `z = e(s)`, the base policy `a0 = pi0(.)` and the latent
 dynamics `zhat' = F(z, a)`. All three take and return torch tensors with an optional leading
 batch dimension; `next` must be differentiable w.r.t. its action input (RWM's gradient flows
-through it), while the agent's own parameters stay frozen.
+through it), while the agent's own parameters stay frozen. Three capabilities are optional and
+have defaults in `FrozenAgent`: a NumPy mirror of F, a constant action Jacobian (a linear F), and
+`observe`, which a learning baseline uses to keep training.
 """
 
 from __future__ import annotations
 
 from typing import Protocol
 
+import numpy as np
 import torch
 from torch import nn
+
+from rwm_lab.core.fastmlp import FastDynamics
 
 
 class Agent(Protocol):
     latent_dim: int
     action_dim: int
+    action_jacobian: torch.Tensor | None
+    """(D, A) dF/da when it is constant (a linear F), else None."""
 
     def encode(self, obs: torch.Tensor) -> torch.Tensor:
         """Observation -> latent z = e(s)."""
@@ -31,9 +38,38 @@ class Agent(Protocol):
         """Latent dynamics zhat_{t+1} = F(z_t, a_t)."""
         ...
 
+    def fast_dynamics(self) -> FastDynamics | None:
+        """F in NumPy for one sample (the per-step hot path), or None."""
+        ...
+
+    def observe(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray,
+                done: bool) -> None:
+        """Called after every step with the executed action (a learning agent trains here)."""
+        ...
+
     def frozen_modules(self) -> list[nn.Module]:
         """The modules whose weights RWM must leave untouched."""
         ...
+
+
+class FrozenAgent:
+    """Defaults of the optional capabilities: no NumPy mirror, no constant Jacobian, no learning."""
+
+    action_jacobian: torch.Tensor | None = None
+
+    def fast_dynamics(self) -> FastDynamics | None:
+        return None
+
+    def observe(self, obs, action, reward, next_obs, done) -> None:
+        pass
+
+
+def mirror(model: nn.Module) -> FastDynamics | None:
+    """`FastDynamics.from_model(model)`, or None where its weights cannot be mirrored."""
+    try:
+        return FastDynamics.from_model(model)
+    except ValueError:
+        return None
 
 
 def freeze(*modules: nn.Module) -> None:

@@ -14,7 +14,7 @@ import numpy as np
 from torch import nn
 
 from rwm_lab.agents.tdmpc2 import TDMPC2, TDMPC2Agent
-from rwm_lab.agents.train_walker import Replay, action_cost
+from rwm_lab.core.replay import Replay, action_cost
 
 
 class OnlineTDMPC2Agent(TDMPC2Agent):

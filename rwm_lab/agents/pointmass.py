@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from rwm_lab.agents.base import freeze
+from rwm_lab.agents.base import FrozenAgent, freeze
 from rwm_lab.envs.pointmass import GEAR, PointMassReach
 
 
@@ -67,7 +67,7 @@ class LinearDynamics(nn.Module):
         return z @ self.A.T + a @ self.B.T + self.c
 
 
-class PointMassAgent:
+class PointMassAgent(FrozenAgent):
     """PD base policy, identity encoder, fitted linear F (all frozen)."""
 
     def __init__(self, kp: float, kd: float, fit_steps: int, seed: int, trial_steps: int,

@@ -19,12 +19,12 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors import safe_open
 from safetensors.torch import save_file
 from torch import nn
 
-from rwm_lab.agents.base import freeze
-from rwm_lab.agents.lqr import LQRStandController
+from rwm_lab.agents.base import FrozenAgent, freeze
+from rwm_lab.agents.checkpoint import CheckpointError, load_checked_path, read_safetensors
+from rwm_lab.agents.lqr import LQRStandController, compute_standing_lqr, lqr_world_model_agent
 
 
 @dataclass(frozen=True)
@@ -269,13 +269,6 @@ class SAC:
         return learner
 
 
-def read_safetensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    """Tensors and metadata of a safetensors file."""
-    with safe_open(str(path), framework="pt") as f:
-        names = list(f.keys())
-        return {k: f.get_tensor(k) for k in names}, dict(f.metadata() or {})
-
-
 @dataclass(frozen=True)
 class ResidualLQR:
     """pi0 = LQR + residual: the executed action is clip(LQR(s) + scale * r, -bound, bound), r in
@@ -308,8 +301,6 @@ class ResidualLQR:
         LQR computed from `env`'s model), or None."""
         if meta.get("residual_lqr") != "1":
             return None
-        from rwm_lab.agents.lqr import compute_standing_lqr
-
         return cls(compute_standing_lqr(env), float(meta["residual_scale"]))
 
 
@@ -336,7 +327,7 @@ class ResidualLQREnv:
         return self.residual.policy_obs(self._state), r, done, info
 
 
-class HumanoidWalkAgent:
+class HumanoidWalkAgent(FrozenAgent):
     """The frozen SAC walking policy pi0: on the humanoid's 67 observation features, or, with
     `residual`, LQR + the actor's residual on the state obs (`ResidualLQR`).
 
@@ -392,7 +383,7 @@ class HumanoidWalkAgent:
         return self._need_world_model("next").next(z, a)
 
     def fast_dynamics(self):
-        """F in NumPy for one sample, from the attached world model (see rwm_lab.fastmlp)."""
+        """F in NumPy for one sample, from the attached world model (see rwm_lab.core.fastmlp)."""
         return self._need_world_model("fast_dynamics").fast_dynamics()
 
     def frozen_modules(self) -> list[nn.Module]:
@@ -405,9 +396,6 @@ def load_sac_agent(scene, env) -> HumanoidWalkAgent:
     """The scene's SAC policy (`agent.checkpoint`) with the world model fitted to its rollouts
     (`agent.world_model`, read as `lqr.LQRAgent` reads it: features about the standing pose);
     both safetensors, no unpickling. A residual-LQR policy needs a state-obs scene."""
-    from rwm_lab.agents.lqr import lqr_world_model_agent
-    from rwm_lab.loop import CheckpointError, load_checked_path
-
     path = load_checked_path(scene)
     try:
         pi0 = HumanoidWalkAgent.load(path, env=env)

@@ -16,12 +16,12 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors import safe_open
 from safetensors.torch import save_file
 from torch import nn
 
-from rwm_lab.agents.base import freeze
-from rwm_lab.world_model import WorldModel, soft_ce
+from rwm_lab.agents.base import FrozenAgent, freeze, mirror
+from rwm_lab.agents.checkpoint import read_safetensors
+from rwm_lab.core.world_model import WorldModel, soft_ce
 
 
 @dataclass(frozen=True)
@@ -257,14 +257,7 @@ class TDMPC2:
         return learner
 
 
-def read_safetensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    """Tensors and metadata of a safetensors file."""
-    with safe_open(str(path), framework="pt") as f:
-        names = list(f.keys())  # safe_open is not iterable
-        return {k: f.get_tensor(k) for k in names}, dict(f.metadata() or {})
-
-
-class TDMPC2Agent:
+class TDMPC2Agent(FrozenAgent):
     """The frozen encoder, policy prior mean and latent dynamics of a shipped checkpoint."""
 
     def __init__(self, model: WorldModel, cfg: TDMPC2Config):
@@ -291,8 +284,8 @@ class TDMPC2Agent:
         return self.model.next(z, a)
 
     def fast_dynamics(self):
-        """F in NumPy for one sample (see rwm_lab.fastmlp)."""
-        return self.model.fast_dynamics()
+        """F in NumPy for one sample (see rwm_lab.core.fastmlp)."""
+        return mirror(self.model)
 
     def frozen_modules(self) -> list[nn.Module]:
         """The world model (all of e, pi0, F and the heads)."""

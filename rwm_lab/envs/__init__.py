@@ -32,7 +32,16 @@ class Env(Protocol):
 
     def reset(self, seed: int | None = None) -> np.ndarray: ...
 
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, dict]: ...
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, dict]:
+        """`info` may hold `boundary` (the next transition does not follow this one),
+        `model_obs` (the observation F should have predicted, where it differs) and `reach`
+        (a finished reach of the point mass)."""
+        ...
+
+    def task_values(self) -> dict:
+        """Task-specific values recorded every step (point mass: position and target;
+        humanoid: head height and whether it fell)."""
+        ...
 
     @property
     def sim_time(self) -> float: ...

@@ -7,7 +7,12 @@ the paper), and the actuators' ctrlrange widened so that the executed action's h
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
+
+# The lab draws MuJoCo scenes itself and never renders with dm_control: without this default,
+# importing dm_control on a headless machine tries GLFW and warns about a missing DISPLAY.
+os.environ.setdefault("MUJOCO_GL", "disable")
 
 import numpy as np
 from dm_control import suite
@@ -50,7 +55,6 @@ class DMCEnv:
         self.domain, self.task = domain, task
         self.action_repeat = action_repeat
         self.action_bound = action_bound
-        self._seed = seed
         self._env = suite.load(domain, task, task_kwargs={"random": seed})
         self._widen_ctrlrange()
         spec = self._env.action_spec()

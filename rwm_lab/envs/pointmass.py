@@ -13,6 +13,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from rwm_lab.core.metrics import ReachTracker
 from rwm_lab.envs import check_finite
 
 GEAR = 2.0  # newtons per unit of action
@@ -75,6 +76,8 @@ class PointMassReach:
         self.t = 0  # agent steps since reset
         self.trial = 0  # trials since the env was created (keeps counting across episodes)
         self._order = self._target_order(0)
+        self.reaches = ReachTracker()
+        """Measures each outward reach; its index counts on across episodes."""
 
     def _target_order(self, block: int) -> np.ndarray:
         """A seeded permutation of the 8 targets for each block of 8 trials."""
@@ -102,6 +105,10 @@ class PointMassReach:
         """The current goal: the trial's target while reaching out, else the centre."""
         return self.targets[self.target_index] if self.reaching_out else np.zeros(2)
 
+    def task_values(self) -> dict:
+        """Per-step task values for the records: the puck's position and the current goal."""
+        return {"position": self.position, "target": self.target.copy()}
+
     def observe(self) -> np.ndarray:
         pos, vel = self.data.qpos[:2], self.data.qvel[:2]
         return check_finite(
@@ -113,14 +120,16 @@ class PointMassReach:
         mujoco.mj_resetData(self.model, self.data)
         mujoco.mj_forward(self.model, self.data)
         self.t = 0
+        self.reaches.begin(self.position, self.target, self.target_index)
         return self.observe()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, dict]:
         """Apply the effective action for one agent step.
 
         `info` holds `boundary` (the goal changed at this step, so the transition is not one the
-        dynamics model can predict), `trial`, `reach_start`/`reach_end` events and the position
-        relative to the goal that was in force *before* the switch (`prev_goal_obs`).
+        dynamics model can predict), `trial`, `reach_start`/`reach_end` events, the finished
+        reach (`reach`, a `Reach`, at `reach_end`) and at a boundary `model_obs`: the observation
+        relative to the goal that was in force *before* the switch (what F could predict).
         """
         self.data.ctrl[:] = np.clip(action, -self.action_bound, self.action_bound)
         for _ in range(self.n_substeps):
@@ -139,6 +148,11 @@ class PointMassReach:
         boundary = phase in (0, self.out_steps)
         info["boundary"] = boundary
         obs = self.observe()
+        self.reaches.observe(self.position, obs[2:4])
+        if phase == self.out_steps:
+            info["reach"] = self.reaches.end(self.position)
+        elif phase == 0:
+            self.reaches.begin(self.position, self.target, self.target_index)
         if boundary:  # what the model could have predicted: the old goal, relative to the new position
             info["model_obs"] = np.concatenate(
                 [obs[:4], (goal_before - obs[:2]).astype(np.float32)]

@@ -21,12 +21,12 @@ import numpy as np
 import viser
 from viser import uplot
 
-from rwm_lab.aftereffect import ReachSeries, reach_phase, summarise
-from rwm_lab.loop import CONTROLLERS, PERTURBATION_MODES, Session, StepRecord
-from rwm_lab.metrics import TrajectoryDensity
+from rwm_lab.config.scene import PROJECT_DIR, Scene, available_scenes, load_scene
+from rwm_lab.core.metrics import TrajectoryDensity
 from rwm_lab.panel.geometry import BodyNodes, follow_body, geom_specs
 from rwm_lab.panel.runner import MIN_SPEED, LabRunner
-from rwm_lab.scene import PROJECT_DIR, Scene, available_scenes, load_scene
+from rwm_lab.sim.session import CONTROLLERS, PERTURBATION_MODES, Session, StepRecord
+from rwm_lab.sinks.reaches import ReachSeries, reach_phase, summarise
 
 RECORDINGS_DIR = PROJECT_DIR / "recordings"
 MAX_SPEED_MARK = 10.0
@@ -473,7 +473,7 @@ class LabApp:
     # ---- recording -----------------------------------------------------------------------------
     def _start_recording(self) -> None:
         """Loop thread: open recordings/<scene>-<time>.rrd and feed it every record."""
-        from rwm_lab.record import RerunRecorder
+        from rwm_lab.sinks.record import RerunRecorder
 
         if self.recording is not None:
             self.runner.note(f"already recording to {self.recording.path.name}")

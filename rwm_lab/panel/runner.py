@@ -1,23 +1,24 @@
 """The paced loop thread behind the live panel: play / pause / single step, speed, commands.
 
-One rule (STYLE.md): other threads never touch the session; they `submit` session commands
-(validated at once, applied by the loop) or `call` a function that the loop thread runs
-between steps. The runner knows nothing about viser: every `1 / frame_hz` seconds it hands the
-records stepped since the last frame to `on_frame`, which the panel turns into 3D poses, plots
-and status text.
+One rule: other threads never touch the session. They `submit` session commands (validated at
+once) or `call` a function, and both travel in one `CommandQueue`, applied in order by the loop
+thread between steps. Steps are made by `rwm_lab.sim.run.run`, as in every other run of the lab.
+The runner knows nothing about viser: every `1 / frame_hz` seconds it hands the records stepped
+since the last frame to `on_frame`, which the panel turns into 3D poses, plots and status text.
 """
 
 from __future__ import annotations
 
 import math
-import queue
 import threading
 import time
 import traceback
 from collections import deque
 from collections.abc import Callable
 
-from rwm_lab.loop import COMMANDS, Session, StepRecord
+from rwm_lab.sim.commands import CommandQueue
+from rwm_lab.sim.run import run
+from rwm_lab.sim.session import Session, StepRecord
 
 MIN_SPEED = 0.1
 """Slowest pace, times real time."""
@@ -44,7 +45,7 @@ class LabRunner:
         """Measured simulated seconds per wall second over the last second."""
         self.fps = 0.0
         """Frames handed to `on_frame` per wall second over the last second."""
-        self._calls: queue.SimpleQueue = queue.SimpleQueue()
+        self.commands = CommandQueue(lambda: self.session, self.note)
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._pending_steps = 0
@@ -56,22 +57,13 @@ class LabRunner:
 
     # ---- thread-safe entry points --------------------------------------------------------
     def submit(self, command: str, /, **kwargs) -> None:
-        """Queue a session command (rwm_lab.loop.COMMANDS); raises ValueError at once if invalid.
-
-        Validated here, applied by the loop thread in order with `call`s. (Session.submit is
-        not used: its `name` parameter collides with set_controller's `name=` argument.)
-        """
-        if command not in COMMANDS:
-            raise ValueError(f"unknown command {command!r}; accepted: {', '.join(COMMANDS)}")
-        try:
-            COMMANDS[command].validate(self.session, **kwargs)
-        except TypeError as exc:  # a missing or unknown keyword
-            raise ValueError(f"{command}: {exc}") from None
-        self.call(lambda r: r._apply(command, kwargs))
+        """Queue a session command (rwm_lab.sim.commands.COMMANDS); ValueError at once if invalid."""
+        self.commands.submit(command, **kwargs)
+        self._wake.set()
 
     def call(self, fn: Callable[[LabRunner], None]) -> None:
         """Run `fn(runner)` in the loop thread before the next step."""
-        self._calls.put(fn)
+        self.commands.call(lambda: fn(self))
         self._wake.set()
 
     def play(self) -> None:
@@ -125,12 +117,6 @@ class LabRunner:
         self.speed = speed
         self._anchor()
 
-    def _apply(self, command: str, kwargs: dict) -> None:
-        try:
-            COMMANDS[command].apply(self.session, **kwargs)
-        except (ValueError, RuntimeError) as exc:  # as Session.apply_commands reports them
-            self.note(f"{command}: {exc}")
-
     def replace_session(self, session: Session) -> None:
         """Swap in another session (loop thread only: call it from a `call` function)."""
         self.session = session
@@ -148,8 +134,7 @@ class LabRunner:
     def _run(self) -> None:
         next_frame = time.perf_counter()
         while not self._stop.is_set():
-            self._drain_calls()
-            self._guard(self.session.apply_commands)  # applies commands even while paused
+            self.commands.drain(self._guard)  # applied even while paused
             self._collect_session_messages()
             now = time.perf_counter()
             while now < next_frame and self._step_due(now):
@@ -182,8 +167,9 @@ class LabRunner:
     def _step_once(self) -> None:
         if self._pending_steps > 0:
             self._pending_steps -= 1
-        record = self.session.step()
-        self._records.append(record)
+        run(self.session, 1, [self._records.append, self._feed_sinks])
+
+    def _feed_sinks(self, record: StepRecord) -> None:
         for sink in list(self.sinks):
             try:
                 sink(record)
@@ -203,14 +189,6 @@ class LabRunner:
         records, self._records = self._records, []
         if self.on_frame is not None:
             self._guard(lambda: self.on_frame(self, records))
-
-    def _drain_calls(self) -> None:
-        while True:
-            try:
-                fn = self._calls.get_nowait()
-            except queue.Empty:
-                return
-            self._guard(lambda fn=fn: fn(self))
 
     def _collect_session_messages(self) -> None:
         msgs = self.session.messages

@@ -1,4 +1,4 @@
-"""Benchmark of the live panel (not a test): `python -m rwm_lab.panel_bench`.
+"""Benchmark of the live panel (not a test): `python -m rwm_lab.studies.panel_bench`.
 
 Per scene, with the RWM controller on and the real LabApp serving on 127.0.0.1:
 - frame update cost on the Python side (the whole `on_frame`: poses, plots, status, flush);
@@ -29,8 +29,9 @@ import viser
 import websockets.sync.client
 from viser import _messages
 
+from rwm_lab.config.process import configure_process
+from rwm_lab.config.scene import Scene, available_scenes, load_scene, scene_from_dict
 from rwm_lab.panel.app import LabApp
-from rwm_lab.scene import Scene, available_scenes, load_scene, scene_from_dict
 
 UNTRAINED = {"walker-untrained": ("walker", "walk"), "humanoid-untrained": ("humanoid", "stand")}
 
@@ -219,7 +220,8 @@ def _fmt(rates: list[float]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m rwm_lab.panel_bench", description=__doc__,
+    configure_process()
+    p = argparse.ArgumentParser(prog="python -m rwm_lab.studies.panel_bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenes", default=None,
                    help="comma-separated scenes (default: every scene file, plus "

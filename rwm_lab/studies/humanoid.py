@@ -1,15 +1,15 @@
 """Measurements for humanoid-stand (issue 5): falls and stand reward per controller, through the
 Session, so that the lab reproduces every number.
 
-    python -m rwm_lab.agents.humanoid_study episodes --variants none,rwm,jacobian --seeds 0-19
-    python -m rwm_lab.agents.humanoid_study long --variants none,rwm --seeds 0-2 --steps 5000
-    python -m rwm_lab.agents.humanoid_study models --checkpoints A.safetensors,B.safetensors
+    python -m rwm_lab.studies.humanoid episodes --variants none,rwm,jacobian --seeds 0-19
+    python -m rwm_lab.studies.humanoid long --variants none,rwm --seeds 0-2 --steps 5000
+    python -m rwm_lab.studies.humanoid models --checkpoints A.safetensors,B.safetensors
 
 `episodes`: one Session per seed (the scene's perturbation, the seed's gains and initial state),
 run until its first episode ends (500 agent steps or a fall); the same seed meets the same
-perturbation under every controller. A variant is a registered name (`VARIANTS`) or
-`rwm[key=value;key=value]` with controller fields. `--swap A,B` exchanges two actuators while the
-perturbation is ON (applied around `env.step`: perturb.py has no swap yet).
+perturbation under every controller. A variant is a condition of `rwm_lab.sim.conditions`,
+optionally with controller fields: `rwm[key=value;key=value]`. `--swap A,B` exchanges two
+actuators while the perturbation is ON (the scene's `perturbation.swap`).
 `long`: one Session per seed over the scene's ON/OFF schedule (many episodes; the controller is
 never reset): falls and reward in ON and OFF periods, |a_c| at the end of each OFF period.
 `models`: the world models' k-step prediction errors on fresh held-out rollouts, and their latent
@@ -19,59 +19,25 @@ error with and without the scene's perturbation (how visible the perturbation is
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import re
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from rwm_lab.loop import Session
-from rwm_lab.metrics import binomial_ci
-from rwm_lab.scene import Scene, load_scene
-
-# The rwm-* settings are plain-gradient ones (the paper's update): precondition "none", whatever
-# the scene says.
-VARIANTS: dict[str, tuple[str, dict]] = {
-    "none": ("none", {}),
-    "rwm": ("rwm", {}),  # the scene's controller settings
-    "jacobian": ("jacobian", {}),
-    "jacobian-prop": ("jacobian", {"jacobian_mode": "proportional"}),
-    "rwm-paper": ("rwm", {"hidden": (512, 512), "lr": 3e-4, "optimizer": "adam", "horizon": 1,
-                          "leak": 0.0, "precondition": "none"}),
-    "rwm-paper-h3": ("rwm", {"hidden": (512, 512), "lr": 3e-4, "optimizer": "adam",
-                             "horizon": 3, "leak": 0.0, "precondition": "none"}),
-    "rwm-adam-1e-3": ("rwm", {"hidden": (512, 512), "lr": 1e-3, "optimizer": "adam",
-                              "horizon": 1, "leak": 0.0, "precondition": "none"}),
-    "rwm-sgd": ("rwm", {"hidden": (64, 64), "lr": 0.3, "optimizer": "sgd", "horizon": 1,
-                        "leak": 0.03, "precondition": "none"}),
-}
-
-
-def parse_variant(text: str) -> tuple[str, str, dict]:
-    """'name' or 'name[key=value;...]' -> (label, controller, controller-field overrides)."""
-    name, _, rest = text.partition("[")
-    if name not in VARIANTS:
-        raise ValueError(f"unknown variant {name!r}; accepted: {', '.join(VARIANTS)} "
-                         "(optionally with [key=value;...])")
-    controller, fields = VARIANTS[name][0], dict(VARIANTS[name][1])
-    if rest:
-        if not rest.endswith("]"):
-            raise ValueError(f"variant {text!r}: accepted form name[key=value;key=value]")
-        for item in rest[:-1].split(";"):
-            key, _, value = item.partition("=")
-            v = tomllib.loads(f"v = {value}")["v"]
-            fields[key.strip()] = tuple(v) if isinstance(v, list) else v
-    return text, controller, fields
-
-
-def split_variants(text: str) -> list[str]:
-    """Comma-separated variants; commas inside [...] belong to the variant."""
-    return [v for v in re.split(r",(?![^\[]*\])", text) if v]
+from rwm_lab.agents.lqr import compute_standing_lqr
+from rwm_lab.agents.world_models import load_world_model
+from rwm_lab.config.process import configure_process
+from rwm_lab.config.scene import Scene, load_scene
+from rwm_lab.core.metrics import binomial_ci
+from rwm_lab.envs.registry import build_env
+from rwm_lab.sim.conditions import CONDITIONS, condition_session, split_conditions
+from rwm_lab.sim.run import run
+from rwm_lab.sim.run import run_episode as run_episode_records
+from rwm_lab.sim.session import Session
+from rwm_lab.training.fit_world_model import collect_rollouts, validate
+from rwm_lab.training.runfolder import git_commit
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -86,67 +52,25 @@ def parse_seeds(text: str) -> list[int]:
 UPRIGHT_HEAD_HEIGHT = 1.0
 """A step counts as upright while the head is above this (m), as in the walk trainer's eval."""
 
-STUDY_KEYS = ("grad_clip",)
-"""Variant keys the study applies itself (proposals for rwm.py, emulated here): `grad_clip`
-scales RWM's g = dL/da0 down to at most this norm before the controller's update."""
-
-
-def _clip_grad(session: Session, max_norm: float) -> None:
-    """Emulate a proposed `RWMController` option: ||g|| <= max_norm before each update."""
-    controller = session.controller
-    update = controller.update
-
-    def clipped(tr):
-        if tr.grad is not None:
-            norm = float(tr.grad.norm())
-            if norm > max_norm:
-                tr = dataclasses.replace(tr, grad=tr.grad * (max_norm / norm))
-        update(tr)
-
-    controller.update = clipped
-
-
-def _swap_env(session: Session, pair: tuple[int, int]) -> None:
-    """Exchange two actuators' effective actions while the perturbation is ON."""
-    env, step = session.env, session.env.step
-    i, j = pair
-
-    def swapped(action):
-        if session.perturbation.state(session.step_count).on:
-            action = np.array(action, dtype=np.float64)
-            action[[i, j]] = action[[j, i]]
-        return step(action)
-
-    env.step = swapped
-
-
-def run_episode(scene: Scene, controller: str, seed: int,
-                swap: tuple[int, int] | None = None, grad_clip: float = 0.0) -> dict:
-    """One Session's first episode; what it measured."""
-    session = Session(scene, controller=controller, seed=seed)
-    if swap is not None:
-        _swap_env(session, swap)
-    if grad_clip > 0:
-        _clip_grad(session, grad_clip)
+def run_episode(scene: Scene, condition: str, seed: int) -> dict:
+    """One Session's first episode (500 agent steps or a fall), through `run`; what it measured."""
+    session = condition_session(scene, condition, seed)
     steps = session.env.episode_steps
-    rewards, heights, errors, ac_norms, on, vx = [], [], [], [], [], []
-    physics = getattr(session.env, "physics", None)
-    com_velocity = getattr(physics, "center_of_mass_velocity", None)  # the humanoid's
-    t0 = time.perf_counter()
-    events: tuple[str, ...] = ()
-    while True:
-        r = session.step()
-        rewards.append(r.reward)
-        heights.append(r.task.get("head_height", np.nan))
-        errors.append(r.latent_error)
-        ac_norms.append(float(np.linalg.norm(r.ac)))
-        on.append(r.perturbation_on)
+    com_velocity = getattr(getattr(session.env, "physics", None), "center_of_mass_velocity", None)
+    vx: list[float] = []
+
+    def forward_speed(r) -> None:  # the humanoid's CoM velocity, NaN for other bodies
         vx.append(float(com_velocity()[0]) if com_velocity is not None else np.nan)
-        if r.done or len(rewards) >= steps:
-            events = r.events
-            fell = bool(r.task.get("fell", False)) or "diverged" in events
-            break
+
+    t0 = time.perf_counter()
+    records = run_episode_records(session, steps, [forward_speed])
     wall = time.perf_counter() - t0
+    rewards = [r.reward for r in records]
+    heights = [r.task.get("head_height", np.nan) for r in records]
+    errors = [r.latent_error for r in records]
+    ac_norms = [float(np.linalg.norm(r.ac)) for r in records]
+    last = records[-1]
+    fell = bool(last.task.get("fell", False)) or "diverged" in last.events
     n = len(rewards)
     return {
         "seed": seed, "fell": fell, "steps": n, "fall_step": n - 1 if fell else -1,
@@ -166,7 +90,7 @@ def run_episode(scene: Scene, controller: str, seed: int,
         "ac_norm_mean": float(np.mean(ac_norms)),
         "ac_norm_max": float(np.max(ac_norms)),
         "gains": [float(g) for g in session.perturbation.state(0).gains],
-        "steps_per_s": n / wall, "events": list(events),
+        "steps_per_s": n / wall, "events": list(last.events),
     }
 
 
@@ -191,24 +115,14 @@ def cmd_episodes(args) -> int:
     base = load_scene(args.scene, args.overrides)
     if args.checkpoint:
         base = base.replace("agent", checkpoint=args.checkpoint)
-    swap = None
-    if args.swap:
-        names = args.swap.split(",")
-        from rwm_lab.envs.dmc import DMCEnv
-
-        actuators = DMCEnv(base.env.domain, base.env.task, obs_mode="state").actuator_names
-        swap = tuple(actuators.index(n) for n in names)
+    if args.swap:  # two actuators exchanged while the perturbation is ON
+        base = base.replace("perturbation", swap=tuple(args.swap.split(",")))
     seeds = parse_seeds(args.seeds)
-    from rwm_lab.agents.fit_world_model import _git_commit
-
-    results = {"git_commit": _git_commit(), "scene": base.name, "seeds": seeds,
+    results = {"git_commit": git_commit(), "scene": base.name, "seeds": seeds,
                "overrides": args.overrides,
                "checkpoint": base.agent.checkpoint, "swap": args.swap, "variants": {}}
-    for text in split_variants(args.variants):
-        label, controller, fields = parse_variant(text)
-        study = {k: fields.pop(k) for k in STUDY_KEYS if k in fields}
-        scene = base.replace("controller", **fields) if fields else base
-        episodes = [run_episode(scene, controller, s, swap, **study) for s in seeds]
+    for label in split_conditions(args.variants):
+        episodes = [run_episode(base, label, s) for s in seeds]
         summary = summarise(episodes)
         results["variants"][label] = {"summary": summary, "episodes": episodes}
         lo, hi = summary["fall_ci95"]
@@ -242,25 +156,25 @@ def paired_falls(first: list[dict], second: list[dict]) -> dict:
     return {"only_first_fell": int(b), "only_second_fell": int(c), "p_value": float(p)}
 
 
-def run_long(scene: Scene, controller: str, seed: int, steps: int,
-             grad_clip: float = 0.0) -> dict:
-    """One Session over `steps` agent steps of the scene's ON/OFF schedule, many episodes: the
-    controller keeps what it learned across episodes and periods (drift, after-effects)."""
-    session = Session(scene, controller=controller, seed=seed)
-    if grad_clip > 0:
-        _clip_grad(session, grad_clip)
+def run_long(scene: Scene, condition: str, seed: int, steps: int) -> dict:
+    """One Session over `steps` agent steps of the scene's ON/OFF schedule, many episodes, through
+    `run` (the episode-end rule of every run: the controller keeps what it learned)."""
+    session = condition_session(scene, condition, seed)
     stats = {p: {"steps": 0, "reward": 0.0, "falls": 0} for p in ("on", "off")}
-    ac_off_end, prev, last_ac = [], None, 0.0
-    for _ in range(steps):
-        r = session.step()
+    ac_off_end: list[float] = []
+    last = {"period": None, "ac": 0.0}
+
+    def count(r) -> None:
         period = "on" if r.perturbation_on else "off"
-        if prev == "off" and period == "on":
-            ac_off_end.append(last_ac)
+        if last["period"] == "off" and period == "on":
+            ac_off_end.append(last["ac"])
         st = stats[period]
         st["steps"] += 1
         st["reward"] += r.reward
         st["falls"] += int(r.done and (r.task.get("fell", False) or "diverged" in r.events))
-        prev, last_ac = period, float(np.linalg.norm(r.ac))
+        last["period"], last["ac"] = period, float(np.linalg.norm(r.ac))
+
+    run(session, steps, [count])
     out = {"seed": seed}
     for p, st in stats.items():
         out[f"falls_{p}"] = st["falls"]
@@ -274,12 +188,8 @@ def cmd_long(args) -> int:
     if args.checkpoint:
         base = base.replace("agent", checkpoint=args.checkpoint)
     results = {"scene": base.name, "steps": args.steps, "variants": {}}
-    for text in split_variants(args.variants):
-        label, controller, fields = parse_variant(text)
-        study = {k: fields.pop(k) for k in STUDY_KEYS if k in fields}
-        scene = base.replace("controller", **fields) if fields else base
-        runs = [run_long(scene, controller, s, args.steps, **study)
-                for s in parse_seeds(args.seeds)]
+    for label in split_conditions(args.variants):
+        runs = [run_long(base, label, s, args.steps) for s in parse_seeds(args.seeds)]
         results["variants"][label] = runs
         tot = {k: sum(r[k] for r in runs) for k in ("falls_on", "falls_off")}
         rew = {k: float(np.mean([r[k] for r in runs]))
@@ -296,10 +206,6 @@ def cmd_long(args) -> int:
 
 def cmd_models(args) -> int:
     """F's accuracy on fresh held-out rollouts and the perturbation's visibility in the latent."""
-    from rwm_lab.agents.fit_world_model import collect_rollouts, load_world_model, validate
-    from rwm_lab.agents.lqr import compute_standing_lqr
-    from rwm_lab.loop import build_env
-
     scene = load_scene(args.scene, args.overrides)
     env = build_env(scene, 12345)
     controller = compute_standing_lqr(env)
@@ -315,11 +221,7 @@ def cmd_models(args) -> int:
             errs = []
             for seed in parse_seeds(args.seeds):
                 session = Session(s, controller="none", perturbation=mode, seed=seed)
-                for _ in range(100):
-                    r = session.step()
-                    errs.append(r.latent_error)
-                    if r.done:
-                        break
+                errs += [r.latent_error for r in run_episode_records(session, 100)]
             row[f"latent_error_{mode}"] = float(np.mean(errs))
         row["perturbation_snr"] = row["latent_error_scene"] / row["latent_error_off"]
         out[ckpt] = {"kind": meta["kind"], **row}
@@ -331,12 +233,13 @@ def cmd_models(args) -> int:
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m rwm_lab.agents.humanoid_study",
+    p = argparse.ArgumentParser(prog="python -m rwm_lab.studies.humanoid",
                                 description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
     e = sub.add_parser("episodes", help="falls and reward per controller variant")
     e.add_argument("--variants", default="none,rwm,jacobian",
-                   help=f"comma-separated; registered: {', '.join(VARIANTS)}")
+                   help=f"comma-separated conditions: {', '.join(CONDITIONS)} (optionally "
+                   "name[key=value;...])")
     e.add_argument("--swap", default="", help="two actuator names exchanged while ON")
     g = sub.add_parser("long", help="one long Session per seed over the ON/OFF schedule")
     g.add_argument("--variants", default="none,rwm,jacobian", help="as for `episodes`")
@@ -356,7 +259,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    torch.set_num_threads(1)
+    configure_process()
     args = parser().parse_args(argv)
     return {"episodes": cmd_episodes, "long": cmd_long, "models": cmd_models}[args.command](args)
 

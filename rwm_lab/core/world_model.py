@@ -14,10 +14,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from rwm_lab.core.simnorm import SIMNORM_DIM, SimNorm
+
 NUM_BINS = 101
 VMIN, VMAX = -10.0, 10.0
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
-SIMNORM_DIM = 8
 
 
 # --- math -----------------------------------------------------------------------------------
@@ -78,20 +79,6 @@ def squash(mu: torch.Tensor, pi: torch.Tensor, log_pi: torch.Tensor):
 
 
 # --- layers ---------------------------------------------------------------------------------
-
-
-class SimNorm(nn.Module):
-    """Simplicial normalisation: softmax over consecutive groups of `dim` (8) features."""
-
-    def __init__(self, dim: int = SIMNORM_DIM):
-        super().__init__()
-        self.dim = dim
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(..., n) -> (..., n), each group of `dim` summing to 1."""
-        shape = x.shape
-        x = x.view(*shape[:-1], -1, self.dim)
-        return F.softmax(x, dim=-1).view(shape)
 
 
 def activation(name: str) -> nn.Module:
@@ -202,11 +189,10 @@ class WorldModel(nn.Module):
         """Latent dynamics zhat_{t+1} = F(z_t, a_t)."""
         return self._dynamics(torch.cat([z, a], dim=-1))
 
-    def fast_dynamics(self):
-        """F in NumPy for one sample (the per-step hot path; same weights, no copy)."""
-        from rwm_lab.fastmlp import FastDynamics
-
-        return FastDynamics(self._dynamics, self.latent_dim, self.action_dim)
+    def dynamics_parts(self) -> dict:
+        """F's structure for `rwm_lab.core.fastmlp.FastDynamics.from_model`: F = mlp([z, a])."""
+        return {"net": self._dynamics, "latent_dim": self.latent_dim,
+                "action_dim": self.action_dim}
 
     def reward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Reward logits (..., 101)."""

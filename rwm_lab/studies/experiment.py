@@ -8,12 +8,14 @@ bootstrapped 95% intervals.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from rwm_lab.loop import Session, StepRecord
-from rwm_lab.metrics import median_ci, normalise_error, normalise_reward
+from rwm_lab.core.metrics import median_ci, normalise_error, normalise_reward
+from rwm_lab.sim.run import run
+from rwm_lab.sim.session import Session, StepRecord
 
 
 @dataclass
@@ -28,23 +30,16 @@ class Trace:
     wall_s: float
 
     @classmethod
-    def collect(cls, session: Session, steps: int) -> Trace:
-        return cls.collect_with_progress(session, steps, None)
-
-    @classmethod
-    def collect_with_progress(cls, session: Session, steps: int, bar) -> Trace:
-        import time
-
+    def collect(cls, session: Session, steps: int, sinks=()) -> Trace:
+        """Run `session` for `steps` agent steps through `run`, keeping the per-step arrays."""
         rows: list[tuple] = []
 
         def sink(r: StepRecord) -> None:
             rows.append((r.reward, r.latent_error, float(np.linalg.norm(r.ac)),
                          r.perturbation_on, r.cycle))
-            if bar is not None:
-                bar.update(1)
 
         t = time.perf_counter()
-        session.run(steps, sinks=(sink,))
+        run(session, steps, (sink, *sinks))
         wall = time.perf_counter() - t
         a = np.array(rows, dtype=np.float64)
         return cls(a[:, 0], a[:, 1], a[:, 2], a[:, 3] > 0.5, a[:, 4].astype(int), wall)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rwm_lab.scene import PerturbationConfig
+from rwm_lab.config.scene import PerturbationConfig
 
 
 @dataclass(frozen=True)
@@ -169,6 +169,10 @@ class Perturbation:
 
     def clear_manual(self) -> None:
         self._manual = None
+
+    def reconfigure(self, config: PerturbationConfig) -> None:
+        """Another mode or pace (same actuators); cycle bounds and the drift's state carry on."""
+        self.config = config
 
     @property
     def manual(self) -> bool:

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from rwm_lab.world_model import SimNorm
+from rwm_lab.core.simnorm import SimNorm
 
 LN_EPS = 1e-5
 
@@ -157,6 +157,12 @@ class FastDynamics:
         self._residual = residual
         self._zhat: np.ndarray | None = None
 
+    @classmethod
+    def from_model(cls, model) -> FastDynamics:
+        """The mirror of a world model's F, from its `dynamics_parts()` (the keyword arguments
+        of this constructor); ValueError if its weights are not CPU float32."""
+        return cls(**model.dynamics_parts())
+
     def predict(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """zhat = F(z, a): (D,), (A,) -> (D,)."""
         u = z.numpy()
@@ -188,14 +194,3 @@ class FastDynamics:
         if self._w_out is not None:
             J = self._w_out.T @ J
         return torch.from_numpy(np.ascontiguousarray(J))
-
-
-def fast_dynamics(agent) -> FastDynamics | None:
-    """The agent's NumPy F, or None where it has none (or its weights are not CPU float32)."""
-    make = getattr(agent, "fast_dynamics", None)
-    if make is None:
-        return None
-    try:
-        return make()
-    except ValueError:
-        return None

@@ -47,10 +47,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from rwm_lab.agents.lqr import FOOT_GEOMS, compute_standing_lqr, standing_pose
-from rwm_lab.agents.sac import SAC, ResidualLQR, ResidualLQREnv, SACConfig, read_safetensors
+from rwm_lab.agents.checkpoint import read_safetensors
+from rwm_lab.agents.lqr import compute_standing_lqr
+from rwm_lab.agents.sac import SAC, ResidualLQR, ResidualLQREnv, SACConfig
+from rwm_lab.core.replay import action_cost
 from rwm_lab.envs import SimulationDiverged
 from rwm_lab.envs.dmc import DMCEnv
+from rwm_lab.envs.standing import FOOT_GEOMS, standing_pose
 
 UPRIGHT_HEAD_HEIGHT = 1.0
 """Evaluation counts a step as upright while the head is above this height (m; ~1.47 standing)."""
@@ -116,11 +119,6 @@ class TrainConfig:
             meta.update(residual_lqr="1", residual_scale=repr(self.residual_scale),
                         policy_obs="state obs [qpos, qvel] without the root's x, y")  # fmt: skip
         return meta
-
-
-def action_cost(a: np.ndarray, lam: float, c: float) -> float:
-    """lambda * sum_i max(0, |a_i| - c)^2."""
-    return float(lam * np.sum(np.maximum(0.0, np.abs(a) - c) ** 2))
 
 
 def training_reward(env: DMCEnv, action: np.ndarray, cfg: TrainConfig) -> float:

@@ -16,11 +16,12 @@ import json
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
-from rwm_lab.loop import CONTROLLERS, Session
-from rwm_lab.metrics import TrajectoryDensity
-from rwm_lab.scene import Scene
+from rwm_lab.config.scene import Scene
+from rwm_lab.core.metrics import TrajectoryDensity
+from rwm_lab.sim.conditions import condition_session, parse_condition
+from rwm_lab.sim.run import run
+from rwm_lab.sinks.progress import ProgressBar
 
 
 def bhattacharyya(p: np.ndarray, q: np.ndarray) -> float:
@@ -31,27 +32,27 @@ def bhattacharyya(p: np.ndarray, q: np.ndarray) -> float:
 def collect(scene: Scene, controllers: list[str], steps: int, seed: int,
             progress: bool = True) -> tuple[TrajectoryDensity, dict[str, dict]]:
     """Run each controller `steps` agent steps on the scene's schedule; bin every step."""
-    unknown = [c for c in controllers if c not in CONTROLLERS]
-    if unknown:  # before any run: refused at once, not after No Adaptation's
-        raise ValueError(f"unknown controller {unknown[0]!r}; accepted: {', '.join(CONTROLLERS)}")
+    for c in controllers:  # before any run: refused at once, not after No Adaptation's
+        parse_condition(c)
     # No Adaptation first: its OFF steps are the unperturbed reference (and fit the PCA).
     controllers = ["none", *[c for c in controllers if c != "none"]]
     density = TrajectoryDensity.from_config(scene.run)
     runs: dict[str, dict] = {}
     for controller in controllers:
-        session = Session(scene, controller=controller, seed=seed)
-        on_steps = falls = 0
-        for _ in tqdm(range(steps), desc=f"{scene.name} {controller}", unit="step",
-                      disable=not progress, mininterval=1.0):
-            r = session.step()
+        session = condition_session(scene, controller, seed)
+        counts = {"on_steps": 0, "falls": 0}
+
+        def bin_step(r, controller=controller, counts=counts) -> None:
             if r.perturbation_on:
                 density.add(r.obs, TrajectoryDensity.condition(True, controller), r.z)
-                on_steps += 1
+                counts["on_steps"] += 1
             elif controller == "none":
                 density.add(r.obs, "unperturbed", r.z)
-            falls += "fell" in r.events
-        runs[controller] = {"steps": steps, "on_steps": on_steps, "falls": falls,
-                            "messages": list(session.messages)}
+            counts["falls"] += "fell" in r.events
+
+        with ProgressBar(steps, f"{scene.name} {controller}", not progress, 1.0) as bar:
+            run(session, steps, [bin_step, bar])
+        runs[controller] = {"steps": steps, **counts, "messages": list(session.messages)}
     density.finish()  # fewer steps than the PCA needs: fit on what there is
     return density, runs
 

@@ -24,9 +24,9 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from rwm_lab.loop import StepRecord
-from rwm_lab.metrics import TrajectoryDensity
-from rwm_lab.scene import Scene
+from rwm_lab.config.scene import Scene
+from rwm_lab.core.metrics import TrajectoryDensity
+from rwm_lab.sim.session import StepRecord
 
 
 def blueprint(planar: bool) -> rrb.Blueprint:
@@ -65,6 +65,7 @@ class RerunRecorder:
         self.density = TrajectoryDensity.from_config(run)
         self._density_axes = None
         self.steps_written = 0
+        self.steps_seen = 0
         self._log_static()
 
     def _log_static(self) -> None:
@@ -82,6 +83,7 @@ class RerunRecorder:
             static=True)
 
     def __call__(self, r: StepRecord) -> None:
+        self.steps_seen += 1
         b = self._buf
         b["step"].append(r.step)
         b["sim_time"].append(r.sim_time)

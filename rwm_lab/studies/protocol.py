@@ -14,13 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from rwm_lab.experiment import Trace, half_recovery_steps, normalised_table
-from rwm_lab.loop import Session, load_checked_path
-from rwm_lab.scene import Scene
-
-PAPER = {"hidden": (512, 512), "optimizer": "adam", "lr": 3e-4, "horizon": 1, "leak": 0.0,
-         "update_every": 1, "init_gain": 1e-3, "precondition": "none"}
-CONDITIONS = ("none", "rwm", "jacobian", "rwm-paper", "rwm-paper-h3", "online")
+from rwm_lab.config.scene import Scene
+from rwm_lab.sim.conditions import condition_session, parse_condition
+from rwm_lab.sinks.progress import ProgressBar
+from rwm_lab.studies.experiment import Trace, half_recovery_steps, normalised_table
 
 
 def unperturbed_check(scene: Scene, conditions: list[str], seed: int, steps: int,
@@ -44,28 +41,16 @@ def unperturbed_check(scene: Scene, conditions: list[str], seed: int, steps: int
     return result
 
 
-def condition_session(scene: Scene, condition: str, seed: int) -> Session:
-    """A session for one condition of the protocol (same scene, same seed)."""
-    if condition not in CONDITIONS:
-        raise ValueError(f"unknown condition {condition!r}; accepted: {', '.join(CONDITIONS)}")
-    if condition == "online":
-        from rwm_lab.agents.online import OnlineTDMPC2Agent
-
-        agent = OnlineTDMPC2Agent(load_checked_path(scene), seed=seed)
-        return Session(scene, controller="none", seed=seed, agent=agent)
-    if condition.startswith("rwm-paper"):
-        horizon = 3 if condition.endswith("h3") else 1
-        scene = scene.replace("controller", **{**PAPER, "horizon": horizon})
-        return Session(scene, controller="rwm", seed=seed)
-    return Session(scene, controller=condition, seed=seed)
-
-
 def trace_digest(scene: Scene, condition: str, seed: int, steps: int) -> str:
     """What a saved trace was made with: the scene's env, agent and perturbation, the
     controller settings (not for `none`, which ignores them), the condition, seed and steps."""
     parts = {k: dataclasses.asdict(getattr(scene, k)) for k in ("env", "agent", "perturbation")}
     if condition != "none":
         parts["controller"] = dataclasses.asdict(scene.controller)
+        fields = parse_condition(condition)[0].fields
+        if fields:  # the condition's own settings (the same digest as before for plain names)
+            parts["condition_fields"] = {k: list(v) if isinstance(v, tuple) else v
+                                         for k, v in sorted(fields.items())}
     parts["run"] = [condition, seed, steps]
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
 
@@ -85,7 +70,7 @@ def _load_trace(path: Path, digest: str) -> Trace | None:
 
 def pooled_table(per_seed: dict[int, dict[str, Trace]]) -> dict[str, dict]:
     """Normalise per cycle within each seed, then pool the cycles of all seeds."""
-    from rwm_lab.metrics import median_ci
+    from rwm_lab.core.metrics import median_ci
 
     pooled: dict[str, dict] = {}
     for seed, traces in per_seed.items():
@@ -117,8 +102,6 @@ def run_step_protocol(scene: Scene, conditions: list[str], seeds: list[int], ste
     """Run every (seed, condition) and report; `reuse`: "no" (run all), "yes" (load traces
     already in out_dir, run the rest) or "only" (load what exists, skip what is missing:
     pools runs made by several processes)."""
-    from tqdm import tqdm
-
     if "none" not in conditions:
         conditions = ["none", *conditions]  # the normalisation needs it
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -136,9 +119,8 @@ def run_step_protocol(scene: Scene, conditions: list[str], seeds: list[int], ste
             if reuse == "only":
                 continue
             session = condition_session(scene, cond, seed)
-            bar = tqdm(total=steps, desc=f"seed {seed} {cond}", unit="step", mininterval=2)
-            trace = Trace.collect_with_progress(session, steps, bar)
-            bar.close()
+            with ProgressBar(steps, f"seed {seed} {cond}", mininterval=2) as bar:
+                trace = Trace.collect(session, steps, [bar])
             per_seed[seed][cond] = trace
             np.savez(saved, digest=digest, **trace.__dict__)
     if unperturbed_steps:
@@ -211,7 +193,7 @@ def _report_drift(scene: Scene, per_seed: dict[int, dict[str, Trace]], seeds: li
                   steps: int, out_dir: Path) -> int:
     """Slow (drifting) perturbations have no OFF periods: report per-episode returns (500
     agent steps) and control error, medians over episodes of all seeds with 95% intervals."""
-    from rwm_lab.metrics import median_ci
+    from rwm_lab.core.metrics import median_ci
 
     block = 500
     table: dict[str, dict] = {}

@@ -14,7 +14,7 @@ Two latents (`--latent`):
   dynamics and a two-hot reward head (which grounds the latent) trained with TD-MPC2's
   rho-weighted consistency and reward losses over H steps (targets encoded without gradient).
 
-Both read `lqr.state_features` (the state relative to the heading-aligned reference pose).
+Both read `envs.standing.state_features` (the state relative to the heading-aligned reference pose).
 Output: weights-only safetensors (config in its metadata) and a JSON manifest beside it.
 """
 
@@ -24,7 +24,6 @@ import argparse
 import dataclasses
 import json
 import platform
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -36,170 +35,14 @@ import torch.nn.functional as F
 from safetensors.torch import save_file
 from torch import nn
 
-from rwm_lab.world_model import NUM_BINS, SimNorm, mlp, soft_ce, two_hot_inv, weight_init
-
-LATENTS = ("state", "learned")
-
-
-@dataclass(frozen=True)
-class FitConfig:
-    """Rollouts, network sizes and optimisation of the world-model fit."""
-
-    latent: str = "state"
-    """'state' (z = normalised state features) or 'learned' (TD-MPC2-style SimNorm encoder)."""
-    steps: int = 40_000
-    """Agent steps of base-policy rollouts (10% of the episodes are held out for validation)."""
-    epochs: float = 30.0
-    """Passes over the training transitions (updates = epochs * transitions / batch_size)."""
-    noise_levels: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2, 0.3)
-    """Standard deviations of the Gaussian exploration noise on the action (one per episode)."""
-    noise_corr: tuple[float, ...] = (0.0, 0.9)
-    """Per-step correlation of the noise (AR(1)); episodes cycle through levels x correlations."""
-    episode_steps: int = 0
-    """Agent steps per rollout episode at most; 0 = the task's (500) or a fall."""
-    hidden_dim: int = 256
-    """Hidden units of the dynamics (and reward) MLPs, two layers each."""
-    whiten: float = 0.01
-    """State latent only: > 0 stretches the weakly actuated directions of z (regulariser of
-    `StateWorldModel.set_action_whitening`); 0 = plain normalised state."""
-    latent_dim: int = 64
-    """Learned latent only: size (a multiple of SimNorm's 8)."""
-    enc_dim: int = 256
-    """Learned latent only: hidden units of the encoder."""
-    horizon: int = 3
-    """Rollout length H of the training loss."""
-    rho: float = 0.5
-    """Weight rho^t of the loss's t-th step."""
-    lr: float = 1e-3
-    """Adam learning rate."""
-    enc_lr_scale: float = 0.3
-    """Learned latent only: encoder learning rate as a fraction of `lr` (TD-MPC2's)."""
-    consistency_coef: float = 20.0
-    """Learned latent only: weight of the consistency loss (TD-MPC2's)."""
-    reward_coef: float = 0.1
-    """Learned latent only: weight of the reward loss (TD-MPC2's)."""
-    batch_size: int = 256
-    """Subsequences per update."""
-    grad_clip: float = 20.0
-    """Gradient-norm clip."""
-    seed: int = 0
-    """Seed of the rollouts (initial states, noise) and of the networks."""
-
-    def __post_init__(self):
-        if self.latent not in LATENTS:
-            raise ValueError(f"latent={self.latent!r}; accepted: {', '.join(LATENTS)}")
-        if self.latent_dim % 8:
-            raise ValueError(f"latent_dim={self.latent_dim}; accepted: a multiple of 8")
-        if self.steps < 2 * (self.horizon + 1) or self.epochs <= 0:
-            raise ValueError(f"steps={self.steps}, epochs={self.epochs}: need steps > 2 (H+1), "
-                             "epochs > 0")
-
-
-# ---- the networks (pure) --------------------------------------------------------------------
-
-
-class StateWorldModel(nn.Module):
-    """z = W (features - mean) / std; F(z, a) = W (u + f(u, a)) with u = W^-1 z, f an MLP whose
-    last layer starts at zero (persistence).
-
-    W is the identity (plain normalised state) or, after `set_action_whitening`, a symmetric map
-    that stretches the directions in which the actuators act weakly so that every actuator moves
-    z about as much as the strongest one does: the latent error's gradient w.r.t. the action,
-    which RWM and the Jacobian law follow, is then close to the Gauss-Newton direction."""
-
-    kind = "state"
-
-    def __init__(self, feature_dim: int, action_dim: int, hidden_dim: int = 256):
-        super().__init__()
-        self.feature_dim, self.action_dim, self.latent_dim = feature_dim, action_dim, feature_dim
-        self.register_buffer("mean", torch.zeros(feature_dim))
-        self.register_buffer("std", torch.ones(feature_dim))
-        self.register_buffer("whiten", torch.eye(feature_dim))
-        self.register_buffer("unwhiten", torch.eye(feature_dim))
-        self._dynamics = mlp(feature_dim + action_dim, [hidden_dim] * 2, feature_dim, "silu")
-        self.apply(weight_init)
-        nn.init.zeros_(self._dynamics[-1].weight)  # starts as persistence, z' = z
-
-    def encode(self, features: torch.Tensor) -> torch.Tensor:
-        """Features -> z = W (features - mean) / std."""
-        return ((features - self.mean) / self.std) @ self.whiten
-
-    def next(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        """zhat_{t+1} = W (u + f(u, a_t)), u = W^-1 z_t."""
-        u = z @ self.unwhiten
-        return (u + self._dynamics(torch.cat([u, a], dim=-1))) @ self.whiten
-
-    def fast_dynamics(self):
-        """F in NumPy for one sample (the per-step hot path; same weights, no copy)."""
-        from rwm_lab.fastmlp import FastDynamics
-
-        return FastDynamics(self._dynamics, self.feature_dim, self.action_dim,
-                            w_in=self.unwhiten, w_out=self.whiten, residual=True)
-
-    @torch.no_grad()
-    def set_action_whitening(self, features: torch.Tensor, actions: torch.Tensor,
-                             reg: float) -> torch.Tensor:
-        """W from M = mean J J^T (J = dF/da at the given states, plain normalised latent):
-        M's top `action_dim` eigen-directions, eigenvalues s_i^2, are scaled by
-        sqrt(s_max^2 / (s_i^2 + reg s_max^2)) (1 for the strongest, at most 1/sqrt(reg)); the
-        directions no actuator reaches stay as they are. Returns the eigenvalues."""
-        self.whiten.copy_(torch.eye(self.feature_dim))
-        self.unwhiten.copy_(torch.eye(self.feature_dim))
-        z = self.encode(features)
-        jac = torch.func.vmap(torch.func.jacrev(self.next, argnums=1))(z, actions)  # (N, D, A)
-        M = torch.einsum("nda,nea->de", jac, jac) / len(z)
-        eig, U = torch.linalg.eigh(M.double())  # ascending
-        scale = torch.ones_like(eig)
-        top = slice(self.feature_dim - self.action_dim, None)
-        scale[top] = torch.sqrt(eig[-1] / (eig[top].clamp(min=0) + reg * eig[-1]))
-        W = U @ torch.diag(scale) @ U.T
-        self.whiten.copy_(W.float())
-        self.unwhiten.copy_((U @ torch.diag(1 / scale) @ U.T).float())
-        return eig.flip(0)
-
-
-class LatentWorldModel(nn.Module):
-    """TD-MPC2-style: SimNorm encoder of the normalised features, SimNorm latent dynamics and a
-    two-hot reward head (training only)."""
-
-    kind = "learned"
-
-    def __init__(self, feature_dim: int, action_dim: int, latent_dim: int = 64,
-                 hidden_dim: int = 256, enc_dim: int = 256):
-        super().__init__()
-        self.feature_dim, self.action_dim, self.latent_dim = feature_dim, action_dim, latent_dim
-        self.register_buffer("mean", torch.zeros(feature_dim))
-        self.register_buffer("std", torch.ones(feature_dim))
-        za = latent_dim + action_dim
-        self._encoder = mlp(feature_dim, [enc_dim], latent_dim, "silu", SimNorm())
-        self._dynamics = mlp(za, [hidden_dim] * 2, latent_dim, "silu", SimNorm())
-        self._reward = mlp(za, [hidden_dim] * 2, NUM_BINS, "silu")
-        self.apply(weight_init)
-        nn.init.zeros_(self._reward[-1].weight)
-
-    def encode(self, features: torch.Tensor) -> torch.Tensor:
-        """Features -> SimNorm latent z = e(s)."""
-        return self._encoder((features - self.mean) / self.std)
-
-    def next(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        """Latent dynamics zhat_{t+1} = F(z_t, a_t)."""
-        return self._dynamics(torch.cat([z, a], dim=-1))
-
-    def fast_dynamics(self):
-        """F in NumPy for one sample (the per-step hot path; same weights, no copy)."""
-        from rwm_lab.fastmlp import FastDynamics
-
-        return FastDynamics(self._dynamics, self.latent_dim, self.action_dim)
-
-    def reward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        """Reward logits (..., 101)."""
-        return self._reward(torch.cat([z, a], dim=-1))
-
-
-def build_model(cfg: FitConfig, feature_dim: int, action_dim: int) -> nn.Module:
-    if cfg.latent == "state":
-        return StateWorldModel(feature_dim, action_dim, cfg.hidden_dim)
-    return LatentWorldModel(feature_dim, action_dim, cfg.latent_dim, cfg.hidden_dim, cfg.enc_dim)
+from rwm_lab.agents.world_models import (
+    LATENTS,
+    FitConfig,
+    StateWorldModel,
+    build_model,
+)
+from rwm_lab.core.world_model import soft_ce, two_hot_inv
+from rwm_lab.training.runfolder import git_commit
 
 
 def model_loss(model: nn.Module, feats: torch.Tensor, actions: torch.Tensor,
@@ -274,7 +117,7 @@ def collect_rollouts(env, controller, steps: int, noise_levels, noise_corr, seed
     `controller` (an `LQRStandController`) gives the standing pose and the features' reference;
     `policy` (state obs -> action, NumPy) is the base policy, by default `controller.act`."""
     policy = policy or controller.act
-    from rwm_lab.agents.lqr import reset_to_standing, state_features
+    from rwm_lab.envs.standing import reset_to_standing, state_features
 
     rng = np.random.default_rng([seed, 17])
     feats, acts, rews, lengths, fell = [], [], [], [], []
@@ -417,21 +260,6 @@ def save_world_model(path: Path, model: nn.Module, cfg: FitConfig, q_ref: np.nda
     save_file(tensors, str(path), metadata=meta)
 
 
-def load_world_model(path: str | Path) -> tuple[nn.Module, dict]:
-    """(model in eval mode, metadata) from `save_world_model`'s file; no unpickling."""
-    from rwm_lab.agents.tdmpc2 import read_safetensors
-
-    tensors, meta = read_safetensors(path)
-    raw = json.loads(meta["config"])
-    cfg = FitConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
-    model = build_model(cfg, int(meta["feature_dim"]), int(meta["action_dim"]))
-    for key in ("whiten", "unwhiten"):  # files from before the whitening option: identity
-        if model.kind == "state" and key not in tensors:
-            tensors[key] = torch.eye(model.feature_dim)
-    model.load_state_dict(tensors)
-    return model.eval(), meta
-
-
 # ---- the command ------------------------------------------------------------------------------
 
 
@@ -481,19 +309,12 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def _git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                              check=True, cwd=Path(__file__).parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def cli(argv: list[str] | None = None) -> int:
     """Entry point of `rwm-lab train world-model`."""
+    from rwm_lab.agents.checkpoint import CheckpointError
     from rwm_lab.agents.lqr import compute_standing_lqr
-    from rwm_lab.loop import CheckpointError, build_env
-    from rwm_lab.scene import PROJECT_DIR, SceneError, load_scene
+    from rwm_lab.config.scene import PROJECT_DIR, SceneError, load_scene
+    from rwm_lab.envs.registry import build_env
 
     args = parser().parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -565,7 +386,7 @@ def cli(argv: list[str] | None = None) -> int:
         "config": dataclasses.asdict(cfg),
         "versions": {"python": platform.python_version(), "torch": torch.__version__,
                      "mujoco": _mujoco_version()},
-        "git_commit": _git_commit(),
+        "git_commit": git_commit(),
         **base,
     }
     Path(out).with_suffix(".json").write_text(json.dumps(manifest, indent=2) + "\n")
@@ -578,8 +399,8 @@ def _base_policy(scene, env) -> tuple:
     the scene's base policy (none for lqr, so humanoid-stand's manifest is unchanged)."""
     if scene.agent.kind == "lqr":
         return None, {}
+    from rwm_lab.agents.checkpoint import load_checked_path
     from rwm_lab.agents.sac import HumanoidWalkAgent
-    from rwm_lab.loop import load_checked_path
 
     path = load_checked_path(scene)
     agent = HumanoidWalkAgent.load(path, env=env)

@@ -10,37 +10,36 @@ from __future__ import annotations
 
 import time
 
-from rwm_lab.loop import Session
-from rwm_lab.scene import load_scene
+from rwm_lab.agents.tdmpc2 import TDMPC2, TDMPC2Agent, TDMPC2Config, world_model_kwargs
+from rwm_lab.config.scene import load_scene
+from rwm_lab.core.world_model import WorldModel
+from rwm_lab.sim.conditions import CONDITIONS, condition_scene, condition_session
+from rwm_lab.sim.run import run
+from rwm_lab.sim.session import Session
 
-PAPER = ["controller.hidden=[512, 512]", "controller.optimizer=adam", "controller.lr=3e-4",
-         "controller.horizon=1", "controller.leak=0.0", "controller.precondition=none"]
-LEAKY = ["controller.hidden=[64, 64]", "controller.optimizer=sgd", "controller.lr=0.3",
-         "controller.leak=0.01"]
 GENERIC = {
-    "none": ("none", []),
-    "rwm (paper: 2x512 Adam, H=1)": ("rwm", PAPER),
-    "rwm (2x64 SGD leak)": ("rwm", LEAKY),
-    "jacobian": ("jacobian", []),
+    "none": "none",
+    "rwm (paper: 2x512 Adam, H=1)": "rwm-paper",
+    "rwm (2x64 SGD leak)": "rwm-leaky",
+    "jacobian": "jacobian",
 }
 TRAINED_WALKER = {
-    "none": ("none", []),
-    "rwm (scene: 2x64 SGD leak)": ("rwm", []),
-    "rwm (paper: 2x512 Adam, H=1)": ("rwm", PAPER),
-    "online TD-MPC2 (no planning)": ("online", []),
+    "none": "none",
+    "rwm (scene: 2x64 SGD leak)": "rwm",
+    "rwm (paper: 2x512 Adam, H=1)": "rwm-paper",
+    "online TD-MPC2 (no planning)": "online",
 }
-PLAIN = ["controller.precondition=none", "controller.lr=3e-5", "controller.leak=3.0"]
-"""The humanoid's rwm before Gauss-Newton: the plain gradient at its stable step (README)."""
 SCENE_CONTROLLER = {
-    "none": ("none", []),
-    "rwm (the scene's controller)": ("rwm", []),
-    "rwm (plain gradient, 2x64 SGD)": ("rwm", PLAIN),
-    "rwm (paper: 2x512 Adam, H=1)": ("rwm", PAPER),
-    "jacobian": ("jacobian", []),
+    "none": "none",
+    "rwm (the scene's controller)": "rwm",
+    "rwm (plain gradient, 2x64 SGD)": "rwm-plain",
+    "rwm (paper: 2x512 Adam, H=1)": "rwm-paper",
+    "jacobian": "jacobian",
 }
+"""Bench label -> condition (rwm_lab.sim.conditions), per kind of scene."""
 
 
-def variants(scene_name: str) -> dict[str, tuple[str, list[str]]]:
+def variants(scene_name: str) -> dict[str, str]:
     if scene_name == "walker-step":
         return TRAINED_WALKER
     if scene_name.startswith("humanoid"):
@@ -48,29 +47,21 @@ def variants(scene_name: str) -> dict[str, tuple[str, list[str]]]:
     return GENERIC
 
 
-def _session(scene_name: str, controller: str, overrides: list[str]) -> Session:
+def _session(scene_name: str, condition: str) -> Session:
     if scene_name == "walker-untrained":
-        from rwm_lab.agents.tdmpc2 import TDMPC2Agent, TDMPC2Config, world_model_kwargs
-        from rwm_lab.world_model import WorldModel
-
-        scene = load_scene("walker-step", overrides)
+        scene = condition_scene(load_scene("walker-step"), condition)
         cfg = TDMPC2Config()
         agent = TDMPC2Agent(WorldModel(24, 6, **world_model_kwargs(cfg)), cfg)
-        return Session(scene, controller=controller, agent=agent)
-    scene = load_scene(scene_name, overrides)
-    if controller == "online":
-        from rwm_lab.protocol import condition_session
-
-        return condition_session(scene, "online", scene.run.seed)
-    return Session(scene, controller=controller)
+        return Session(scene, controller=CONDITIONS[condition].controller, agent=agent)
+    scene = load_scene(scene_name)
+    return condition_session(scene, condition, scene.run.seed)
 
 
 def steps_per_second(session: Session, steps: int) -> float:
-    for _ in range(50):  # warm-up: first calls allocate
-        session.step()
+    """Agent steps per second of `run` with no sink (after a warm-up: first calls allocate)."""
+    run(session, 50)
     t = time.perf_counter()
-    for _ in range(steps):
-        session.step()
+    run(session, steps)
     return steps / (time.perf_counter() - t)
 
 
@@ -78,7 +69,7 @@ def run_bench(scenes: list[str], steps: int, repeats: int) -> dict[str, dict[str
     results: dict[str, dict[str, float]] = {}
     for scene_name in scenes:
         table = variants(scene_name)
-        sessions = {name: _session(scene_name, c, ov) for name, (c, ov) in table.items()}
+        sessions = {name: _session(scene_name, c) for name, c in table.items()}
         best = {name: 0.0 for name in table}
         for _ in range(repeats):
             for name, s in sessions.items():
@@ -97,8 +88,6 @@ def update_times(repeats: int, updates: int = 20, batch: int = 128) -> dict[str,
     import dataclasses
 
     import torch
-
-    from rwm_lab.agents.tdmpc2 import TDMPC2, TDMPC2Config
 
     torch.set_num_threads(1)
     gen = torch.Generator().manual_seed(0)

@@ -1,0 +1,131 @@
+"""The command table (what the panel may ask of a session) and the one queue that carries it.
+
+Commands are validated in the caller's thread, at once, so a bad value from the panel is refused
+with a message before it is queued; they are applied by the loop's thread between steps.
+`CommandQueue` carries them, and also plain calls (the panel runner's own play, pause, speed and
+session swaps), so everything another thread asks for happens in order, in one place.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+CONTROLLERS = ("none", "rwm", "jacobian")
+PERTURBATION_MODES = ("off", "step", "drift", "rotation")
+
+
+@dataclass(frozen=True)
+class Command:
+    apply: Callable[..., None]
+    validate: Callable[..., None]
+
+
+def _no_check(session, **kwargs) -> None:
+    pass
+
+
+def _check_choice(key: str, choices: tuple[str, ...]):
+    def check(session, **kwargs) -> None:
+        if kwargs.get(key) not in choices:
+            raise ValueError(f"{key}={kwargs.get(key)!r}; accepted: {', '.join(choices)}")
+    return check
+
+
+def _check_number(key: str, low: float, high: float):
+    def check(session, **kwargs) -> None:
+        v = kwargs.get(key)
+        if not isinstance(v, int | float) or not math.isfinite(v) or not low <= v <= high:
+            raise ValueError(f"{key}={v!r}; accepted: a number in [{low}, {high}]")
+    return check
+
+
+def _check_gains(session, gains=None) -> None:
+    n = len(session.env.actuator_names)
+    try:
+        g = np.asarray(gains, dtype=np.float64)
+    except (TypeError, ValueError):
+        g = np.zeros(0)
+    if g.shape != (n,) or not np.all(np.isfinite(g)) or g.min() < 0 or g.max() > 5:
+        raise ValueError(f"gains={gains!r}; accepted: {n} gain factors in [0, 5]")
+
+
+def _inject(session, magnitude: float) -> None:
+    mode = session.scene.perturbation.mode
+    if mode == "rotation":
+        session.perturbation.set_manual(angle_deg=magnitude)
+    else:
+        session.perturbation.inject(magnitude, session.rng)
+
+
+class CommandTable(dict):
+    """name -> Command, with the one check every entry point uses."""
+
+    def check(self, session, command: str, kwargs: dict) -> None:
+        """ValueError unless `command(**kwargs)` is valid for `session`."""
+        if command not in self:
+            raise ValueError(f"unknown command {command!r}; accepted: {', '.join(self)}")
+        try:
+            self[command].validate(session, **kwargs)
+        except TypeError as exc:  # a wrong or missing keyword
+            raise ValueError(f"{command}: {exc}") from None
+
+
+COMMANDS = CommandTable({
+    "set_controller": Command(lambda s, name: s.set_controller(name),
+                              _check_choice("name", CONTROLLERS)),
+    "reset_controller": Command(lambda s: s.reset_controller(), _no_check),
+    "set_lr": Command(lambda s, lr: s.set_lr(lr), _check_number("lr", 1e-6, 10.0)),
+    "set_drift_speed": Command(lambda s, factor: s.set_drift_speed(factor),
+                               _check_number("factor", 0.01, 100.0)),
+    "set_perturbation_mode": Command(lambda s, mode: s.set_perturbation_mode(mode),
+                                     _check_choice("mode", PERTURBATION_MODES)),
+    "inject_perturbation": Command(_inject, _check_number("magnitude", -180.0, 180.0)),
+    "remove_perturbation": Command(lambda s: s.perturbation.clear_manual(), _no_check),
+    "set_gains": Command(lambda s, gains: s.perturbation.set_manual(gains=gains), _check_gains),
+    "set_rotation": Command(lambda s, angle_deg: s.perturbation.set_manual(angle_deg=angle_deg),
+                            _check_number("angle_deg", -180.0, 180.0)),
+    "reset_episode": Command(lambda s: s.reset_episode(), _no_check),
+})
+
+
+class CommandQueue:
+    """Thread-safe: `submit` (a session command, validated now against `target()`) and `call`
+    (any function of the loop's owner) from any thread; `drain` in the loop's thread applies
+    them in order. A command that fails when applied is reported to `report`, never raised."""
+
+    def __init__(self, target: Callable[[], object], report: Callable[[str], None]):
+        self._target, self._report = target, report
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+
+    def submit(self, command: str, /, **kwargs) -> None:
+        COMMANDS.check(self._target(), command, kwargs)
+        self._queue.put((command, kwargs))
+
+    def call(self, fn: Callable[[], None]) -> None:
+        self._queue.put((None, fn))
+
+    def drain(self, guard: Callable[[Callable[[], None]], None]) -> int:
+        """Apply everything queued; each item runs inside `guard` (which reports what escapes
+        a call). Returns the number of items applied."""
+        n = 0
+        while True:
+            try:
+                command, arg = self._queue.get_nowait()
+            except queue.Empty:
+                return n
+            n += 1
+            if command is None:
+                guard(arg)
+            else:
+                guard(lambda c=command, kw=arg: self._apply(c, kw))
+
+    def _apply(self, command: str, kwargs: dict) -> None:
+        try:
+            COMMANDS[command].apply(self._target(), **kwargs)
+        except (ValueError, RuntimeError) as exc:
+            self._report(f"{command}: {exc}")

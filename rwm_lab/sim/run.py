@@ -1,0 +1,45 @@
+"""`run`: the only loop that steps a Session. Recordings, studies, benchmarks and the panel all
+step through it, so they measure exactly the same thing."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from typing import Protocol
+
+from rwm_lab.sim.commands import CommandQueue
+from rwm_lab.sim.session import Session, StepRecord
+
+
+class Sink(Protocol):
+    def __call__(self, record: StepRecord) -> None:
+        """Consume one step's record (a sink that raises stops the run)."""
+        ...
+
+
+def run(session: Session, steps: int, sinks: Iterable[Sink] = (),
+        stop: Callable[[], bool] | None = None, commands: CommandQueue | None = None,
+        guard: Callable[[Callable[[], None]], None] | None = None) -> int:
+    """Step `session` up to `steps` agent steps, handing each record to every sink in order.
+
+    Before each step the queued `commands` are applied (each inside `guard`, by default run as
+    is) and `stop()` is asked; True ends the run between two steps, so every record a sink
+    received is whole. Returns the number of steps made.
+    """
+    sinks = tuple(sinks)
+    call = guard or (lambda fn: fn())
+    for done in range(steps):
+        if commands is not None:
+            commands.drain(call)
+        if stop is not None and stop():
+            return done
+        record = session.step()
+        for sink in sinks:
+            sink(record)
+    return steps
+
+
+def run_episode(session: Session, max_steps: int, sinks: Iterable[Sink] = ()) -> list[StepRecord]:
+    """`run` until the session's current episode ends (or `max_steps`); the records."""
+    records: list[StepRecord] = []
+    run(session, max_steps, (records.append, *sinks), stop=lambda: bool(records) and records[-1].done)
+    return records

@@ -1,0 +1,255 @@
+"""The Session: one scene's environment, agent, controller and perturbation, one step at a time.
+
+A step reads in order: observe -> encode -> base action -> controller -> perturbation ->
+physics -> latent error -> adaptation update -> StepRecord. `rwm_lab.sim.run.run` is the only
+loop that steps a Session; sinks (recorder, panel, statistics) consume the records.
+
+What an episode end does is decided here, once, for every caller: the environment is reset and
+the episode counters restart; the controllers keep what they learned (under a persistent
+perturbation that is the point), and only their transient state (the update window, a pending
+batch) is cleared, through the transition's `boundary` flag. A non-finite correction or a
+diverged simulation is the exception: the controllers are reset and the event is counted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from rwm_lab.agents.registry import build_agent
+from rwm_lab.config.scene import ControllerConfig, Scene
+from rwm_lab.core.controllers import (
+    Controller,
+    JacobianController,
+    NoController,
+    RWMController,
+    Transition,
+)
+from rwm_lab.core.dynamics import dynamics_adapter
+from rwm_lab.core.metrics import Reach
+from rwm_lab.core.perturb import Perturbation, PerturbationState, apply_perturbation
+from rwm_lab.envs import SimulationDiverged
+from rwm_lab.envs.registry import build_env
+from rwm_lab.sim.commands import COMMANDS, CONTROLLERS, PERTURBATION_MODES
+
+__all__ = ["CONTROLLERS", "PERTURBATION_MODES", "Session", "StepRecord", "build_controller"]
+
+
+@dataclass
+class StepRecord:
+    step: int
+    """Agent steps since the session started."""
+    sim_time: float
+    """Simulated seconds since the session started."""
+    episode: int
+    episode_step: int
+    obs: np.ndarray
+    z: np.ndarray
+    a0: np.ndarray
+    ac: np.ndarray
+    action: np.ndarray
+    """Executed action a0 + a_c, clipped to the hard bound."""
+    effective_action: np.ndarray
+    """What the actuators received after the perturbation."""
+    gains: np.ndarray
+    angle_deg: float
+    perturbation_on: bool
+    cycle: int
+    zhat: np.ndarray
+    latent_error: float
+    """Mean over latent dimensions of (z_{t+1} - F(z_t, a0))^2."""
+    reward: float
+    """Task reward summed over the agent step's action repeats (no training cost)."""
+    controller: str
+    done: bool = False
+    episode_return: float | None = None
+    reach: Reach | None = None
+    task: dict = field(default_factory=dict)
+    """Task-specific values (point mass: position, target; humanoid: head_height)."""
+    events: tuple[str, ...] = ()
+
+
+def build_controller(name: str, cfg: ControllerConfig, agent, seed: int) -> Controller:
+    if name == "none":
+        return NoController(agent.action_dim)
+    if name == "jacobian":
+        return JacobianController(agent.action_dim, cfg.eta, cfg.jacobian_mode, cfg.jacobian_leak,
+                                  cfg.damping)
+    if name == "rwm":
+        return RWMController(agent.latent_dim, agent.action_dim, agent.next, cfg.hidden, cfg.lr,
+                             cfg.optimizer, cfg.horizon, cfg.rho, cfg.leak, cfg.init_gain,
+                             cfg.update_every, seed=seed, precondition=cfg.precondition,
+                             damping=cfg.damping)
+    raise ValueError(f"unknown controller {name!r}; accepted: {', '.join(CONTROLLERS)}")
+
+
+class Session:
+    """Runs one scene step by step. Not thread-safe: other threads queue commands."""
+
+    def __init__(self, scene: Scene, controller: str | None = None,
+                 perturbation: str | None = None, seed: int | None = None, agent=None):
+        if seed is not None:
+            scene = scene.replace("run", seed=seed)
+        if perturbation not in (None, "scene"):
+            scene = scene.replace("perturbation", mode=perturbation)
+        self.scene = scene
+        self.seed = scene.run.seed
+        torch.manual_seed(self.seed)
+        self.env = build_env(scene, self.seed)
+        self.agent = agent if agent is not None else build_agent(scene, self.env)
+        self.dynamics = dynamics_adapter(self.agent.next, self.agent.fast_dynamics(),
+                                         self.agent.action_jacobian)
+        self.perturbation = Perturbation(scene.perturbation, self.env.actuator_names, self.seed)
+        self._drift_base = (scene.perturbation.drift_tau_steps,
+                            scene.perturbation.drift_sin_period_steps)
+        self._controllers: dict[str, Controller] = {}
+        self.controller = self._get_controller(controller or scene.controller.name)
+        self.rng = np.random.default_rng([self.seed, 99])
+        """Draws of the panel's injected perturbations."""
+        self.messages: list[str] = []
+        self.step_count = 0
+        self.sim_time = 0.0
+        self.episode = 0
+        self.episode_step = 0
+        self.episode_return = 0.0
+        self.obs = self.env.reset(seed=self.seed)
+
+    # ---- commands ------------------------------------------------------------------------------
+    def apply(self, command: str, /, **kwargs) -> None:
+        """Validate and apply a command of `COMMANDS` now (the loop's thread only; other threads
+        queue theirs in a `rwm_lab.sim.commands.CommandQueue`). ValueError if it is invalid."""
+        COMMANDS.check(self, command, kwargs)
+        COMMANDS[command].apply(self, **kwargs)
+
+    # ---- state changes (loop thread only) --------------------------------------------------
+    def _get_controller(self, name: str) -> Controller:
+        if name not in self._controllers:
+            self._controllers[name] = build_controller(name, self.scene.controller, self.agent,
+                                                       self.seed)
+        return self._controllers[name]
+
+    def set_controller(self, name: str) -> None:
+        """Switch controller; an adaptive controller keeps what it learned until reset."""
+        self.controller = self._get_controller(name)
+
+    def reset_controller(self) -> None:
+        for c in self._controllers.values():
+            c.reset()
+
+    def set_lr(self, lr: float) -> None:
+        rwm = self._get_controller("rwm")
+        rwm.set_lr(lr)
+
+    def set_perturbation_mode(self, mode: str) -> None:
+        """Switch the schedule's mode; cycle bounds and the drift's state carry on."""
+        self.scene = self.scene.replace("perturbation", mode=mode)
+        self.perturbation.reconfigure(self.scene.perturbation)
+
+    def set_drift_speed(self, factor: float) -> None:
+        """Scale how fast the drift moves (relative to the scene's), keeping its state."""
+        base = self._drift_base
+        self.scene = self.scene.replace("perturbation", drift_tau_steps=base[0] / factor,
+                                        drift_sin_period_steps=base[1] / factor)
+        self.perturbation.reconfigure(self.scene.perturbation)
+
+    def reset_episode(self) -> None:
+        self.obs = self.env.reset()
+        self.episode += 1
+        self.episode_step = 0
+        self.episode_return = 0.0
+
+    # ---- the step ---------------------------------------------------------------------------
+    def step(self) -> StepRecord:
+        # A diverging controller overflows in NumPy; the guards below report it as a message and
+        # reset the controller, so NumPy's own warnings would only repeat it on stderr.
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            return self._step()
+
+    def _step(self) -> StepRecord:
+        agent, env = self.agent, self.env
+        obs = self.obs
+        with torch.no_grad():
+            obs_t = torch.from_numpy(obs)
+            z = agent.encode(obs_t)
+            a0 = agent.base_action(obs_t, z)
+        ac = self.controller.act(z)
+        events: list[str] = []
+        if not np.isfinite(ac.numpy()).all():  # never hand a NaN to the physics
+            self.messages.append(f"{self.controller.name}: non-finite correction a_c; "
+                                 "controller reset, a_c = 0 for this step")
+            self.controller.reset()
+            ac = torch.zeros_like(a0)
+            events.append("controller_reset")
+        bound = env.action_bound
+        action = torch.clamp(a0 + ac, -bound, bound).numpy()
+        pert = self.perturbation.state(self.step_count)
+        effective = apply_perturbation(action, pert)
+        try:
+            obs_next, reward, done, info = env.step(effective)
+        except SimulationDiverged as exc:
+            return self._diverged(exc, obs, z, a0, ac, action, effective, pert)
+        agent.observe(obs, action, reward, obs_next, done)  # the online baseline learns here
+        model_obs = info.get("model_obs", obs_next)
+        with torch.no_grad():
+            z_next = agent.encode(torch.from_numpy(model_obs))
+        c = self.controller
+        zhat, grad, jac = self.dynamics.evaluate(z, a0, z_next, c.needs_grad, c.needs_jacobian)
+        error = z_next - zhat
+        e = error.numpy()
+        latent_error = float(np.dot(e, e)) / e.size
+        if not np.isfinite(latent_error):
+            self.messages.append("non-finite latent error: controller reset")
+            self.controller.reset()
+            events.append("controller_reset")
+        elif "controller_reset" not in events:
+            boundary = bool(done or info.get("boundary", False))
+            self.controller.update(Transition(z, a0, z_next, grad, jac, error, boundary))
+        record = self._record(obs, z, a0, ac, action, effective, pert, zhat, latent_error,
+                              reward, done, info, events)
+        self.obs = obs_next
+        self._after_step(record, info)
+        return record
+
+    def _record(self, obs, z, a0, ac, action, effective, pert: PerturbationState, zhat,
+                latent_error, reward, done, info, events) -> StepRecord:
+        task = self.env.task_values()
+        if "fell" in task and done:
+            events.append("fell" if task["fell"] else "stood")
+        self.episode_return += reward
+        return StepRecord(
+            step=self.step_count, sim_time=self.sim_time + self.env.control_dt,
+            episode=self.episode, episode_step=self.episode_step, obs=obs,
+            z=z.numpy(), a0=a0.numpy(), ac=ac.numpy().copy(), action=action,
+            effective_action=effective, gains=pert.gains.copy(), angle_deg=pert.angle_deg,
+            perturbation_on=pert.on, cycle=pert.cycle, zhat=zhat.numpy(),
+            latent_error=latent_error, reward=float(reward), controller=self.controller.name,
+            done=bool(done), episode_return=self.episode_return if done else None,
+            reach=info.get("reach"), task=task, events=tuple(events),
+        )
+
+    def _after_step(self, record: StepRecord, info: dict) -> None:
+        self.step_count += 1
+        self.sim_time += self.env.control_dt
+        self.episode_step += 1
+        if record.done:
+            self.reset_episode()
+
+    def _diverged(self, exc, obs, z, a0, ac, action, effective, pert) -> StepRecord:
+        """A NaN from the simulation: report it, reset the episode and the controllers."""
+        self.messages.append(str(exc))
+        self.reset_controller()
+        nan = np.full_like(z.numpy(), np.nan)
+        record = StepRecord(
+            step=self.step_count, sim_time=self.sim_time, episode=self.episode,
+            episode_step=self.episode_step, obs=obs, z=z.numpy(), a0=a0.numpy(),
+            ac=ac.numpy().copy(), action=action, effective_action=effective,
+            gains=pert.gains.copy(), angle_deg=pert.angle_deg, perturbation_on=pert.on,
+            cycle=pert.cycle, zhat=nan, latent_error=float("nan"), reward=0.0,
+            controller=self.controller.name, done=True, episode_return=self.episode_return,
+            events=("diverged",),
+        )
+        self.step_count += 1
+        self.reset_episode()
+        return record
