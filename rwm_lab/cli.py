@@ -18,6 +18,7 @@ DEFAULT_SCENE = "pointmass-aftereffect"
 
 def _count(low: int):
     """argparse type: an integer >= low (refused with a message otherwise, never clipped)."""
+
     def parse(text: str) -> int:
         try:
             value = int(text)
@@ -26,6 +27,7 @@ def _count(low: int):
         if value < low:
             raise argparse.ArgumentTypeError(f"{value} is below the accepted minimum {low}")
         return value
+
     return parse
 
 
@@ -35,119 +37,227 @@ def _seed_list(text: str) -> list[int]:
         return [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"{text!r}: accepted: comma-separated integers, e.g. 0,1,2") from None
+            f"{text!r}: accepted: comma-separated integers, e.g. 0,1,2"
+        ) from None
+
+
 RECORDINGS_DIR = PROJECT_DIR / "recordings"
 
 
 def _add_scene_args(p: argparse.ArgumentParser, default: str | None = None) -> None:
     if default is None:
-        p.add_argument("scene", metavar="SCENE", help="scene name (see `rwm-lab scenes`) or "
-                       "path to a scene .toml file")
+        p.add_argument(
+            "scene",
+            metavar="SCENE",
+            help="scene name (see `rwm-lab scenes`) or path to a scene .toml file",
+        )
     else:
-        p.add_argument("scene", metavar="SCENE", nargs="?", default=default,
-                       help=f"scene name or path to a scene .toml file (default: {default})")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scene value, e.g. --set controller.lr=1e-3 (repeatable; "
-                   "validated like the scene file)")
-    p.add_argument("--seed", type=int, default=None,
-                   help="seed of env, perturbation schedule and controller (default: the scene's)")
+        p.add_argument(
+            "scene",
+            metavar="SCENE",
+            nargs="?",
+            default=default,
+            help=f"scene name or path to a scene .toml file (default: {default})",
+        )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scene value, e.g. --set controller.lr=1e-3 (repeatable; "
+        "validated like the scene file)",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="seed of env, perturbation schedule and controller (default: the scene's)",
+    )
 
 
 def _add_run_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--steps", type=_count(1), default=None,
-                   help="agent steps to run (default: the scene's run.steps)")
-    p.add_argument("--controller", choices=("none", "rwm", "jacobian"), default=None,
-                   help="adaptive controller (default: the scene's)")
-    p.add_argument("--perturbation", choices=("scene", "off", "step", "drift", "rotation"),
-                   default="scene", help="perturbation mode; `scene` keeps the scene's schedule")
+    p.add_argument(
+        "--steps",
+        type=_count(1),
+        default=None,
+        help="agent steps to run (default: the scene's run.steps)",
+    )
+    p.add_argument(
+        "--controller",
+        choices=("none", "rwm", "jacobian"),
+        default=None,
+        help="adaptive controller (default: the scene's)",
+    )
+    p.add_argument(
+        "--perturbation",
+        choices=("scene", "off", "step", "drift", "rotation"),
+        default="scene",
+        help="perturbation mode; `scene` keeps the scene's schedule",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rwm-lab",
         description="Reflexive World Models lab: run scenes with RWM on or off, perturb the "
-        "actuators, record, serve a live panel, reproduce the paper's experiments.")
+        "actuators, record, serve a live panel, reproduce the paper's experiments.",
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    sub.add_parser("scenes", help="list the scenes with a one-line description each",
-                   description="List the scenes shipped in scenes/.")
+    sub.add_parser(
+        "scenes",
+        help="list the scenes with a one-line description each",
+        description="List the scenes shipped in scenes/.",
+    )
 
-    p = sub.add_parser("serve", help="serve the live browser lab (viser) over a running scene",
-                       description="Start the simulation loop on SCENE and serve the viser "
-                       "control panel. Binds 127.0.0.1 unless --host says otherwise. Ctrl-C "
-                       "stops the server and closes any open recording.")
+    p = sub.add_parser(
+        "serve",
+        help="serve the live browser lab (viser) over a running scene",
+        description="Start the simulation loop on SCENE and serve the viser "
+        "control panel. Binds 127.0.0.1 unless --host says otherwise. Ctrl-C "
+        "stops the server and closes any open recording.",
+    )
     _add_scene_args(p, default=DEFAULT_SCENE)
-    p.add_argument("--host", default="127.0.0.1",
-                   help="address to bind (default 127.0.0.1; another address exposes the panel, "
-                   "which has no authentication, to the network)")
-    p.add_argument("--port", type=_count(0), default=8080, help="port (default 8080; 0 picks a free one)")
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to bind (default 127.0.0.1; another address exposes the panel, "
+        "which has no authentication, to the network)",
+    )
+    p.add_argument(
+        "--port", type=_count(0), default=8080, help="port (default 8080; 0 picks a free one)"
+    )
 
-    p = sub.add_parser("record", help="run a scene headless and write a rerun .rrd recording",
-                       description="Run a scene headless with a progress bar and write an .rrd "
-                       "(open it with `rerun FILE.rrd`). Ctrl-C closes the file cleanly.")
+    p = sub.add_parser(
+        "record",
+        help="run a scene headless and write a rerun .rrd recording",
+        description="Run a scene headless with a progress bar and write an .rrd "
+        "(open it with `rerun FILE.rrd`). Ctrl-C closes the file cleanly.",
+    )
     _add_scene_args(p)
     _add_run_args(p)
-    p.add_argument("--out", type=Path, default=None,
-                   help="output .rrd path (default: recordings/<scene>-<time>.rrd)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="output .rrd path (default: recordings/<scene>-<time>.rrd)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
-    p = sub.add_parser("experiment", help="reproduce an experiment and write its figures",
-                       description="Point-mass scenes: the after-effect protocol (baseline -> "
-                       "perturbation -> washout), a learning-curve PNG and a JSON summary. "
-                       "dm_control scenes: the step protocol of the paper's section 5.3, "
-                       "per-cycle normalised ON reward and control error with bootstrapped 95%% "
-                       "intervals, a per-cycle figure and a JSON summary.")
+    p = sub.add_parser(
+        "experiment",
+        help="reproduce an experiment and write its figures",
+        description="Point-mass scenes: the after-effect protocol (baseline -> "
+        "perturbation -> washout), a learning-curve PNG and a JSON summary. "
+        "dm_control scenes: the step protocol of the paper's section 5.3, "
+        "per-cycle normalised ON reward and control error with bootstrapped 95%% "
+        "intervals, a per-cycle figure and a JSON summary.",
+    )
     _add_scene_args(p, default=DEFAULT_SCENE)
-    p.add_argument("--controllers", default=None,
-                   help="comma-separated conditions to compare: "
-                   + "; ".join(f"{n} ({c.help})" for n, c in CONDITIONS.items())
-                   + ". Default: rwm,none,jacobian (point mass) or none,rwm,rwm-paper,online")
-    p.add_argument("--steps", type=_count(1), default=None,
-                   help="agent steps per condition (default: the scene's run.steps)")
-    p.add_argument("--reuse", choices=("no", "yes", "only"), default="no",
-                   help="dm_control scenes: reuse traces already in --out-dir (yes: run the "
-                   "missing ones; only: report what exists, e.g. runs of several processes)")
-    p.add_argument("--unperturbed-steps", type=_count(0), default=0,
-                   help="dm_control scenes: also run each condition this many agent steps with "
-                   "the perturbation off and report its reward relative to none (default 0: no)")
-    p.add_argument("--seeds", type=_seed_list, default=None,
-                   help="comma-separated seeds; cycles of all seeds are pooled (default: --seed "
-                   "or the scene's)")
-    p.add_argument("--out-dir", type=Path, default=RECORDINGS_DIR,
-                   help="where the figure and summary go (default: recordings/)")
+    p.add_argument(
+        "--controllers",
+        default=None,
+        help="comma-separated conditions to compare: "
+        + "; ".join(f"{n} ({c.help})" for n, c in CONDITIONS.items())
+        + ". Default: rwm,none,jacobian (point mass) or none,rwm,rwm-paper,online",
+    )
+    p.add_argument(
+        "--steps",
+        type=_count(1),
+        default=None,
+        help="agent steps per condition (default: the scene's run.steps)",
+    )
+    p.add_argument(
+        "--reuse",
+        choices=("no", "yes", "only"),
+        default="no",
+        help="dm_control scenes: reuse traces already in --out-dir (yes: run the "
+        "missing ones; only: report what exists, e.g. runs of several processes)",
+    )
+    p.add_argument(
+        "--unperturbed-steps",
+        type=_count(0),
+        default=0,
+        help="dm_control scenes: also run each condition this many agent steps with "
+        "the perturbation off and report its reward relative to none (default 0: no)",
+    )
+    p.add_argument(
+        "--seeds",
+        type=_seed_list,
+        default=None,
+        help="comma-separated seeds; cycles of all seeds are pooled (default: --seed "
+        "or the scene's)",
+    )
+    p.add_argument(
+        "--out-dir",
+        type=Path,
+        default=RECORDINGS_DIR,
+        help="where the figure and summary go (default: recordings/)",
+    )
 
-    p = sub.add_parser("density", help="trajectory density unperturbed / perturbed / perturbed "
-                       "with adaptation (the paper's figure 4B)",
-                       description="Run No Adaptation and each controller on the scene's "
-                       "perturbation schedule (same seed) and histogram the scene's density "
-                       "axes: OFF steps of No Adaptation = unperturbed, ON steps = "
-                       "perturbed-<controller>. Writes a figure and a JSON summary with each "
-                       "condition's Bhattacharyya overlap with the unperturbed density.")
+    p = sub.add_parser(
+        "density",
+        help="trajectory density unperturbed / perturbed / perturbed "
+        "with adaptation (the paper's figure 4B)",
+        description="Run No Adaptation and each controller on the scene's "
+        "perturbation schedule (same seed) and histogram the scene's density "
+        "axes: OFF steps of No Adaptation = unperturbed, ON steps = "
+        "perturbed-<controller>. Writes a figure and a JSON summary with each "
+        "condition's Bhattacharyya overlap with the unperturbed density.",
+    )
     _add_scene_args(p, default=DEFAULT_SCENE)
-    p.add_argument("--controllers", default="rwm",
-                   help="comma-separated controllers besides none (default rwm)")
-    p.add_argument("--steps", type=_count(1), default=None,
-                   help="agent steps per controller (default: the scene's run.steps)")
-    p.add_argument("--out-dir", type=Path, default=RECORDINGS_DIR,
-                   help="where the figure and summary go (default: recordings/)")
+    p.add_argument(
+        "--controllers",
+        default="rwm",
+        help="comma-separated controllers besides none (default rwm)",
+    )
+    p.add_argument(
+        "--steps",
+        type=_count(1),
+        default=None,
+        help="agent steps per controller (default: the scene's run.steps)",
+    )
+    p.add_argument(
+        "--out-dir",
+        type=Path,
+        default=RECORDINGS_DIR,
+        help="where the figure and summary go (default: recordings/)",
+    )
 
-    p = sub.add_parser("bench", help="measure agent steps per second per controller",
-                       description="Agent steps/s for none vs rwm vs jacobian, side by side in "
-                       "one run, with ratios to none.")
+    p = sub.add_parser(
+        "bench",
+        help="measure agent steps per second per controller",
+        description="Agent steps/s for none vs rwm vs jacobian, side by side in "
+        "one run, with ratios to none.",
+    )
     p.add_argument("--steps", type=_count(1), default=2000, help="agent steps per measurement")
-    p.add_argument("--repeats", type=_count(1), default=3,
-                   help="interleaved repeats per controller (the best is reported)")
-    p.add_argument("--scenes", default="pointmass-aftereffect,walker-untrained,walker-step,"
-                   "humanoid-stand,humanoid-walk",
-                   help="comma-separated scenes (walker-untrained: the walker wrapper with an "
-                   "untrained network of the walker's sizes)")
-    p.add_argument("--update-times", action="store_true",
-                   help="instead: the walker's TD-MPC2 pre-training update (batch 128, horizon "
-                   "3) in fp32/bf16 with SiLU/Mish, ms per update")
+    p.add_argument(
+        "--repeats",
+        type=_count(1),
+        default=3,
+        help="interleaved repeats per controller (the best is reported)",
+    )
+    p.add_argument(
+        "--scenes",
+        default="pointmass-aftereffect,walker-untrained,walker-step,humanoid-stand,humanoid-walk",
+        help="comma-separated scenes (walker-untrained: the walker wrapper with an "
+        "untrained network of the walker's sizes)",
+    )
+    p.add_argument(
+        "--update-times",
+        action="store_true",
+        help="instead: the walker's TD-MPC2 pre-training update (batch 128, horizon "
+        "3) in fp32/bf16 with SiLU/Mish, ms per update",
+    )
 
-    p = sub.add_parser("train", help="train an agent or world model (reproduces checkpoints)",
-                       description="rwm-lab train walker | world-model SCENE | humanoid-walk "
-                       "[options]: see `rwm-lab train TARGET --help`.", add_help=True)
+    p = sub.add_parser(
+        "train",
+        help="train an agent or world model (reproduces checkpoints)",
+        description="rwm-lab train walker | world-model SCENE | humanoid-walk "
+        "[options]: see `rwm-lab train TARGET --help`.",
+        add_help=True,
+    )
     p.add_argument("what", choices=TRAINERS, help="what to train")
     p.add_argument("args", nargs=argparse.REMAINDER, help="options of that trainer")
     return parser
@@ -200,8 +310,9 @@ def _record(args) -> int:
     from rwm_lab.sinks.record import RerunRecorder
 
     scene = _load(args)
-    session = Session(scene, controller=args.controller, perturbation=args.perturbation,
-                      seed=args.seed)
+    session = Session(
+        scene, controller=args.controller, perturbation=args.perturbation, seed=args.seed
+    )
     steps = args.steps or scene.run.steps
     out = args.out or RECORDINGS_DIR / f"{scene.name}-{time.strftime('%Y%m%d-%H%M%S')}.rrd"
     recorder = RerunRecorder(out, session.scene, session.env.actuator_names)
@@ -263,14 +374,21 @@ def _experiment(args) -> int:
         from rwm_lab.studies.protocol import run_step_protocol
 
         conditions = (args.controllers or "none,rwm,rwm-paper,online").split(",")
-        seeds = args.seeds or [
-            args.seed if args.seed is not None else scene.run.seed]
-        return run_step_protocol(scene, [c.strip() for c in conditions], seeds,
-                                 args.steps or scene.run.steps, args.out_dir, args.reuse,
-                                 args.unperturbed_steps)
+        seeds = args.seeds or [args.seed if args.seed is not None else scene.run.seed]
+        return run_step_protocol(
+            scene,
+            [c.strip() for c in conditions],
+            seeds,
+            args.steps or scene.run.steps,
+            args.out_dir,
+            args.reuse,
+            args.unperturbed_steps,
+        )
     t0 = time.perf_counter()
-    series = [run_aftereffect(scene, c.strip(), seed=args.seed)
-              for c in (args.controllers or "rwm,none,jacobian").split(",")]
+    series = [
+        run_aftereffect(scene, c.strip(), seed=args.seed)
+        for c in (args.controllers or "rwm,none,jacobian").split(",")
+    ]
     summary = {s.controller: summarise(s) for s in series}
     args.out_dir.mkdir(parents=True, exist_ok=True)
     png = args.out_dir / f"{scene.name}-learning-curve.png"
@@ -291,8 +409,13 @@ def _density(args) -> int:
     scene = _load(args)
     seed = args.seed if args.seed is not None else scene.run.seed
     try:
-        run_density(scene, [c.strip() for c in args.controllers.split(",") if c.strip()],
-                    args.steps or scene.run.steps, seed, args.out_dir)
+        run_density(
+            scene,
+            [c.strip() for c in args.controllers.split(",") if c.strip()],
+            args.steps or scene.run.steps,
+            seed,
+            args.out_dir,
+        )
     except ValueError as exc:
         print(f"rwm-lab: error: {exc}", file=sys.stderr)
         return 2
@@ -315,18 +438,28 @@ TRAINERS = ("walker", "world-model", "humanoid-walk")
 def _train(what: str, rest: list[str]) -> int:
     import importlib
 
-    modules = {"walker": "rwm_lab.training.walker",
-               "world-model": "rwm_lab.training.fit_world_model",
-               "humanoid-walk": "rwm_lab.training.humanoid_walk"}
+    modules = {
+        "walker": "rwm_lab.training.walker",
+        "world-model": "rwm_lab.training.fit_world_model",
+        "humanoid-walk": "rwm_lab.training.humanoid_walk",
+    }
     if what not in modules:
-        print(f"rwm-lab: error: unknown training target {what!r}; accepted: "
-              f"{', '.join(TRAINERS)}", file=sys.stderr)
+        print(
+            f"rwm-lab: error: unknown training target {what!r}; accepted: {', '.join(TRAINERS)}",
+            file=sys.stderr,
+        )
         return 2
     return importlib.import_module(modules[what]).cli(rest)
 
 
-COMMANDS = {"serve": _serve, "scenes": _scenes, "record": _record, "experiment": _experiment,
-            "density": _density, "bench": _bench}
+COMMANDS = {
+    "serve": _serve,
+    "scenes": _scenes,
+    "record": _record,
+    "experiment": _experiment,
+    "density": _density,
+    "bench": _bench,
+}
 
 if __name__ == "__main__":
     sys.exit(main())

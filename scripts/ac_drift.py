@@ -19,13 +19,21 @@ p.add_argument("--steps", type=int, default=40000, help="agent steps (a multiple
 p.add_argument("--seed", type=int, default=0)
 args = p.parse_args()
 configure_process()
-session = Session(load_scene("walker-step", [f"controller.leak={args.leak}"]), controller="rwm",
-                  perturbation="off", seed=args.seed)
+session = Session(
+    load_scene("walker-step", [f"controller.leak={args.leak}"]),
+    controller="rwm",
+    perturbation="off",
+    seed=args.seed,
+)
 ac, reward = [], []
 run(session, args.steps, [lambda r: (ac.append(np.linalg.norm(r.ac)), reward.append(r.reward))])
 ac, reward = np.asarray(ac), np.asarray(reward)
 windows = args.steps // 2500
-print(f"leak {args.leak}: mean |a_c| per 2,500 agent steps:",
-      " ".join(f"{x:.3f}" for x in ac[:windows * 2500].reshape(windows, 2500).mean(1)))
-print("reward per agent step:",
-      " ".join(f"{x:.2f}" for x in reward[:windows * 2500].reshape(windows, 2500).mean(1)))
+print(
+    f"leak {args.leak}: mean |a_c| per 2,500 agent steps:",
+    " ".join(f"{x:.3f}" for x in ac[: windows * 2500].reshape(windows, 2500).mean(1)),
+)
+print(
+    "reward per agent step:",
+    " ".join(f"{x:.2f}" for x in reward[: windows * 2500].reshape(windows, 2500).mean(1)),
+)

@@ -6,8 +6,12 @@ import pytest
 from rwm_lab.config.scene import load_scene
 from rwm_lab.studies.aftereffect import run_aftereffect, summarise
 
-SHORT = ["perturbation.offset_steps=1280", "perturbation.on_steps=6400",
-         "perturbation.off_steps=2560", "run.steps=10240"]  # 8 + 40 + 16 trials
+SHORT = [
+    "perturbation.offset_steps=1280",
+    "perturbation.on_steps=6400",
+    "perturbation.off_steps=2560",
+    "run.steps=10240",
+]  # 8 + 40 + 16 trials
 
 
 @pytest.fixture(scope="module")

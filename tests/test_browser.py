@@ -22,8 +22,9 @@ TIMEOUT_MS = 30_000
 
 pytestmark = [
     pytest.mark.browser,
-    pytest.mark.skipif(shutil.which(CHROMIUM) is None,
-                       reason="needs Debian's chromium (apt-get install chromium)"),
+    pytest.mark.skipif(
+        shutil.which(CHROMIUM) is None, reason="needs Debian's chromium (apt-get install chromium)"
+    ),
 ]
 
 
@@ -60,7 +61,9 @@ def _plot_last_x(page, handle) -> float:
             const tp = window.__viserTestpoints?.uplots?.[uuid];
             const x = tp?.chart?.data?.[0];
             return x && x.length ? x[x.length - 1] : -1;
-        }""", handle._impl.uuid)
+        }""",
+        handle._impl.uuid,
+    )
 
 
 def test_toggle_rwm_and_inject_in_a_real_browser(lab, page):
@@ -76,15 +79,21 @@ def test_toggle_rwm_and_inject_in_a_real_browser(lab, page):
     first = status.inner_text()
     page.wait_for_function(
         "(s) => [...document.querySelectorAll('p')].some("
-        "p => p.innerText.includes('sim speed') && p.innerText !== s)", arg=first)
+        "p => p.innerText.includes('sim speed') && p.innerText !== s)",
+        arg=first,
+    )
 
     # Plot data as the browser holds it grows.
-    page.wait_for_function("(u) => (window.__viserTestpoints?.uplots?.[u]?.chart?.data?.[0]"
-                           "?.length ?? 0) > 1", arg=lab.plots["reward"]._impl.uuid)
+    page.wait_for_function(
+        "(u) => (window.__viserTestpoints?.uplots?.[u]?.chart?.data?.[0]?.length ?? 0) > 1",
+        arg=lab.plots["reward"]._impl.uuid,
+    )
     x0 = _plot_last_x(page, lab.plots["reward"])
-    page.wait_for_function("([u, x0]) => { const x = window.__viserTestpoints.uplots[u]"
-                           ".chart.data[0]; return x[x.length - 1] > x0; }",
-                           arg=[lab.plots["reward"]._impl.uuid, x0])
+    page.wait_for_function(
+        "([u, x0]) => { const x = window.__viserTestpoints.uplots[u]"
+        ".chart.data[0]; return x[x.length - 1] > x0; }",
+        arg=[lab.plots["reward"]._impl.uuid, x0],
+    )
 
     # RWM off: the loop switches to No Adaptation and the page says so.
     rwm = page.get_by_role("checkbox", name="RWM", exact=True)

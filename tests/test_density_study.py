@@ -9,8 +9,7 @@ from rwm_lab.cli import main
 from rwm_lab.config.scene import load_scene
 from rwm_lab.studies.density import bhattacharyya, collect, summarise
 
-SHORT = ["perturbation.offset_steps=300", "perturbation.on_steps=600",
-         "perturbation.off_steps=600"]
+SHORT = ["perturbation.offset_steps=300", "perturbation.on_steps=600", "perturbation.off_steps=600"]
 
 
 def test_bhattacharyya_is_one_for_equal_and_zero_for_disjoint_histograms():
@@ -36,8 +35,7 @@ def test_density_splits_the_steps_by_condition_and_the_rotation_moves_the_paths(
     assert runs["rwm"]["on_steps"] == 600 and runs["none"]["steps"] == 900
 
 
-def test_density_cli_writes_figure_and_summary_and_refuses_a_run_without_on_steps(tmp_path,
-                                                                                  capsys):
+def test_density_cli_writes_figure_and_summary_and_refuses_a_run_without_on_steps(tmp_path, capsys):
     sets = [a for s in SHORT for a in ("--set", s)]
     assert main(["density", "pointmass-aftereffect", *sets, "--steps", "900", "--out-dir",
                  str(tmp_path)]) == 0  # fmt: skip

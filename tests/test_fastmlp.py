@@ -77,8 +77,9 @@ def test_refuses_what_it_cannot_mirror():
     with pytest.raises(ValueError, match="float32"):
         FastDynamics.from_model(model)
     with pytest.raises(RuntimeError, match="predict"):
-        FastDynamics.from_model(WorldModel(8, 2, latent_dim=16, hidden_dim=16, enc_dim=16)).action_grad(
-            torch.zeros(16))
+        FastDynamics.from_model(
+            WorldModel(8, 2, latent_dim=16, hidden_dim=16, enc_dim=16)
+        ).action_grad(torch.zeros(16))
 
 
 class _TanhLayer(torch.nn.Linear):

@@ -20,8 +20,21 @@ from rwm_lab.agents.world_models import load_world_model
 from rwm_lab.core.dynamics import NumpyF
 from rwm_lab.training import fit_world_model as fwm
 
-TINY = ["--steps", "240", "--episode-steps", "60", "--epochs", "2", "--hidden-dim", "32",
-        "--latent-dim", "16", "--batch-size", "32", "--quiet"]
+TINY = [
+    "--steps",
+    "240",
+    "--episode-steps",
+    "60",
+    "--epochs",
+    "2",
+    "--hidden-dim",
+    "32",
+    "--latent-dim",
+    "16",
+    "--batch-size",
+    "32",
+    "--quiet",
+]
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +132,9 @@ def test_frozen_world_model_is_unchanged_by_adaptation(checkpoints) -> None:
 
 
 def test_standing_initial_state_hook_never_calls_reset() -> None:
-    env = DMCEnv("humanoid", "stand", obs_mode="state", initial_state=standing.standing_initial_state)
+    env = DMCEnv(
+        "humanoid", "stand", obs_mode="state", initial_state=standing.standing_initial_state
+    )
     a = env.reset(seed=3)
     assert env.head_height() > 1.4
     np.testing.assert_array_equal(a, env.reset(seed=3))
@@ -141,16 +156,18 @@ def test_features_ignore_position_and_heading() -> None:
     moved[:2] += (2.0, -1.0)
     moved[3:7] = lqr._quat_mul(lqr._yaw_quat(np.array(1.0)), obs[3:7])
     moved[28:31] = lqr._rotate_z(obs[28:31], np.array(1.0))
-    np.testing.assert_allclose(standing.state_features(c, moved), standing.state_features(c, obs),
-                               atol=1e-6)  # float32 observations
+    np.testing.assert_allclose(
+        standing.state_features(c, moved), standing.state_features(c, obs), atol=1e-6
+    )  # float32 observations
     assert standing.state_features(c, obs).shape == (2 * env.model.nv - 2,)
 
 
 def test_lqr_cache_matches_a_fresh_computation() -> None:
     env = DMCEnv("humanoid", "stand", obs_mode="state")
     cached = lqr.compute_standing_lqr(env)
-    fresh = lqr._compute_standing_lqr(env, env.model, lqr.LQRWeights(),
-                                      round(env.control_dt / env.model.opt.timestep))
+    fresh = lqr._compute_standing_lqr(
+        env, env.model, lqr.LQRWeights(), round(env.control_dt / env.model.opt.timestep)
+    )
     np.testing.assert_array_equal(cached.K, fresh.K)
     assert lqr.compute_standing_lqr(env) is cached
 
@@ -188,8 +205,11 @@ def test_walk_world_model_is_fitted_to_the_sac_policy(walk_scene) -> None:
 
 @pytest.mark.parametrize("controller", ["rwm", "jacobian"])
 def test_walk_scene_session_adapts_around_the_residual_policy(walk_scene, controller) -> None:
-    session = Session(load_scene(walk_scene, ["perturbation.offset_steps=0"]),  # ON at once
-                      controller=controller, seed=0)
+    session = Session(
+        load_scene(walk_scene, ["perturbation.offset_steps=0"]),  # ON at once
+        controller=controller,
+        seed=0,
+    )
     assert session.agent.residual is not None and isinstance(session.dynamics, NumpyF)
     records = []
     run(session, 8, [records.append])
@@ -200,8 +220,9 @@ def test_walk_scene_session_adapts_around_the_residual_policy(walk_scene, contro
     # a0 is pi0 = clip(LQR + scale * residual) on the observed state.
     obs = records[-1].obs
     r = session.agent.actor.mean_action(torch.from_numpy(obs[2:])).numpy()
-    np.testing.assert_allclose(records[-1].a0, session.agent.residual.action(obs, r),
-                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        records[-1].a0, session.agent.residual.action(obs, r), rtol=1e-5, atol=1e-5
+    )
 
 
 def test_walk_scene_validation_names_the_bad_agent_fields(walk_scene, tmp_path) -> None:

@@ -20,7 +20,8 @@ def test_the_lqr_stands_unperturbed_and_falls_with_dead_actuators():
     assert limp["forward_speed"] != 0.0  # the centre of mass moves as it falls: measured
     summary = summarise([stand, limp])
     assert summary["falls"] == 1 and summary["upright_frac"] == pytest.approx(
-        (1.0 + limp["upright_frac"]) / 2)
+        (1.0 + limp["upright_frac"]) / 2
+    )
 
 
 def test_variants_and_seeds_parse():
@@ -29,7 +30,10 @@ def test_variants_and_seeds_parse():
     assert label.startswith("rwm[") and cond.controller == "rwm"
     assert cond.fields == {"precondition": "none", "lr": 3e-5}
     assert parse_condition("rwm-paper")[0].fields["precondition"] == "none"  # the plain gradient
-    assert split_conditions("none,rwm[lr=1;leak=2],jacobian") == ["none", "rwm[lr=1;leak=2]",
-                                                                  "jacobian"]
+    assert split_conditions("none,rwm[lr=1;leak=2],jacobian") == [
+        "none",
+        "rwm[lr=1;leak=2]",
+        "jacobian",
+    ]
     with pytest.raises(ValueError, match="unknown condition"):
         parse_condition("bogus")

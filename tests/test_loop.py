@@ -52,7 +52,9 @@ def test_nan_from_the_simulation_is_reported_and_the_loop_goes_on(session, monke
     real_step = session.env.step
 
     def broken(action):
-        raise SimulationDiverged("pointmass-reach: the simulation produced a non-finite observation")
+        raise SimulationDiverged(
+            "pointmass-reach: the simulation produced a non-finite observation"
+        )
 
     monkeypatch.setattr(session.env, "step", broken)
     r = session.step()
@@ -64,8 +66,10 @@ def test_nan_from_the_simulation_is_reported_and_the_loop_goes_on(session, monke
 
 def test_missing_and_corrupt_checkpoints_get_clear_errors(tmp_path):
     scene_file = tmp_path / "walker-broken.toml"
-    scene_file.write_text('[env]\nkind = "dmc"\n[agent]\nkind = "tdmpc2"\n'
-                          f'checkpoint = "{tmp_path / "missing.safetensors"}"\n')
+    scene_file.write_text(
+        '[env]\nkind = "dmc"\n[agent]\nkind = "tdmpc2"\n'
+        f'checkpoint = "{tmp_path / "missing.safetensors"}"\n'
+    )
     with pytest.raises(CheckpointError, match="missing.safetensors.*does not exist"):
         Session(load_scene(scene_file))
     corrupt = tmp_path / "missing.safetensors"

@@ -132,7 +132,9 @@ def test_actions_are_clipped(env: DMCEnv, controller: lqr.LQRStandController) ->
 
 
 def test_base_action_batched_torch(env: DMCEnv, controller: lqr.LQRStandController) -> None:
-    obs = np.stack([standing.reset_to_standing(env, seed=s, q_ref=controller.q_ref) for s in range(3)])
+    obs = np.stack(
+        [standing.reset_to_standing(env, seed=s, q_ref=controller.q_ref) for s in range(3)]
+    )
     a = controller.base_action(torch.as_tensor(obs), torch.zeros(3, 8))
     assert a.shape == (3, env.action_dim) and a.dtype == torch.float32
     np.testing.assert_allclose(a.numpy(), controller.act(obs), atol=1e-6)

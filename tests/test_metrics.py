@@ -17,8 +17,7 @@ def test_obs_axes_bin_the_chosen_components():
 def test_latent_pca_axes_follow_the_main_direction():
     rng = np.random.default_rng(0)
     direction = np.array([3.0, 4.0, 0.0, 0.0, 0.0]) / 5.0
-    d = TrajectoryDensity((0, 1), bins=10, extent=(-1, 1, -1, 1), axes="latent-pca",
-                          pca_steps=100)
+    d = TrajectoryDensity((0, 1), bins=10, extent=(-1, 1, -1, 1), axes="latent-pca", pca_steps=100)
     for i in range(300):
         z = rng.normal() * 5.0 * direction + 0.1 * rng.normal(size=5)
         d.add(np.zeros(2), "unperturbed" if i < 200 else "perturbed-rwm", z)

@@ -46,9 +46,13 @@ ALL_GEOMS = """
 """
 
 HANDLE_TYPES = {
-    "plane": viser.GridHandle, "sphere": viser.IcosphereHandle,
-    "ellipsoid": viser.IcosphereHandle, "box": viser.BoxHandle,
-    "cylinder": viser.CylinderHandle, "capsule": viser.MeshHandle, "mesh": viser.MeshHandle,
+    "plane": viser.GridHandle,
+    "sphere": viser.IcosphereHandle,
+    "ellipsoid": viser.IcosphereHandle,
+    "box": viser.BoxHandle,
+    "cylinder": viser.CylinderHandle,
+    "capsule": viser.MeshHandle,
+    "mesh": viser.MeshHandle,
 }
 
 
@@ -131,8 +135,9 @@ def test_capsule_mesh_lies_on_the_capsule_and_faces_outward():
     tri = v[f]
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     centre = tri.mean(1)
-    outward = centre - np.stack([0 * centre[:, 2], 0 * centre[:, 2],
-                                 np.clip(centre[:, 2], -h, h)], 1)
+    outward = centre - np.stack(
+        [0 * centre[:, 2], 0 * centre[:, 2], np.clip(centre[:, 2], -h, h)], 1
+    )
     area = np.linalg.norm(normal, axis=1)
     keep = area > 1e-12  # the poles' degenerate triangles have no direction
     assert np.all(np.einsum("ij,ij->i", normal[keep], outward[keep]) > 0)
@@ -221,8 +226,10 @@ def test_the_loop_survives_a_failing_action(session_factory):
         runner.call(lambda r: 1 / 0)
         _wait(lambda: any("ZeroDivisionError" in m for m in runner.messages))
         assert runner.running and not runner.playing  # paused, not dead
+
         def broken_sink(record):
             raise OSError("disk full")
+
         runner.sinks.append(broken_sink)
         runner.play()
         n = runner.session.step_count
@@ -251,21 +258,29 @@ def lab(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("panel")
     good = tmp / "pointmass-small.toml"
     text = Path(_scene().path).read_text()
-    good.write_text(text.replace("fit_steps = 6000", "fit_steps = 1000")
-                    .replace('name = "pointmass-aftereffect"', 'name = "pointmass-small"')
-                    .replace("target_radius = 0.1", "target_radius = 0.08")
-                    .replace("hidden = [512, 512]", "hidden = [64, 64]")
-                    .replace("offset_steps = 2560", "offset_steps = 480")
-                    .replace("on_steps = 10240", "on_steps = 960")
-                    .replace("off_steps = 5120", "off_steps = 480"))
+    good.write_text(
+        text.replace("fit_steps = 6000", "fit_steps = 1000")
+        .replace('name = "pointmass-aftereffect"', 'name = "pointmass-small"')
+        .replace("target_radius = 0.1", "target_radius = 0.08")
+        .replace("hidden = [512, 512]", "hidden = [64, 64]")
+        .replace("offset_steps = 2560", "offset_steps = 480")
+        .replace("on_steps = 10240", "on_steps = 960")
+        .replace("off_steps = 5120", "off_steps = 480")
+    )
     bad = tmp / "broken.toml"
-    bad.write_text('name = "broken"\n[env]\nkind = "dmc"\n[agent]\nkind = "tdmpc2"\n'
-                   'checkpoint = "no/such/file.safetensors"\n')
+    bad.write_text(
+        'name = "broken"\n[env]\nkind = "dmc"\n[agent]\nkind = "tdmpc2"\n'
+        'checkpoint = "no/such/file.safetensors"\n'
+    )
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     server.scene.configure_environment_map(hdri=None)
     scene = _scene()
-    app = LabApp(server, scene, recordings_dir=tmp / "recordings",
-                 scene_sources={scene.name: scene.path, "pointmass-small": good, "broken": bad})
+    app = LabApp(
+        server,
+        scene,
+        recordings_dir=tmp / "recordings",
+        scene_sources={scene.name: scene.path, "pointmass-small": good, "broken": bad},
+    )
     app.start()
     yield app
     app.stop()
@@ -297,8 +312,12 @@ def test_panel_actions_reach_the_session(lab):
 def test_gain_sliders_set_manual_gains(lab):
     lab._gain_sliders[0].value = 1.5
     lab._set_gains()
-    _wait(lambda: lab.session.perturbation.manual
-          and lab.session.perturbation.state(0).gains[0] == pytest.approx(1.5))
+    _wait(
+        lambda: (
+            lab.session.perturbation.manual
+            and lab.session.perturbation.state(0).gains[0] == pytest.approx(1.5)
+        )
+    )
     lab._submit("remove_perturbation")
     _wait(lambda: not lab.session.perturbation.manual)
 
@@ -398,8 +417,12 @@ def test_serve_prints_the_url_and_ctrl_c_closes_the_recording(tmp_path):
     import subprocess
     import sys
 
-    proc = subprocess.Popen([sys.executable, "-c", SERVE_SCRIPT, str(tmp_path)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SERVE_SCRIPT, str(tmp_path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         lines = []
         for line in proc.stdout:
@@ -424,9 +447,15 @@ def test_serve_prints_the_url_and_ctrl_c_closes_the_recording(tmp_path):
 def test_serve_warns_when_not_bound_to_localhost(capsys):
     from rwm_lab.panel import serve
 
-    app = serve("pointmass-aftereffect", host="127.0.0.2", port=0, block=False,
-                overrides=["agent.fit_steps=1000", "controller.hidden=[64, 64]"],
-                environment_map=False, playing=False)
+    app = serve(
+        "pointmass-aftereffect",
+        host="127.0.0.2",
+        port=0,
+        block=False,
+        overrides=["agent.fit_steps=1000", "controller.hidden=[64, 64]"],
+        environment_map=False,
+        playing=False,
+    )
     try:
         out = capsys.readouterr().out
         assert "WARNING: serving on 127.0.0.2" in out and "http://127.0.0.2:" in out
@@ -448,8 +477,9 @@ def test_a_scene_that_cannot_be_drawn_leaves_the_old_one(lab, monkeypatch):
         return real(*args, **kwargs)
 
     monkeypatch.setattr(app_module, "BodyNodes", failing_once)
-    lab.switch_scene("pointmass-small" if old.scene.name != "pointmass-small"
-                     else "pointmass-aftereffect")
+    lab.switch_scene(
+        "pointmass-small" if old.scene.name != "pointmass-small" else "pointmass-aftereffect"
+    )
     _wait(lambda: any("could not be drawn" in m for m in lab.runner.messages), timeout=30)
     assert lab.session is old and lab.scene_dd.value == old.scene.name
     n = old.step_count

@@ -10,8 +10,9 @@ NAMES = ("a", "b", "c")
 
 
 def test_step_cycles_durations_and_resampling():
-    p = Perturbation(PerturbationConfig(mode="step", offset_steps=10, on_steps=20, off_steps=30),
-                     NAMES, seed=1)
+    p = Perturbation(
+        PerturbationConfig(mode="step", offset_steps=10, on_steps=20, off_steps=30), NAMES, seed=1
+    )
     states = [p.state(t) for t in range(160)]
     on = np.array([s.on for s in states])
     assert not on[:10].any() and on[10:30].all() and not on[30:60].any() and on[60:80].all()
@@ -51,9 +52,15 @@ def test_same_seed_same_perturbation_whatever_the_controller(mode):
     from rwm_lab.config.scene import load_scene
     from rwm_lab.sim.session import Session
 
-    scene = load_scene("pointmass-aftereffect", [f"perturbation.mode={mode}",
-                                                 "perturbation.on_steps=50", "perturbation.offset_steps=0",
-                                                 "perturbation.off_steps=50"])
+    scene = load_scene(
+        "pointmass-aftereffect",
+        [
+            f"perturbation.mode={mode}",
+            "perturbation.on_steps=50",
+            "perturbation.offset_steps=0",
+            "perturbation.off_steps=50",
+        ],
+    )
     gains = {}
     for controller in ("none", "rwm"):
         s = Session(scene, controller=controller, seed=4)
@@ -70,7 +77,9 @@ def test_drift_is_smooth_and_bounded():
 
 
 def test_rotation_and_apply():
-    p = Perturbation(PerturbationConfig(mode="rotation", rotation_deg=90, on_steps=5), ("x", "y"), 0)
+    p = Perturbation(
+        PerturbationConfig(mode="rotation", rotation_deg=90, on_steps=5), ("x", "y"), 0
+    )
     s = p.state(0)
     assert s.on and s.angle_deg == 90
     assert np.allclose(apply_perturbation(np.array([1.0, 0.0]), s), [0.0, 1.0], atol=1e-12)
@@ -95,8 +104,9 @@ def test_actuator_subset_and_unknown_names():
 
 
 def test_actuator_swap_exchanges_commands_while_on():
-    cfg = PerturbationConfig(mode="step", gain_low=0.0, gain_high=0.0, swap=("a", "c"),
-                             on_steps=5, off_steps=5)
+    cfg = PerturbationConfig(
+        mode="step", gain_low=0.0, gain_high=0.0, swap=("a", "c"), on_steps=5, off_steps=5
+    )
     p = Perturbation(cfg, NAMES, 0)
     on, off = p.state(0), p.state(7)
     assert np.allclose(apply_perturbation(np.array([1.0, 2.0, 3.0]), on), [3.0, 2.0, 1.0])

@@ -20,16 +20,36 @@ def rows(path, entity: str, static: bool = False) -> int:
 @pytest.fixture(scope="module")
 def pointmass_rrd(tmp_path_factory):
     out = tmp_path_factory.mktemp("rec") / "pm.rrd"
-    args = ["record", "pointmass-aftereffect", "--steps", "700", "--out", str(out),
-            "--no-progress", "--set", "perturbation.offset_steps=100", "--controller", "rwm"]
+    args = [
+        "record",
+        "pointmass-aftereffect",
+        "--steps",
+        "700",
+        "--out",
+        str(out),
+        "--no-progress",
+        "--set",
+        "perturbation.offset_steps=100",
+        "--controller",
+        "rwm",
+    ]
     assert main(args) == 0
     return out
 
 
-@pytest.mark.parametrize("entity", [
-    "/metrics/latent_error", "/metrics/reward", "/controller/ac_norm", "/perturbation/gain/x",
-    "/perturbation/gain/y", "/perturbation/rotation_deg", "/task/position", "/task/target",
-])
+@pytest.mark.parametrize(
+    "entity",
+    [
+        "/metrics/latent_error",
+        "/metrics/reward",
+        "/controller/ac_norm",
+        "/perturbation/gain/x",
+        "/perturbation/gain/y",
+        "/perturbation/rotation_deg",
+        "/task/position",
+        "/task/target",
+    ],
+)
 def test_every_step_entities(pointmass_rrd, entity):
     assert rows(pointmass_rrd, entity) == 700
 
@@ -49,9 +69,22 @@ def test_timelines_present(pointmass_rrd):
 def test_ctrl_c_closes_the_file_cleanly(tmp_path):
     out = tmp_path / "interrupted.rrd"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "rwm_lab.cli", "record", "pointmass-aftereffect", "--steps",
-         "1000000", "--out", str(out), "--no-progress"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            "-m",
+            "rwm_lab.cli",
+            "record",
+            "pointmass-aftereffect",
+            "--steps",
+            "1000000",
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and not (out.exists() and out.stat().st_size > 50_000):
         time.sleep(0.1)
@@ -68,9 +101,21 @@ def test_ctrl_c_closes_the_file_cleanly(tmp_path):
 
 def test_latent_pca_density_axes(tmp_path):
     out = tmp_path / "pca.rrd"
-    args = ["record", "pointmass-aftereffect", "--steps", "600", "--out", str(out),
-            "--no-progress", "--set", "run.density_axes=latent-pca", "--set",
-            "run.density_pca_steps=200", "--set", "run.density_every=250"]
+    args = [
+        "record",
+        "pointmass-aftereffect",
+        "--steps",
+        "600",
+        "--out",
+        str(out),
+        "--no-progress",
+        "--set",
+        "run.density_axes=latent-pca",
+        "--set",
+        "run.density_pca_steps=200",
+        "--set",
+        "run.density_every=250",
+    ]
     assert main(args) == 0
     assert rows(out, "/density/unperturbed") == 3  # steps 249, 499 and at the close
     assert rows(out, "/density/axes") == 1

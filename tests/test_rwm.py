@@ -18,12 +18,21 @@ def linear_plant(seed: int = 0, weak: float | None = None):
     B = np.zeros((4, 2))
     B[2:, :] = rng.normal(size=(2, 2)) * 0.5 + np.eye(2) if weak is None else np.diag([1, weak])
     K = np.concatenate([np.eye(2), -0.3 * np.eye(2)], axis=1)  # a0 = drive - feedback
-    return (torch.tensor(A, dtype=torch.float32), torch.tensor(B, dtype=torch.float32),
-            torch.tensor(K, dtype=torch.float32))
+    return (
+        torch.tensor(A, dtype=torch.float32),
+        torch.tensor(B, dtype=torch.float32),
+        torch.tensor(K, dtype=torch.float32),
+    )
 
 
-def run_linear(controller, steps: int, flip: bool = False, gain: float = 0.5, seed: int = 0,
-               weak: float | None = None):
+def run_linear(
+    controller,
+    steps: int,
+    flip: bool = False,
+    gain: float = 0.5,
+    seed: int = 0,
+    weak: float | None = None,
+):
     """Latent error ||z' - F(z, a0)||^2 per step under gain G; `flip` inverts RWM's sign."""
     A, B, K = linear_plant(seed, weak)
     F = lambda z, a: z @ A.T + a @ B.T
@@ -51,8 +60,9 @@ def start_end(errors: np.ndarray, n: int = 100) -> tuple[float, float]:
 def make_rwm(horizon=1, optimizer="sgd", lr=0.3, hidden=(64, 64), weak=None, **kw):
     A, B, _ = linear_plant(weak=weak)
     F = lambda z, a: z @ A.T + a @ B.T
-    return RWMController(4, 2, F, hidden=hidden, lr=lr, optimizer=optimizer, horizon=horizon,
-                         seed=0, **kw)
+    return RWMController(
+        4, 2, F, hidden=hidden, lr=lr, optimizer=optimizer, horizon=horizon, seed=0, **kw
+    )
 
 
 def test_rwm_drives_latent_error_down_on_weakened_plant():
@@ -80,8 +90,9 @@ def test_rwm_horizon_three_also_adapts():
     assert end < 0.1 * start, (start, end)
 
 
-@pytest.mark.parametrize("mode,bound", [("integral", 0.1), ("proportional", 0.3),
-                                        ("gauss-newton", 0.1)])
+@pytest.mark.parametrize(
+    "mode,bound", [("integral", 0.1), ("proportional", 0.3), ("gauss-newton", 0.1)]
+)
 def test_jacobian_law_reduces_error(mode, bound):
     """Theorem 1's law: the integral form nearly cancels the gain, the proportional one only
     partly (it has no memory of the perturbation)."""
@@ -143,8 +154,10 @@ def test_sgd_fast_path_equals_the_optimiser_step():
     with torch.no_grad():
         for p in slow.net.parameters():
             p -= 0.1 * p.grad
-    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(fast.net.parameters(),
-                                                                  slow.net.parameters()))
+    assert all(
+        torch.allclose(a, b, atol=1e-6)
+        for a, b in zip(fast.net.parameters(), slow.net.parameters())
+    )
 
 
 def test_finite_difference_jacobian_matches_autograd():
@@ -172,8 +185,9 @@ def test_gauss_newton_adapts_the_weak_actuator_faster():
     ~100x more slowly; preconditioned, both directions adapt alike."""
     steps = 1500
     plain = run_linear(make_rwm(lr=0.3, weak=0.1), steps, weak=0.1)
-    gn = run_linear(make_rwm(lr=0.03, weak=0.1, precondition="gauss-newton", damping=0.01),
-                    steps, weak=0.1)
+    gn = run_linear(
+        make_rwm(lr=0.03, weak=0.1, precondition="gauss-newton", damping=0.01), steps, weak=0.1
+    )
     assert gn[-100:].mean() < 0.2 * plain[-100:].mean(), (plain[-100:].mean(), gn[-100:].mean())
 
 
@@ -181,5 +195,4 @@ def test_gauss_newton_needs_one_step_windows():
     from rwm_lab.config.scene import SceneError, load_scene
 
     with pytest.raises(SceneError, match="horizon = 1"):
-        load_scene("walker-step", ["controller.precondition=gauss-newton",
-                                   "controller.horizon=3"])
+        load_scene("walker-step", ["controller.precondition=gauss-newton", "controller.horizon=3"])

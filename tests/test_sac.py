@@ -174,8 +174,10 @@ def test_residual_action_is_the_clipped_sum_of_lqr_and_the_scaled_residual():
 
 
 def test_residual_env_executes_lqr_plus_residual():
-    wrapped, plain = ResidualLQREnv(_state_env(), ResidualLQR(compute_standing_lqr(_state_env()),
-                                                               0.5)), _state_env()
+    wrapped, plain = (
+        ResidualLQREnv(_state_env(), ResidualLQR(compute_standing_lqr(_state_env()), 0.5)),
+        _state_env(),
+    )
     assert wrapped.obs_dim == plain.obs_dim - 2 == 53 and wrapped.action_dim == 21
     obs, state = wrapped.reset(seed=1), plain.reset(seed=1)
     np.testing.assert_array_equal(obs, state[2:])
@@ -203,7 +205,11 @@ def test_residual_trainer_exports_a_policy_the_agent_rebuilds(tmp_path):
     assert agent.obs_dim == 55 and agent.residual.scale == 0.4
     obs = env.reset(seed=2)
     r = agent.actor.mean_action(torch.from_numpy(obs[2:])).numpy()
-    np.testing.assert_allclose(agent.base_action(torch.from_numpy(obs)).numpy(),
-                               agent.residual.action(obs, r), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(
+        agent.base_action(torch.from_numpy(obs)).numpy(),
+        agent.residual.action(obs, r),
+        rtol=1e-6,
+        atol=1e-6,
+    )
     with pytest.raises(NotImplementedError, match="world_model"):
         agent.fast_dynamics()

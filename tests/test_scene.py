@@ -62,8 +62,10 @@ def test_out_of_range_value(tmp_path):
 
 
 def test_overrides_validated_like_the_file():
-    s = load_scene("pointmass-aftereffect", ["controller.lr=1e-3", "controller.hidden=[64, 64]",
-                                             "perturbation.mode=step"])
+    s = load_scene(
+        "pointmass-aftereffect",
+        ["controller.lr=1e-3", "controller.hidden=[64, 64]", "perturbation.mode=step"],
+    )
     assert s.controller.lr == 1e-3 and s.controller.hidden == (64, 64)
     assert s.perturbation.mode == "step"
     with pytest.raises(SceneError, match="controller.lr=1e-3"):

@@ -42,8 +42,9 @@ class Agent(Protocol):
         """F in NumPy for one sample (the per-step hot path), or None."""
         ...
 
-    def observe(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray,
-                done: bool) -> None:
+    def observe(
+        self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, done: bool
+    ) -> None:
         """Called after every step with the executed action (a learning agent trains here)."""
         ...
 

@@ -146,9 +146,20 @@ _LQR_CACHE: dict = {}
 def _model_digest(model: mujoco.MjModel) -> str:
     """A fingerprint of what the pose, the linearisation and the costs read from the model."""
     h = hashlib.sha1()
-    for a in (model.qpos0, model.body_mass, model.body_inertia, model.body_pos, model.geom_size,
-              model.geom_pos, model.actuator_gear, model.actuator_ctrlrange, model.jnt_range,
-              model.dof_damping, model.opt.timestep, model.opt.gravity):
+    for a in (
+        model.qpos0,
+        model.body_mass,
+        model.body_inertia,
+        model.body_pos,
+        model.geom_size,
+        model.geom_pos,
+        model.actuator_gear,
+        model.actuator_ctrlrange,
+        model.jnt_range,
+        model.dof_damping,
+        model.opt.timestep,
+        model.opt.gravity,
+    ):
         h.update(np.ascontiguousarray(a).tobytes())
     return h.hexdigest()
 
@@ -236,8 +247,12 @@ class LQRAgent(FrozenAgent):
     `state_features` of the observation, computed about `feature_ref` (the pose it was fitted
     about)."""
 
-    def __init__(self, controller: LQRStandController, model: torch.nn.Module,
-                 feature_ref: LQRStandController | None = None):
+    def __init__(
+        self,
+        controller: LQRStandController,
+        model: torch.nn.Module,
+        feature_ref: LQRStandController | None = None,
+    ):
         self.controller = controller
         self.feature_ref = feature_ref or controller
         self.model = model
@@ -292,8 +307,13 @@ def lqr_world_model_agent(scene, env, path, key: str) -> LQRAgent:
     try:
         model, meta = load_world_model(path)
     except Exception as exc:  # any failure to parse the file is the checkpoint's fault
-        raise unreadable(scene, "world model", path, exc,
-                         f"re-create it with `rwm-lab train world-model {target}`") from exc
+        raise unreadable(
+            scene,
+            "world model",
+            path,
+            exc,
+            f"re-create it with `rwm-lab train world-model {target}`",
+        ) from exc
     if model.feature_dim != 2 * env.model.nv - 2 or model.action_dim != env.action_dim:
         raise CheckpointError(
             f"scene {scene.name!r}: world model {str(path)!r} has features/actions "

@@ -21,8 +21,15 @@ class OnlineTDMPC2Agent(TDMPC2Agent):
     """TDMPC2Agent's encode / base_action / next, not frozen, plus `observe(...)`: the session
     calls it after every step."""
 
-    def __init__(self, path: str | Path, episode_steps: int = 500, capacity_episodes: int = 40,
-                 batch_size: int = 128, warmup_steps: int = 64, seed: int = 0):
+    def __init__(
+        self,
+        path: str | Path,
+        episode_steps: int = 500,
+        capacity_episodes: int = 40,
+        batch_size: int = 128,
+        warmup_steps: int = 64,
+        seed: int = 0,
+    ):
         self.learner = TDMPC2.from_checkpoint(path)
         m = self.learner.model  # TDMPC2Agent.__init__ would freeze it: set the fields here
         self.model, self.cfg = m, self.learner.cfg
@@ -36,8 +43,9 @@ class OnlineTDMPC2Agent(TDMPC2Agent):
     def frozen_modules(self) -> list[nn.Module]:
         return []  # nothing is frozen: this is the learning baseline
 
-    def observe(self, obs: np.ndarray, action: np.ndarray, reward: float,
-                next_obs: np.ndarray, done: bool) -> None:
+    def observe(
+        self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, done: bool
+    ) -> None:
         """Store the transition (its own action; it never sees the perturbation) and update."""
         if not self._started:
             self.replay.start_episode(obs)
@@ -46,8 +54,9 @@ class OnlineTDMPC2Agent(TDMPC2Agent):
         if done:
             self._started = False
         if self.replay.num_steps() >= self.warmup_steps:
-            obs_b, act_b, rew_b = self.replay.sample(self.rng, self.batch_size,
-                                                     self.learner.cfg.horizon)
+            obs_b, act_b, rew_b = self.replay.sample(
+                self.rng, self.batch_size, self.learner.cfg.horizon
+            )
             self.learner.update(obs_b, act_b, rew_b)
             self.model.eval()
             self.updates += 1

@@ -70,8 +70,15 @@ class LinearDynamics(nn.Module):
 class PointMassAgent(FrozenAgent):
     """PD base policy, identity encoder, fitted linear F (all frozen)."""
 
-    def __init__(self, kp: float, kd: float, fit_steps: int, seed: int, trial_steps: int,
-                 target_radius: float):
+    def __init__(
+        self,
+        kp: float,
+        kd: float,
+        fit_steps: int,
+        seed: int,
+        trial_steps: int,
+        target_radius: float,
+    ):
         self.kp, self.kd = kp, kd
         self.latent_dim, self.action_dim = PointMassReach.obs_dim, PointMassReach.action_dim
         A, B, c = fit_linear_dynamics(kp, kd, fit_steps, seed, trial_steps, target_radius)

@@ -12,8 +12,14 @@ def build_agent(scene: Scene, env):
     if cfg.kind == "pd":
         from rwm_lab.agents.pointmass import PointMassAgent
 
-        return PointMassAgent(cfg.kp, cfg.kd, cfg.fit_steps, scene.run.seed,
-                              scene.env.trial_steps, scene.env.target_radius)
+        return PointMassAgent(
+            cfg.kp,
+            cfg.kd,
+            cfg.fit_steps,
+            scene.run.seed,
+            scene.env.trial_steps,
+            scene.env.target_radius,
+        )
     if cfg.kind == "tdmpc2":
         from rwm_lab.agents.tdmpc2 import TDMPC2Agent
 
@@ -21,8 +27,9 @@ def build_agent(scene: Scene, env):
         try:
             return TDMPC2Agent.load(path)
         except Exception as exc:  # any failure to parse the file is the checkpoint's fault
-            raise unreadable(scene, "checkpoint", path, exc,
-                             "re-export it or point agent.checkpoint elsewhere") from exc
+            raise unreadable(
+                scene, "checkpoint", path, exc, "re-export it or point agent.checkpoint elsewhere"
+            ) from exc
     if cfg.kind == "sac":
         from rwm_lab.agents.sac import load_sac_agent
 

@@ -351,8 +351,10 @@ class HumanoidWalkAgent(FrozenAgent):
         residual = None
         if meta.get("residual_lqr") == "1":
             if env is None or getattr(env, "obs_mode", None) != "state":
-                raise ValueError(f"{str(path)!r} is a residual-LQR policy: pass env= (a "
-                                 "state-obs humanoid DMCEnv) to compute its LQR")
+                raise ValueError(
+                    f"{str(path)!r} is a residual-LQR policy: pass env= (a "
+                    "state-obs humanoid DMCEnv) to compute its LQR"
+                )
             residual = ResidualLQR.from_metadata(meta, env)
         actor = SAC.from_checkpoint(path, device=device).actor
         return cls(actor, world_model, residual)

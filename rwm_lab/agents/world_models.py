@@ -71,8 +71,9 @@ class FitConfig:
         if self.latent_dim % 8:
             raise ValueError(f"latent_dim={self.latent_dim}; accepted: a multiple of 8")
         if self.steps < 2 * (self.horizon + 1) or self.epochs <= 0:
-            raise ValueError(f"steps={self.steps}, epochs={self.epochs}: need steps > 2 (H+1), "
-                             "epochs > 0")
+            raise ValueError(
+                f"steps={self.steps}, epochs={self.epochs}: need steps > 2 (H+1), epochs > 0"
+            )
 
 
 # ---- the networks (pure) --------------------------------------------------------------------
@@ -111,13 +112,19 @@ class StateWorldModel(nn.Module):
 
     def dynamics_parts(self) -> dict:
         """F's structure for `FastDynamics.from_model`: W_out (u + mlp([u, a])), u = W_in z."""
-        return {"net": self._dynamics, "latent_dim": self.feature_dim,
-                "action_dim": self.action_dim, "w_in": self.unwhiten, "w_out": self.whiten,
-                "residual": True}
+        return {
+            "net": self._dynamics,
+            "latent_dim": self.feature_dim,
+            "action_dim": self.action_dim,
+            "w_in": self.unwhiten,
+            "w_out": self.whiten,
+            "residual": True,
+        }
 
     @torch.no_grad()
-    def set_action_whitening(self, features: torch.Tensor, actions: torch.Tensor,
-                             reg: float) -> torch.Tensor:
+    def set_action_whitening(
+        self, features: torch.Tensor, actions: torch.Tensor, reg: float
+    ) -> torch.Tensor:
         """W from M = mean J J^T (J = dF/da at the given states, plain normalised latent):
         M's top `action_dim` eigen-directions, eigenvalues s_i^2, are scaled by
         sqrt(s_max^2 / (s_i^2 + reg s_max^2)) (1 for the strongest, at most 1/sqrt(reg)); the
@@ -143,8 +150,14 @@ class LatentWorldModel(nn.Module):
 
     kind = "learned"
 
-    def __init__(self, feature_dim: int, action_dim: int, latent_dim: int = 64,
-                 hidden_dim: int = 256, enc_dim: int = 256):
+    def __init__(
+        self,
+        feature_dim: int,
+        action_dim: int,
+        latent_dim: int = 64,
+        hidden_dim: int = 256,
+        enc_dim: int = 256,
+    ):
         super().__init__()
         self.feature_dim, self.action_dim, self.latent_dim = feature_dim, action_dim, latent_dim
         self.register_buffer("mean", torch.zeros(feature_dim))
@@ -166,8 +179,7 @@ class LatentWorldModel(nn.Module):
 
     def dynamics_parts(self) -> dict:
         """F's structure for `FastDynamics.from_model`: F = mlp([z, a])."""
-        return {"net": self._dynamics, "latent_dim": self.latent_dim,
-                "action_dim": self.action_dim}
+        return {"net": self._dynamics, "latent_dim": self.latent_dim, "action_dim": self.action_dim}
 
     def reward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Reward logits (..., 101)."""
@@ -178,7 +190,6 @@ def build_model(cfg: FitConfig, feature_dim: int, action_dim: int) -> nn.Module:
     if cfg.latent == "state":
         return StateWorldModel(feature_dim, action_dim, cfg.hidden_dim)
     return LatentWorldModel(feature_dim, action_dim, cfg.latent_dim, cfg.hidden_dim, cfg.enc_dim)
-
 
 
 def load_world_model(path: str | Path) -> tuple[nn.Module, dict]:

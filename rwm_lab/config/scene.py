@@ -145,8 +145,10 @@ class ControllerConfig:
         _in_range(self, "jacobian_leak", 0.0, 1.0)
         _positive(self, "damping")
         if self.precondition != "none" and (self.horizon != 1 or self.update_every != 1):
-            raise ValueError(f"precondition={self.precondition!r} needs horizon = 1 and "
-                             f"update_every = 1, got {self.horizon} and {self.update_every}")
+            raise ValueError(
+                f"precondition={self.precondition!r} needs horizon = 1 and "
+                f"update_every = 1, got {self.horizon} and {self.update_every}"
+            )
 
 
 @dataclass(frozen=True)
@@ -197,8 +199,9 @@ class PerturbationConfig:
                 f"gain_low={self.gain_low} > gain_high={self.gain_high}: accepted: gain_low <= gain_high"
             )
         if len(self.swap) % 2:
-            raise ValueError(f"swap={list(self.swap)}: accepted: an even number of actuator names "
-                             "(pairs)")
+            raise ValueError(
+                f"swap={list(self.swap)}: accepted: an even number of actuator names (pairs)"
+            )
         if any(not 0.0 <= g <= 5.0 for g in self.gains):
             raise ValueError(f"gains={list(self.gains)}: accepted: factors in [0, 5]")
         _in_range(self, "gain_low", -1.0, 10.0)
@@ -354,7 +357,9 @@ def _parse_override(item: str, path: Path) -> tuple[str, str, object]:
     lhs, raw = item.split("=", 1)
     section, key = lhs.strip().split(".", 1)
     if section not in SECTIONS:
-        raise SceneError(f"--set {item!r}: unknown section {section!r}; accepted: {', '.join(SECTIONS)}")
+        raise SceneError(
+            f"--set {item!r}: unknown section {section!r}; accepted: {', '.join(SECTIONS)}"
+        )
     try:  # a TOML value (number, bool, array, quoted string) or else a bare string
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
@@ -404,8 +409,10 @@ def _coerce(value, hint, where: str):
         raise TypeError(f"unsupported field type {hint}")
     if hint is float and isinstance(value, int | float) and not isinstance(value, bool):
         return float(value)
-    if hint in (int, str, bool) and isinstance(value, hint) and not (
-        hint is int and isinstance(value, bool)
+    if (
+        hint in (int, str, bool)
+        and isinstance(value, hint)
+        and not (hint is int and isinstance(value, bool))
     ):
         return value
     raise SceneError(f"{where} = {value!r}; accepted: {_type_name(hint)}")

@@ -81,8 +81,13 @@ class NoController:
         pass
 
 
-def controller_mlp(latent_dim: int, hidden: tuple[int, ...], action_dim: int, init_gain: float,
-                   generator: torch.Generator) -> nn.Sequential:
+def controller_mlp(
+    latent_dim: int,
+    hidden: tuple[int, ...],
+    action_dim: int,
+    init_gain: float,
+    generator: torch.Generator,
+) -> nn.Sequential:
     """ReLU MLP whose last layer is Xavier-initialised with a tiny gain and a zero bias."""
     layers: list[nn.Module] = []
     dims = (latent_dim, *hidden)
@@ -176,8 +181,9 @@ class RWMController:
         self._last = (z, acts)
         return torch.from_numpy(x)
 
-    def _manual_grads(self, acts: list[np.ndarray], v: np.ndarray,
-                      sgd_lr: float | None = None) -> None:
+    def _manual_grads(
+        self, acts: list[np.ndarray], v: np.ndarray, sgd_lr: float | None = None
+    ) -> None:
         """d(v . pi_c(z)) / dp for every layer, given the cached activations (acts[i] is layer
         i's input, after the ReLU): stored in p.grad, or, with `sgd_lr`, applied at once as a
         plain SGD step (p -= lr * grad) on the parameters' memory."""
@@ -202,7 +208,7 @@ class RWMController:
             if self.horizon == 1 and self.update_every == 1:
                 self._step_last(tr)
             elif self.horizon == 1:
-                self._step_batch(list(self._window)[-self.update_every:])
+                self._step_batch(list(self._window)[-self.update_every :])
             else:
                 self._step_window()
         if tr.boundary:
@@ -237,7 +243,7 @@ class RWMController:
         self.opt.step()
 
     def _step_window(self) -> None:
-        trs = list(self._window)[-self.horizon:]
+        trs = list(self._window)[-self.horizon :]
         a0 = torch.stack([t.a0 for t in trs]).requires_grad_(True)
         targets = torch.stack([t.z_next for t in trs])
         with torch.enable_grad():
@@ -285,11 +291,16 @@ class JacobianController:
     needs_grad = False
     needs_jacobian = True
 
-    def __init__(self, action_dim: int, eta: float = 0.5, mode: str = "integral",
-                 leak: float = 0.01, damping: float = 0.1):
+    def __init__(
+        self,
+        action_dim: int,
+        eta: float = 0.5,
+        mode: str = "integral",
+        leak: float = 0.01,
+        damping: float = 0.1,
+    ):
         if mode not in ("integral", "proportional", "gauss-newton"):
-            raise ValueError(f"mode={mode!r}; accepted: 'integral', 'proportional', "
-                             "'gauss-newton'")
+            raise ValueError(f"mode={mode!r}; accepted: 'integral', 'proportional', 'gauss-newton'")
         self.eta_frac, self.mode, self.leak, self.damping = eta, mode, leak, damping
         self.ac = torch.zeros(action_dim)
 

@@ -24,8 +24,14 @@ Dynamics = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 class DynamicsAdapter(Protocol):
-    def evaluate(self, z: torch.Tensor, a0: torch.Tensor, z_next: torch.Tensor,
-                 need_grad: bool, need_jacobian: bool):
+    def evaluate(
+        self,
+        z: torch.Tensor,
+        a0: torch.Tensor,
+        z_next: torch.Tensor,
+        need_grad: bool,
+        need_jacobian: bool,
+    ):
         """(zhat, g or None, J or None) at (z, a0), with L = ||zhat - z_next||^2."""
         ...
 
@@ -94,8 +100,9 @@ class TorchF:
         return zhat.detach(), grad, None
 
 
-def dynamics_adapter(next_fn: Dynamics, fast: FastDynamics | None,
-                     jacobian: torch.Tensor | None) -> DynamicsAdapter:
+def dynamics_adapter(
+    next_fn: Dynamics, fast: FastDynamics | None, jacobian: torch.Tensor | None
+) -> DynamicsAdapter:
     """The cheapest exact adapter for an agent: its NumPy mirror, its constant Jacobian, or torch."""
     if fast is not None:
         return NumpyF(fast)

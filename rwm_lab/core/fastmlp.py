@@ -49,8 +49,10 @@ class _Layer:
         elif isinstance(act, SimNorm):
             self.act, self.group = "simnorm", act.dim
         else:
-            raise ValueError(f"the NumPy mirror has no activation {type(act).__name__}; "
-                             "accepted: SiLU, Mish, SimNorm")
+            raise ValueError(
+                f"the NumPy mirror has no activation {type(act).__name__}; "
+                "accepted: SiLU, Mish, SimNorm"
+            )
 
     def forward(self, x: np.ndarray) -> tuple[np.ndarray, tuple]:
         h = self.W @ x + self.b
@@ -147,9 +149,15 @@ class FastDynamics:
     F(z, a) = W_out (u + mlp([u, a])) with u = W_in z: the residual and the two maps are optional
     (TD-MPC2's F is the bare mlp; the humanoid's state model uses all three)."""
 
-    def __init__(self, net: nn.Sequential, latent_dim: int, action_dim: int,
-                 w_in: torch.Tensor | None = None, w_out: torch.Tensor | None = None,
-                 residual: bool = False):
+    def __init__(
+        self,
+        net: nn.Sequential,
+        latent_dim: int,
+        action_dim: int,
+        w_in: torch.Tensor | None = None,
+        w_out: torch.Tensor | None = None,
+        residual: bool = False,
+    ):
         self.mlp = MLPMirror(net)
         self._cols = slice(latent_dim, latent_dim + action_dim)
         self._w_in = None if w_in is None else _np(w_in)
@@ -184,7 +192,6 @@ class FastDynamics:
         if self._w_out is not None:
             v = self._w_out @ v
         return torch.from_numpy(self.mlp.vjp(v, self._cols))
-
 
     def action_jacobian(self) -> torch.Tensor:
         """dF/da at the last `predict`: (D, A)."""

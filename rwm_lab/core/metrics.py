@@ -48,8 +48,13 @@ class ReachTracker:
         if self._start is None:
             return None
         err = signed_angle_deg(self._target - self._start, self._peak_pos - self._start)
-        reach = Reach(self.count, self._target_index, err, self._peak_speed,
-                      float(np.linalg.norm(position - self._target)))
+        reach = Reach(
+            self.count,
+            self._target_index,
+            err,
+            self._peak_speed,
+            float(np.linalg.norm(position - self._target)),
+        )
         self.count += 1
         self._start = None
         return reach
@@ -65,16 +70,27 @@ def normalise_error(x: float, none_on: float, none_off: float) -> float:
     return (x - none_off) / (none_on - none_off)
 
 
-def median_ci(values: np.ndarray, confidence: float = 0.95, seed: int = 0,
-              n_resamples: int = 10000) -> tuple[float, float, float]:
+def median_ci(
+    values: np.ndarray, confidence: float = 0.95, seed: int = 0, n_resamples: int = 10000
+) -> tuple[float, float, float]:
     """Median and its bootstrapped (percentile) confidence interval."""
     v = np.asarray(values, dtype=np.float64)
     if v.size < 2:
         m = float(np.median(v)) if v.size else float("nan")
         return m, m, m
-    res = stats.bootstrap((v,), np.median, confidence_level=confidence, n_resamples=n_resamples,
-                          method="percentile", random_state=np.random.default_rng(seed))
-    return float(np.median(v)), float(res.confidence_interval.low), float(res.confidence_interval.high)
+    res = stats.bootstrap(
+        (v,),
+        np.median,
+        confidence_level=confidence,
+        n_resamples=n_resamples,
+        method="percentile",
+        random_state=np.random.default_rng(seed),
+    )
+    return (
+        float(np.median(v)),
+        float(res.confidence_interval.low),
+        float(res.confidence_interval.high),
+    )
 
 
 def binomial_ci(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -94,8 +110,14 @@ class TrajectoryDensity:
     nothing is silently dropped.
     """
 
-    def __init__(self, pair: tuple[int, int], bins: int, extent: tuple[float, float, float, float],
-                 axes: str = "obs", pca_steps: int = 500):
+    def __init__(
+        self,
+        pair: tuple[int, int],
+        bins: int,
+        extent: tuple[float, float, float, float],
+        axes: str = "obs",
+        pca_steps: int = 500,
+    ):
         if axes not in ("obs", "latent-pca"):
             raise ValueError(f"axes={axes!r}; accepted: 'obs', 'latent-pca'")
         self.pair, self.bins, self.extent, self.axes = pair, bins, extent, axes
@@ -110,8 +132,13 @@ class TrajectoryDensity:
     @classmethod
     def from_config(cls, run) -> TrajectoryDensity:
         """From a scene's `RunConfig`."""
-        return cls(run.density_pair, run.density_bins, run.density_extent, run.density_axes,
-                   run.density_pca_steps)
+        return cls(
+            run.density_pair,
+            run.density_bins,
+            run.density_extent,
+            run.density_axes,
+            run.density_pca_steps,
+        )
 
     @staticmethod
     def condition(perturbation_on: bool, controller: str) -> str:
@@ -122,8 +149,10 @@ class TrajectoryDensity:
             return f"obs[{self.pair[0]}]", f"obs[{self.pair[1]}]"
         if self.explained is None:
             return "PC1 of z", "PC2 of z"
-        return (f"PC1 of z ({100 * self.explained[0]:.0f}% of its variance)",
-                f"PC2 of z ({100 * self.explained[1]:.0f}%)")
+        return (
+            f"PC1 of z ({100 * self.explained[0]:.0f}% of its variance)",
+            f"PC2 of z ({100 * self.explained[1]:.0f}%)",
+        )
 
     def add(self, obs: np.ndarray, condition: str, z: np.ndarray | None = None) -> None:
         """One step: its observation and (for latent-pca) its latent."""
@@ -155,8 +184,12 @@ class TrajectoryDensity:
         P = (Z - self._mean) @ self._basis.T
         lo, hi = P.min(axis=0), P.max(axis=0)
         pad = 0.5 * np.maximum(hi - lo, 1e-6)
-        self.extent = (float(lo[0] - pad[0]), float(hi[0] + pad[0]),
-                       float(lo[1] - pad[1]), float(hi[1] + pad[1]))
+        self.extent = (
+            float(lo[0] - pad[0]),
+            float(hi[0] + pad[0]),
+            float(lo[1] - pad[1]),
+            float(hi[1] + pad[1]),
+        )
         for (x, y), (_, cond) in zip(P, self._pending, strict=True):
             self._bin(x, y, cond)
         self._pending = []

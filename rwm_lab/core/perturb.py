@@ -89,7 +89,11 @@ class Perturbation:
             start = self._cycles[-1][2] if self._cycles else cfg.offset_steps
             on = cfg.on_steps
             if cfg.on_steps_max > cfg.on_steps:
-                on = int(np.random.default_rng([self.seed, i, 1]).integers(cfg.on_steps, cfg.on_steps_max + 1))
+                on = int(
+                    np.random.default_rng([self.seed, i, 1]).integers(
+                        cfg.on_steps, cfg.on_steps_max + 1
+                    )
+                )
             off = cfg.off_steps or on
             self._cycles.append((start, start + on, start + on + off))
         return self._cycles[k]

@@ -191,8 +191,7 @@ class WorldModel(nn.Module):
 
     def dynamics_parts(self) -> dict:
         """F's structure for `rwm_lab.core.fastmlp.FastDynamics.from_model`: F = mlp([z, a])."""
-        return {"net": self._dynamics, "latent_dim": self.latent_dim,
-                "action_dim": self.action_dim}
+        return {"net": self._dynamics, "latent_dim": self.latent_dim, "action_dim": self.action_dim}
 
     def reward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Reward logits (..., 101)."""

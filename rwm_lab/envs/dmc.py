@@ -66,9 +66,7 @@ class DMCEnv:
             self.obs_dim = int(self.model.nq + self.model.nv)
         self.control_dt = float(self._env.control_timestep()) * action_repeat
         phys = self._env.physics
-        self.actuator_names = tuple(
-            phys.model.id2name(i, "actuator") for i in range(phys.model.nu)
-        )
+        self.actuator_names = tuple(phys.model.id2name(i, "actuator") for i in range(phys.model.nu))
         self.episode_steps = round(self._env._step_limit) // action_repeat  # agent steps
 
     def _widen_ctrlrange(self) -> None:
@@ -115,7 +113,9 @@ class DMCEnv:
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, dict]:
         """Apply `action` for `action_repeat` control steps; reward is summed over them."""
-        action = np.clip(np.asarray(action, dtype=np.float64), -self.action_bound, self.action_bound)
+        action = np.clip(
+            np.asarray(action, dtype=np.float64), -self.action_bound, self.action_bound
+        )
         reward = 0.0
         for _ in range(self.action_repeat):
             try:

@@ -153,7 +153,9 @@ class PointMassReach:
             info["reach"] = self.reaches.end(self.position)
         elif phase == 0:
             self.reaches.begin(self.position, self.target, self.target_index)
-        if boundary:  # what the model could have predicted: the old goal, relative to the new position
+        if (
+            boundary
+        ):  # what the model could have predicted: the old goal, relative to the new position
             info["model_obs"] = np.concatenate(
                 [obs[:4], (goal_before - obs[:2]).astype(np.float32)]
             )

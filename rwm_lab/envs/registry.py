@@ -11,11 +11,20 @@ def build_env(scene: Scene, seed: int):
     if cfg.kind == "pointmass":
         from rwm_lab.envs.pointmass import PointMassReach
 
-        return PointMassReach(cfg.trial_steps, cfg.target_radius, cfg.action_bound,
-                              cfg.episode_steps, seed=seed)
+        return PointMassReach(
+            cfg.trial_steps, cfg.target_radius, cfg.action_bound, cfg.episode_steps, seed=seed
+        )
     from rwm_lab.envs.dmc import DMCEnv
     from rwm_lab.envs.standing import standing_initial_state
 
     initial_state = standing_initial_state if cfg.initial_state == "standing" else None
-    return DMCEnv(cfg.domain, cfg.task, cfg.action_repeat, cfg.action_bound, seed=seed,
-                  obs_mode=cfg.obs_mode, initial_state=initial_state, fall_height=cfg.fall_height)
+    return DMCEnv(
+        cfg.domain,
+        cfg.task,
+        cfg.action_repeat,
+        cfg.action_bound,
+        seed=seed,
+        obs_mode=cfg.obs_mode,
+        initial_state=initial_state,
+        fall_height=cfg.fall_height,
+    )

@@ -37,8 +37,14 @@ GAIN_RANGE = (0.0, 2.0)
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 ROTATION_MAGNITUDE, GAIN_MAGNITUDE = 45.0, 0.5
 """Defaults of the magnitude field: degrees for a rotation, the spread p of the gains."""
-DEMO_SCHEDULE = {"mode": "rotation", "rotation_deg": 45.0, "offset_steps": 2560,
-                 "on_steps": 10240, "off_steps": 5120, "cycles": 1}
+DEMO_SCHEDULE = {
+    "mode": "rotation",
+    "rotation_deg": 45.0,
+    "offset_steps": 2560,
+    "on_steps": 10240,
+    "off_steps": 5120,
+    "cycles": 1,
+}
 """After-effect demo schedule for point-mass scenes whose own schedule is not a rotation."""
 
 
@@ -57,7 +63,7 @@ class Rolling:
         """(min(count, n), width), oldest first."""
         n = len(self.data)
         if self.count <= n:
-            return self.data[:self.count]
+            return self.data[: self.count]
         i = self.count % n
         return np.concatenate([self.data[i:], self.data[:i]])
 
@@ -70,9 +76,15 @@ def clamp(value, low: float, high: float, what: str) -> tuple[float, str | None]
     try:
         v = float(value)
     except (TypeError, ValueError):
-        return low, f"{what}={value!r} is not a number; set to {low:g} (accepted: [{low:g}, {high:g}])"
+        return (
+            low,
+            f"{what}={value!r} is not a number; set to {low:g} (accepted: [{low:g}, {high:g}])",
+        )
     if not math.isfinite(v):
-        return low, f"{what}={value!r} is not finite; set to {low:g} (accepted: [{low:g}, {high:g}])"
+        return (
+            low,
+            f"{what}={value!r} is not finite; set to {low:g} (accepted: [{low:g}, {high:g}])",
+        )
     if v < low or v > high:
         c = min(max(v, low), high)
         return c, f"{what}={v:g} is out of range; clamped to {c:g} (accepted: [{low:g}, {high:g}])"
@@ -94,19 +106,29 @@ def _series(label: str, stroke: str) -> uplot.Series:
     return uplot.Series(label=label, stroke=stroke, width=1.5)
 
 
-def _add_plot(gui, title: str, labels: Sequence[str], colours: Sequence[str], order=None,
-              points: bool = False):
+def _add_plot(
+    gui, title: str, labels: Sequence[str], colours: Sequence[str], order=None, points: bool = False
+):
     n = len(labels) + 1
     series = [uplot.Series(label="step")]
     for label, colour in zip(labels, colours):
         s = _series(label, colour)
         if points:
-            s = uplot.Series(label=label, stroke=colour, width=0,
-                             points=uplot.Series_Points(show=True, size=5, fill=colour))
+            s = uplot.Series(
+                label=label,
+                stroke=colour,
+                width=0,
+                points=uplot.Series_Points(show=True, size=5, fill=colour),
+            )
         series.append(s)
-    return gui.add_uplot(data=tuple(np.zeros(1) for _ in range(n)), series=tuple(series),
-                         title=title, scales={"x": uplot.Scale(time=False, auto=True)},
-                         aspect=2.2, order=order)
+    return gui.add_uplot(
+        data=tuple(np.zeros(1) for _ in range(n)),
+        series=tuple(series),
+        title=title,
+        scales={"x": uplot.Scale(time=False, auto=True)},
+        aspect=2.2,
+        order=order,
+    )
 
 
 COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2")
@@ -115,10 +137,17 @@ COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e
 class LabApp:
     """The viser page and the loop behind it. Build with `serve` (or directly, in tests)."""
 
-    def __init__(self, server: viser.ViserServer, scene: Scene, seed: int | None = None,
-                 recordings_dir: Path = RECORDINGS_DIR, window: int = 300,
-                 frame_hz: float = 30.0, playing: bool = True,
-                 scene_sources: dict[str, str | Path] | None = None):
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        scene: Scene,
+        seed: int | None = None,
+        recordings_dir: Path = RECORDINGS_DIR,
+        window: int = 300,
+        frame_hz: float = 30.0,
+        playing: bool = True,
+        scene_sources: dict[str, str | Path] | None = None,
+    ):
         self.server = server
         self.seed = seed
         self.recordings_dir = Path(recordings_dir)
@@ -166,33 +195,50 @@ class LabApp:
         self.status = gui.add_markdown("starting...")
         self.message_md = gui.add_markdown("")
         with gui.add_folder("Simulation"):
-            self.scene_dd = gui.add_dropdown("Scene", tuple(self.scene_sources),
-                                             initial_value=session.scene.name)
+            self.scene_dd = gui.add_dropdown(
+                "Scene", tuple(self.scene_sources), initial_value=session.scene.name
+            )
             self.play_btn = gui.add_button("Play")
             self.pause_btn = gui.add_button("Pause")
             self.step_btn = gui.add_button("Single step")
-            self.speed = gui.add_slider("Speed", MIN_SPEED, MAX_SPEED_MARK, 0.1, 1.0,
-                                        marks=((MIN_SPEED, "0.1x"), (1.0, "1x"), (5.0, "5x"),
-                                               (MAX_SPEED_MARK, "max")))
+            self.speed = gui.add_slider(
+                "Speed",
+                MIN_SPEED,
+                MAX_SPEED_MARK,
+                0.1,
+                1.0,
+                marks=((MIN_SPEED, "0.1x"), (1.0, "1x"), (5.0, "5x"), (MAX_SPEED_MARK, "max")),
+            )
             self.reset_episode_btn = gui.add_button("Reset episode")
         with gui.add_folder("View", expand_by_default=False):
             self.follow = gui.add_checkbox("Follow agent", True)
             self.pred_gain = gui.add_slider("Prediction error scale", 1.0, 1000.0, 1.0, 100.0)
             self.legend_md = gui.add_markdown(
                 "Point mass: blue = actual path; orange = the positions F predicted one step "
-                "ahead, their error to the actual path magnified by the scale above.")
+                "ahead, their error to the actual path magnified by the scale above."
+            )
         with gui.add_folder("Controller"):
-            self.controller_dd = gui.add_dropdown("Controller", CONTROLLERS,
-                                                  initial_value=session.controller.name)
+            self.controller_dd = gui.add_dropdown(
+                "Controller", CONTROLLERS, initial_value=session.controller.name
+            )
             self.rwm_cb = gui.add_checkbox("RWM", session.controller.name == "rwm")
-            self.lr = gui.add_number("RWM learning rate", _in_lr_range(session.scene.controller.lr),
-                                     min=LR_RANGE[0], max=LR_RANGE[1], step=1e-6)
+            self.lr = gui.add_number(
+                "RWM learning rate",
+                _in_lr_range(session.scene.controller.lr),
+                min=LR_RANGE[0],
+                max=LR_RANGE[1],
+                step=1e-6,
+            )
             self.reset_ctrl_btn = gui.add_button("Reset controller")
         with gui.add_folder("Perturbation"):
-            self.mode_dd = gui.add_dropdown("Perturbation mode", PERTURBATION_MODES,
-                                            initial_value=session.scene.perturbation.mode)
-            self.magnitude = gui.add_number("Magnitude", self._default_magnitude(
-                session.scene.perturbation.mode), step=0.01)
+            self.mode_dd = gui.add_dropdown(
+                "Perturbation mode",
+                PERTURBATION_MODES,
+                initial_value=session.scene.perturbation.mode,
+            )
+            self.magnitude = gui.add_number(
+                "Magnitude", self._default_magnitude(session.scene.perturbation.mode), step=0.01
+            )
             self.inject_btn = gui.add_button("Inject perturbation")
             self.remove_btn = gui.add_button("Remove perturbation")
             self.drift_speed = gui.add_slider("Drift speed", 0.1, 10.0, 0.1, 1.0)
@@ -200,8 +246,9 @@ class LabApp:
         with gui.add_folder("After-effect demo") as self.demo_folder:
             self.demo_btn = gui.add_button("Run after-effect demo")
             self.demo_md = gui.add_markdown("baseline -> rotation -> washout, RWM on")
-            self.reach_plot = _add_plot(gui, "reach error (deg)", ("error", "rotation"),
-                                        ("#d62728", "#999999"), points=True)
+            self.reach_plot = _add_plot(
+                gui, "reach error (deg)", ("error", "rotation"), ("#d62728", "#999999"), points=True
+            )
         with gui.add_folder("Recording"):
             self.rec_start_btn = gui.add_button("Start recording")
             self.rec_stop_btn = gui.add_button("Stop recording")
@@ -224,6 +271,7 @@ class LabApp:
             def cb(event) -> None:
                 if event.client is not None:
                     fn(event)
+
             return cb
 
         self.play_btn.on_click(lambda _: r.play())
@@ -233,8 +281,9 @@ class LabApp:
         self.reset_episode_btn.on_click(lambda _: self._submit("reset_episode"))
         self.scene_dd.on_update(user(lambda _: self.switch_scene(self.scene_dd.value)))
         self.controller_dd.on_update(user(lambda _: self._set_controller(self.controller_dd.value)))
-        self.rwm_cb.on_update(user(lambda _: self._set_controller(
-            "rwm" if self.rwm_cb.value else "none")))
+        self.rwm_cb.on_update(
+            user(lambda _: self._set_controller("rwm" if self.rwm_cb.value else "none"))
+        )
         self.lr.on_update(user(lambda _: self._set_lr()))
         self.reset_ctrl_btn.on_click(lambda _: self._submit("reset_controller"))
         self.mode_dd.on_update(user(lambda _: self._set_mode(self.mode_dd.value)))
@@ -306,15 +355,17 @@ class LabApp:
     def switch_scene(self, name: str, demo: bool = False) -> None:
         """Build scene `name` in a worker thread; the loop swaps it in, or the old one stays."""
         if name not in self.scene_sources:
-            self.runner.note(f"refused: unknown scene {name!r}; accepted: "
-                             f"{', '.join(self.scene_sources)}")
+            self.runner.note(
+                f"refused: unknown scene {name!r}; accepted: {', '.join(self.scene_sources)}"
+            )
             return
         if not self._loading.acquire(blocking=False):
             self.runner.note(f"still loading a scene; {name!r} ignored")
             self.scene_dd.value = self.session.scene.name
             return
-        threading.Thread(target=self._build_scene, args=(name, demo), daemon=True,
-                         name=f"rwm-lab-build-{name}").start()
+        threading.Thread(
+            target=self._build_scene, args=(name, demo), daemon=True, name=f"rwm-lab-build-{name}"
+        ).start()
 
     def run_aftereffect_demo(self) -> None:
         """Restart the point-mass scene on its baseline -> rotation -> washout schedule."""
@@ -342,8 +393,10 @@ class LabApp:
                 session = Session(scene, controller=controller, seed=self.seed)
                 specs = geom_specs(session.env.model)
             except Exception as exc:  # noqa: BLE001 - any failure keeps the old scene running
-                self.runner.note(f"scene {name!r} failed to load, still running {old!r}: "
-                                 f"{type(exc).__name__}: {exc}")
+                self.runner.note(
+                    f"scene {name!r} failed to load, still running {old!r}: "
+                    f"{type(exc).__name__}: {exc}"
+                )
                 self.scene_dd.value = old
                 return
             done = threading.Event()
@@ -360,8 +413,10 @@ class LabApp:
             try:
                 self._install_scene(session, specs)
             except Exception as exc:  # noqa: BLE001 - redraw the old scene and keep running it
-                self.runner.note(f"scene {session.scene.name!r} could not be drawn, still running "
-                                 f"{old.scene.name!r}: {type(exc).__name__}: {exc}")
+                self.runner.note(
+                    f"scene {session.scene.name!r} could not be drawn, still running "
+                    f"{old.scene.name!r}: {type(exc).__name__}: {exc}"
+                )
                 self._install_scene(old, geom_specs(old.env.model))
                 self.scene_dd.value = old.scene.name
                 return
@@ -423,14 +478,20 @@ class LabApp:
             return
         for i, (x, y) in enumerate(env.targets):
             self._task_nodes[f"target{i}"] = scene.add_cylinder(
-                f"{root}/task/target{i}", radius=0.008, height=0.001, color=(200, 200, 200),
-                position=(float(x), float(y), 0.0005), cast_shadow=False)
+                f"{root}/task/target{i}",
+                radius=0.008,
+                height=0.001,
+                color=(200, 200, 200),
+                position=(float(x), float(y), 0.0005),
+                cast_shadow=False,
+            )
         zero = np.zeros((1, 2, 3), np.float32)
         self._task_nodes["trail"] = scene.add_line_segments(
-            f"{root}/task/trail", zero, (40, 90, 220), thickness=3.0, thickness_units="screen")
+            f"{root}/task/trail", zero, (40, 90, 220), thickness=3.0, thickness_units="screen"
+        )
         self._task_nodes["predicted"] = scene.add_line_segments(
-            f"{root}/task/predicted", zero, (240, 140, 20), thickness=2.0,
-            thickness_units="screen")
+            f"{root}/task/predicted", zero, (240, 140, 20), thickness=2.0, thickness_units="screen"
+        )
         self._target_shown = None
 
     def _rebuild_scene_gui(self, session: Session) -> None:
@@ -439,19 +500,21 @@ class LabApp:
         gui = self.server.gui
         names = session.env.actuator_names
         with self.gains_folder:
-            self._gain_sliders = [gui.add_slider(f"gain {n}", *GAIN_RANGE, 0.01, 1.0)
-                                  for n in names]
+            self._gain_sliders = [
+                gui.add_slider(f"gain {n}", *GAIN_RANGE, 0.01, 1.0) for n in names
+            ]
         for s in self._gain_sliders:
             s.on_update(lambda e: self._set_gains() if e.client is not None else None)
         with self.plots_folder:
-            labels = [f"gain {n}" for n in names] if len(names) <= 6 else ["gain min",
-                                                                             "gain mean",
-                                                                             "gain max"]
+            labels = (
+                [f"gain {n}" for n in names]
+                if len(names) <= 6
+                else ["gain min", "gain mean", "gain max"]
+            )
             self._gains_plot = _add_plot(gui, "gains (1 + p)", labels, COLOURS)
             self._scene_gui = [*self._gain_sliders, self._gains_plot]
             if session.scene.env.kind == "pointmass":
-                self._rotation_plot = _add_plot(gui, "rotation (deg)", ("rotation",),
-                                                ("#ff7f0e",))
+                self._rotation_plot = _add_plot(gui, "rotation (deg)", ("rotation",), ("#ff7f0e",))
                 self._scene_gui.append(self._rotation_plot)
             else:
                 self._rotation_plot = None
@@ -508,6 +571,7 @@ class LabApp:
         def size(p: Path) -> str:
             n = p.stat().st_size if p.exists() else 0
             return f"{n / 1024:.1f} kB" if n < 1 << 20 else f"{n / (1 << 20):.2f} MB"
+
         if self.recording is not None:
             p = self.recording.path
             return f"recording `{p.name}` ({size(p)}) in `{p.parent}`"
@@ -552,16 +616,17 @@ class LabApp:
         for cond in order:
             grid = np.log1p(self._density.counts[cond])
             rgb = (_VIRIDIS(grid / max(float(grid.max()), 1e-9))[..., :3] * 255).astype(np.uint8)
-            tiles += [np.kron(rgb, np.ones((4, 4, 1), np.uint8)),
-                      np.full((rgb.shape[0] * 4, 4, 3), 255, np.uint8)]
+            tiles += [
+                np.kron(rgb, np.ones((4, 4, 1), np.uint8)),
+                np.full((rgb.shape[0] * 4, 4, 3), 255, np.uint8),
+            ]
         self.density_img.image = np.concatenate(tiles[:-1], axis=1)
         x_label, y_label = self._density.axis_labels()
         steps = ", ".join(f"{c}: {int(self._density.counts[c].sum())} steps" for c in order)
         self._show(self.density_md, f"{x_label} (x) vs {y_label} (y), left to right: {steps}")
 
     def _add_record(self, r: StepRecord) -> None:
-        self._density.add(r.obs, TrajectoryDensity.condition(r.perturbation_on, r.controller),
-                          r.z)
+        self._density.add(r.obs, TrajectoryDensity.condition(r.perturbation_on, r.controller), r.z)
         gains = np.asarray(r.gains, np.float64)
         ac = float(np.linalg.norm(r.ac))
         self._metrics.append([r.step, r.reward, r.latent_error, ac, r.angle_deg, *gains])
@@ -610,7 +675,7 @@ class LabApp:
         self.plots["latent_error"].data = (step, finite[:, 2])
         self.plots["ac"].data = (step, finite[:, 3])
         n = len(s.env.actuator_names)
-        gains = finite[:, 5:5 + n]
+        gains = finite[:, 5 : 5 + n]
         if n <= 6:
             self._gains_plot.data = (step, *gains.T)
         else:
@@ -633,8 +698,11 @@ class LabApp:
             return
         phase = self._reach_phases[-1] if self._reach_phases else "baseline"
         if s.step_count < self._demo_end:
-            self._show(self.demo_md, f"demo running: {phase}, step {s.step_count} of "
-                       f"{self._demo_end}, {len(self._reach_phases)} reaches")
+            self._show(
+                self.demo_md,
+                f"demo running: {phase}, step {s.step_count} of "
+                f"{self._demo_end}, {len(self._reach_phases)} reaches",
+            )
             return
         self._demo_end = None
         self.speed.value = 1.0
@@ -647,7 +715,8 @@ class LabApp:
                 f"demo done ({len(reaches)} reaches). First rotated reach "
                 f"{m['first_perturbed']:+.1f} deg, last 8 rotated {m['last8_perturbed']:+.1f} deg, "
                 f"first washout reach {m['first_washout']:+.1f} deg (the after-effect), "
-                f"last 8 washout {m['last8_washout']:+.1f} deg.")
+                f"last 8 washout {m['last8_washout']:+.1f} deg."
+            )
         except (IndexError, ValueError, ZeroDivisionError) as exc:
             self.demo_md.content = f"demo done; no summary ({exc})"
 
@@ -659,16 +728,18 @@ class LabApp:
         pert = "off"
         if last is not None:
             n = len(s.env.actuator_names)
-            gains = last[5:5 + n]
+            gains = last[5 : 5 + n]
             if last[4] != 0.0:
                 pert = f"rotation {last[4]:.0f} deg"
             elif not np.allclose(gains, 1.0):
                 pert = f"gains {gains.min():.2f}..{gains.max():.2f}"
-        return (f"**{s.scene.name}** ({state}) | step {s.step_count} | episode {s.episode} | "
-                f"return {s.episode_return:.1f} | controller {s.controller.name} | "
-                f"perturbation {pert}{' (manual)' if s.perturbation.manual else ''} | "
-                f"sim speed {runner.sim_speed:.2f}x real time (set {speed}) | "
-                f"{runner.fps:.0f} fps")
+        return (
+            f"**{s.scene.name}** ({state}) | step {s.step_count} | episode {s.episode} | "
+            f"return {s.episode_return:.1f} | controller {s.controller.name} | "
+            f"perturbation {pert}{' (manual)' if s.perturbation.manual else ''} | "
+            f"sim speed {runner.sim_speed:.2f}x real time (set {speed}) | "
+            f"{runner.fps:.0f} fps"
+        )
 
     def _messages_text(self, runner: LabRunner) -> str:
         msgs = list(runner.messages)[-3:]
@@ -697,10 +768,17 @@ def _polyline(xy: np.ndarray, z: float) -> np.ndarray:
     return np.stack([p[:-1], p[1:]], axis=1)
 
 
-def serve(scene: str | Path = "pointmass-aftereffect", host: str = "127.0.0.1", port: int = 8080,
-          overrides: Sequence[str] = (), seed: int | None = None, block: bool = True,
-          environment_map: bool = True, recordings_dir: Path = RECORDINGS_DIR,
-          playing: bool = True) -> LabApp:
+def serve(
+    scene: str | Path = "pointmass-aftereffect",
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    overrides: Sequence[str] = (),
+    seed: int | None = None,
+    block: bool = True,
+    environment_map: bool = True,
+    recordings_dir: Path = RECORDINGS_DIR,
+    playing: bool = True,
+) -> LabApp:
     """Start the live lab on `scene` and print its URL.
 
     Binds 127.0.0.1 unless `host` says otherwise (then a warning is printed). With
@@ -710,8 +788,10 @@ def serve(scene: str | Path = "pointmass-aftereffect", host: str = "127.0.0.1", 
     """
     loaded = load_scene(scene, overrides)
     if host not in LOCAL_HOSTS:
-        print(f"rwm-lab: WARNING: serving on {host}: anyone who can reach this machine on port "
-              f"{port} can watch and control the lab (there is no authentication)")
+        print(
+            f"rwm-lab: WARNING: serving on {host}: anyone who can reach this machine on port "
+            f"{port} can watch and control the lab (there is no authentication)"
+        )
     server = viser.ViserServer(host=host, port=port, verbose=False)
     if not environment_map:
         server.scene.configure_environment_map(hdri=None)
@@ -722,8 +802,11 @@ def serve(scene: str | Path = "pointmass-aftereffect", host: str = "127.0.0.1", 
         raise
     app.start()
     shown = f"[{host}]" if ":" in host else host
-    print(f"rwm-lab: serving scene {loaded.name!r} at http://{shown}:{server.get_port()} "
-          "(Ctrl-C to stop)", flush=True)
+    print(
+        f"rwm-lab: serving scene {loaded.name!r} at http://{shown}:{server.get_port()} "
+        "(Ctrl-C to stop)",
+        flush=True,
+    )
     if not block:
         return app
     try:

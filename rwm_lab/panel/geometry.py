@@ -61,8 +61,9 @@ def geom_rgba(model: mujoco.MjModel, g: int) -> np.ndarray:
     return rgba
 
 
-def capsule_mesh(radius: float, half_length: float, segments: int = 16,
-                 rings: int = 4) -> tuple[np.ndarray, np.ndarray]:
+def capsule_mesh(
+    radius: float, half_length: float, segments: int = 16, rings: int = 4
+) -> tuple[np.ndarray, np.ndarray]:
     """A capsule along z: (V, 3) float32 vertices, (F, 3) uint32 faces (outward winding)."""
     # Latitudes from the south pole to the north pole; each hemisphere gets `rings` bands and
     # the two equator rings (shifted by -/+ half_length) are joined by the cylinder band.
@@ -91,8 +92,8 @@ def mesh_arrays(model: mujoco.MjModel, mesh_id: int) -> tuple[np.ndarray, np.nda
     """Mesh `mesh_id`'s (V, 3) float32 vertices and (F, 3) uint32 faces, in the geom frame."""
     v0, nv = int(model.mesh_vertadr[mesh_id]), int(model.mesh_vertnum[mesh_id])
     f0, nf = int(model.mesh_faceadr[mesh_id]), int(model.mesh_facenum[mesh_id])
-    verts = np.asarray(model.mesh_vert[v0:v0 + nv], np.float32)
-    faces = np.asarray(model.mesh_face[f0:f0 + nf], np.uint32)
+    verts = np.asarray(model.mesh_vert[v0 : v0 + nv], np.float32)
+    faces = np.asarray(model.mesh_face[f0 : f0 + nf], np.uint32)
     return verts, faces
 
 
@@ -110,9 +111,19 @@ def geom_specs(model: mujoco.MjModel, groups: tuple[int, ...] = VISIBLE_GROUPS) 
             verts, faces = capsule_mesh(size[0], size[1])
         elif kind == "mesh":
             verts, faces = mesh_arrays(model, int(model.geom_dataid[g]))
-        specs.append(GeomSpec(g, int(model.geom_bodyid[g]), kind, size, rgba,
-                              np.asarray(model.geom_pos[g], np.float64).copy(),
-                              np.asarray(model.geom_quat[g], np.float64).copy(), verts, faces))
+        specs.append(
+            GeomSpec(
+                g,
+                int(model.geom_bodyid[g]),
+                kind,
+                size,
+                rgba,
+                np.asarray(model.geom_pos[g], np.float64).copy(),
+                np.asarray(model.geom_quat[g], np.float64).copy(),
+                verts,
+                faces,
+            )
+        )
     return specs
 
 
@@ -131,10 +142,14 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product of wxyz quaternions: the rotation b, then a."""
     w1, x1, y1, z1 = a
     w2, x2, y2, z2 = b
-    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-                     w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    return np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
 
 
 def compose(body_pos, body_quat, local_pos, local_quat) -> tuple[np.ndarray, np.ndarray]:
@@ -151,34 +166,64 @@ def add_geom(scene, name: str, spec: GeomSpec):
     if spec.kind == "plane":
         infinite = s[0] <= 0 or s[1] <= 0
         cell = float(s[2]) if s[2] > 0 else 0.1
-        return scene.add_grid(name, width=2 * float(s[0]) or 10.0,
-                              height=2 * float(s[1]) or 10.0, plane="xy", cell_size=cell,
-                              section_size=5 * cell, cell_color=tuple(int(c * 0.8) for c in color),
-                              section_color=tuple(int(c * 0.6) for c in color),
-                              plane_color=color, plane_opacity=0.9, infinite_grid=infinite,
-                              shadow_opacity=0.2, **pose)
+        return scene.add_grid(
+            name,
+            width=2 * float(s[0]) or 10.0,
+            height=2 * float(s[1]) or 10.0,
+            plane="xy",
+            cell_size=cell,
+            section_size=5 * cell,
+            cell_color=tuple(int(c * 0.8) for c in color),
+            section_color=tuple(int(c * 0.6) for c in color),
+            plane_color=color,
+            plane_opacity=0.9,
+            infinite_grid=infinite,
+            shadow_opacity=0.2,
+            **pose,
+        )
     if spec.kind == "sphere":
-        return scene.add_icosphere(name, radius=float(s[0]), color=color, opacity=opacity,
-                                   subdivisions=2, **pose)
+        return scene.add_icosphere(
+            name, radius=float(s[0]), color=color, opacity=opacity, subdivisions=2, **pose
+        )
     if spec.kind == "ellipsoid":
-        return scene.add_icosphere(name, radius=1.0, color=color, opacity=opacity,
-                                   subdivisions=2, scale=tuple(float(x) for x in s), **pose)
+        return scene.add_icosphere(
+            name,
+            radius=1.0,
+            color=color,
+            opacity=opacity,
+            subdivisions=2,
+            scale=tuple(float(x) for x in s),
+            **pose,
+        )
     if spec.kind == "box":
         return scene.add_box(name, color=color, dimensions=2 * s, opacity=opacity, **pose)
     if spec.kind == "cylinder":  # both MuJoCo's and viser's cylinders run along local z
-        return scene.add_cylinder(name, radius=float(s[0]), height=2 * float(s[1]), color=color,
-                                  opacity=opacity, **pose)
+        return scene.add_cylinder(
+            name, radius=float(s[0]), height=2 * float(s[1]), color=color, opacity=opacity, **pose
+        )
     if spec.kind in ("capsule", "mesh"):
-        return scene.add_mesh_simple(name, spec.vertices, spec.faces, color=color,
-                                     opacity=opacity, flat_shading=spec.kind == "mesh", **pose)
+        return scene.add_mesh_simple(
+            name,
+            spec.vertices,
+            spec.faces,
+            color=color,
+            opacity=opacity,
+            flat_shading=spec.kind == "mesh",
+            **pose,
+        )
     raise ValueError(f"geom kind {spec.kind!r}; accepted: {', '.join(GEOM_KINDS.values())}")
 
 
 class BodyNodes:
     """The viser nodes of one MuJoCo model: a root frame, a frame per moving body, its geoms."""
 
-    def __init__(self, scene, model: mujoco.MjModel, root: str = "/mujoco",
-                 specs: list[GeomSpec] | None = None):
+    def __init__(
+        self,
+        scene,
+        model: mujoco.MjModel,
+        root: str = "/mujoco",
+        specs: list[GeomSpec] | None = None,
+    ):
         self.scene = scene
         self.root_name = root
         self.root = scene.add_frame(root, show_axes=False)
@@ -188,8 +233,7 @@ class BodyNodes:
         self.geoms = {}
         try:
             for b in self.body_ids:
-                self.frames[b] = scene.add_frame(f"{root}/{_body_node(model, b)}",
-                                                 show_axes=False)
+                self.frames[b] = scene.add_frame(f"{root}/{_body_node(model, b)}", show_axes=False)
             for s in specs:
                 parent = f"{root}/{_body_node(model, s.body_id)}" if s.body_id else f"{root}/world"
                 self.geoms[s.geom_id] = add_geom(scene, f"{parent}/geom{s.geom_id}", s)

@@ -29,8 +29,14 @@ FrameCallback = Callable[["LabRunner", list[StepRecord]], None]
 class LabRunner:
     """Steps a Session at `speed` x real time (math.inf: as fast as possible) in its own thread."""
 
-    def __init__(self, session: Session, on_frame: FrameCallback | None = None,
-                 frame_hz: float = 30.0, speed: float = 1.0, playing: bool = True):
+    def __init__(
+        self,
+        session: Session,
+        on_frame: FrameCallback | None = None,
+        frame_hz: float = 30.0,
+        speed: float = 1.0,
+        playing: bool = True,
+    ):
         self.session = session
         self.on_frame = on_frame
         self.frame_dt = 1.0 / frame_hz
@@ -74,9 +80,11 @@ class LabRunner:
 
     def single_step(self) -> None:
         """Pause and advance one agent step."""
+
         def step(r: LabRunner) -> None:
             r.set_playing_now(False)
             r._pending_steps += 1
+
         self.call(step)
 
     def set_speed(self, speed: float) -> None:
@@ -192,7 +200,7 @@ class LabRunner:
 
     def _collect_session_messages(self) -> None:
         msgs = self.session.messages
-        for m in msgs[self._seen_session_messages:]:
+        for m in msgs[self._seen_session_messages :]:
             self.note(m)
         self._seen_session_messages = len(msgs)
 

@@ -33,6 +33,7 @@ def _check_choice(key: str, choices: tuple[str, ...]):
     def check(session, **kwargs) -> None:
         if kwargs.get(key) not in choices:
             raise ValueError(f"{key}={kwargs.get(key)!r}; accepted: {', '.join(choices)}")
+
     return check
 
 
@@ -41,6 +42,7 @@ def _check_number(key: str, low: float, high: float):
         v = kwargs.get(key)
         if not isinstance(v, int | float) or not math.isfinite(v) or not low <= v <= high:
             raise ValueError(f"{key}={v!r}; accepted: a number in [{low}, {high}]")
+
     return check
 
 
@@ -75,22 +77,29 @@ class CommandTable(dict):
             raise ValueError(f"{command}: {exc}") from None
 
 
-COMMANDS = CommandTable({
-    "set_controller": Command(lambda s, name: s.set_controller(name),
-                              _check_choice("name", CONTROLLERS)),
-    "reset_controller": Command(lambda s: s.reset_controller(), _no_check),
-    "set_lr": Command(lambda s, lr: s.set_lr(lr), _check_number("lr", 1e-6, 10.0)),
-    "set_drift_speed": Command(lambda s, factor: s.set_drift_speed(factor),
-                               _check_number("factor", 0.01, 100.0)),
-    "set_perturbation_mode": Command(lambda s, mode: s.set_perturbation_mode(mode),
-                                     _check_choice("mode", PERTURBATION_MODES)),
-    "inject_perturbation": Command(_inject, _check_number("magnitude", -180.0, 180.0)),
-    "remove_perturbation": Command(lambda s: s.perturbation.clear_manual(), _no_check),
-    "set_gains": Command(lambda s, gains: s.perturbation.set_manual(gains=gains), _check_gains),
-    "set_rotation": Command(lambda s, angle_deg: s.perturbation.set_manual(angle_deg=angle_deg),
-                            _check_number("angle_deg", -180.0, 180.0)),
-    "reset_episode": Command(lambda s: s.reset_episode(), _no_check),
-})
+COMMANDS = CommandTable(
+    {
+        "set_controller": Command(
+            lambda s, name: s.set_controller(name), _check_choice("name", CONTROLLERS)
+        ),
+        "reset_controller": Command(lambda s: s.reset_controller(), _no_check),
+        "set_lr": Command(lambda s, lr: s.set_lr(lr), _check_number("lr", 1e-6, 10.0)),
+        "set_drift_speed": Command(
+            lambda s, factor: s.set_drift_speed(factor), _check_number("factor", 0.01, 100.0)
+        ),
+        "set_perturbation_mode": Command(
+            lambda s, mode: s.set_perturbation_mode(mode), _check_choice("mode", PERTURBATION_MODES)
+        ),
+        "inject_perturbation": Command(_inject, _check_number("magnitude", -180.0, 180.0)),
+        "remove_perturbation": Command(lambda s: s.perturbation.clear_manual(), _no_check),
+        "set_gains": Command(lambda s, gains: s.perturbation.set_manual(gains=gains), _check_gains),
+        "set_rotation": Command(
+            lambda s, angle_deg: s.perturbation.set_manual(angle_deg=angle_deg),
+            _check_number("angle_deg", -180.0, 180.0),
+        ),
+        "reset_episode": Command(lambda s: s.reset_episode(), _no_check),
+    }
+)
 
 
 class CommandQueue:

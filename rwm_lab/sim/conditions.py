@@ -16,8 +16,16 @@ from rwm_lab.agents.checkpoint import load_checked_path
 from rwm_lab.config.scene import Scene
 from rwm_lab.sim.session import Session
 
-PAPER = {"hidden": (512, 512), "optimizer": "adam", "lr": 3e-4, "horizon": 1, "leak": 0.0,
-         "update_every": 1, "init_gain": 1e-3, "precondition": "none"}
+PAPER = {
+    "hidden": (512, 512),
+    "optimizer": "adam",
+    "lr": 3e-4,
+    "horizon": 1,
+    "leak": 0.0,
+    "update_every": 1,
+    "init_gain": 1e-3,
+    "precondition": "none",
+}
 """The paper's controller (appendix A), with algorithm 1's per-step update (H = 1)."""
 
 
@@ -34,22 +42,41 @@ CONDITIONS: dict[str, Condition] = {
     "none": Condition("none", help="No Adaptation: a_c = 0"),
     "rwm": Condition("rwm", help="RWM with the scene's controller settings"),
     "jacobian": Condition("jacobian", help="Theorem 1's law, a_c = -eta (dF/da)^T e"),
-    "jacobian-prop": Condition("jacobian", {"jacobian_mode": "proportional"},
-                               "Theorem 1's law on the last error only (no memory)"),
-    "rwm-paper": Condition("rwm", PAPER, "the paper's: 2x512, Adam 3e-4, H=1, no leak, plain "
-                           "gradient"),
+    "jacobian-prop": Condition(
+        "jacobian",
+        {"jacobian_mode": "proportional"},
+        "Theorem 1's law on the last error only (no memory)",
+    ),
+    "rwm-paper": Condition(
+        "rwm", PAPER, "the paper's: 2x512, Adam 3e-4, H=1, no leak, plain gradient"
+    ),
     "rwm-paper-h3": Condition("rwm", {**PAPER, "horizon": 3}, "the paper's with H=3"),
     "rwm-adam-1e-3": Condition("rwm", {**PAPER, "lr": 1e-3}, "the paper's with Adam 1e-3"),
-    "rwm-leaky": Condition("rwm", {"hidden": (64, 64), "optimizer": "sgd", "lr": 0.3,
-                                   "leak": 0.01, "precondition": "none"},
-                           "2x64, plain SGD 0.3, leak 0.01 (the walker's)"),
-    "rwm-sgd": Condition("rwm", {"hidden": (64, 64), "lr": 0.3, "optimizer": "sgd",
-                                 "horizon": 1, "leak": 0.03, "precondition": "none"},
-                         "2x64, plain SGD 0.3, leak 0.03"),
-    "rwm-plain": Condition("rwm", {"precondition": "none", "lr": 3e-5, "leak": 3.0},
-                           "the scene's with the plain gradient at its stable step"),
-    "online": Condition("online", help="TD-MPC2 keeps training online (dm_control scenes with "
-                        "a TD-MPC2 agent)"),
+    "rwm-leaky": Condition(
+        "rwm",
+        {"hidden": (64, 64), "optimizer": "sgd", "lr": 0.3, "leak": 0.01, "precondition": "none"},
+        "2x64, plain SGD 0.3, leak 0.01 (the walker's)",
+    ),
+    "rwm-sgd": Condition(
+        "rwm",
+        {
+            "hidden": (64, 64),
+            "lr": 0.3,
+            "optimizer": "sgd",
+            "horizon": 1,
+            "leak": 0.03,
+            "precondition": "none",
+        },
+        "2x64, plain SGD 0.3, leak 0.03",
+    ),
+    "rwm-plain": Condition(
+        "rwm",
+        {"precondition": "none", "lr": 3e-5, "leak": 3.0},
+        "the scene's with the plain gradient at its stable step",
+    ),
+    "online": Condition(
+        "online", help="TD-MPC2 keeps training online (dm_control scenes with a TD-MPC2 agent)"
+    ),
 }
 
 
@@ -57,8 +84,10 @@ def parse_condition(text: str) -> tuple[Condition, str]:
     """'name' or 'name[key=value;...]' -> (the condition with those fields added, label)."""
     name, _, rest = text.strip().partition("[")
     if name not in CONDITIONS:
-        raise ValueError(f"unknown condition {name!r}; accepted: {', '.join(CONDITIONS)} "
-                         "(optionally with [key=value;...])")
+        raise ValueError(
+            f"unknown condition {name!r}; accepted: {', '.join(CONDITIONS)} "
+            "(optionally with [key=value;...])"
+        )
     cond = CONDITIONS[name]
     if not rest:
         return cond, text.strip()
@@ -95,8 +124,10 @@ def condition_session(scene: Scene, condition: Condition | str, seed: int) -> Se
         from rwm_lab.agents.online import OnlineTDMPC2Agent
 
         if scene.agent.kind != "tdmpc2":
-            raise ValueError(f"condition 'online' needs a TD-MPC2 agent; scene {scene.name!r} "
-                             f"has agent.kind = {scene.agent.kind!r}")
+            raise ValueError(
+                f"condition 'online' needs a TD-MPC2 agent; scene {scene.name!r} "
+                f"has agent.kind = {scene.agent.kind!r}"
+            )
         agent = OnlineTDMPC2Agent(load_checked_path(scene), seed=seed)
         return Session(scene, controller="none", seed=seed, agent=agent)
     return Session(condition_scene(scene, condition), controller=condition.controller, seed=seed)

@@ -16,9 +16,14 @@ class Sink(Protocol):
         ...
 
 
-def run(session: Session, steps: int, sinks: Iterable[Sink] = (),
-        stop: Callable[[], bool] | None = None, commands: CommandQueue | None = None,
-        guard: Callable[[Callable[[], None]], None] | None = None) -> int:
+def run(
+    session: Session,
+    steps: int,
+    sinks: Iterable[Sink] = (),
+    stop: Callable[[], bool] | None = None,
+    commands: CommandQueue | None = None,
+    guard: Callable[[Callable[[], None]], None] | None = None,
+) -> int:
     """Step `session` up to `steps` agent steps, handing each record to every sink in order.
 
     Before each step the queued `commands` are applied (each inside `guard`, by default run as
@@ -41,5 +46,10 @@ def run(session: Session, steps: int, sinks: Iterable[Sink] = (),
 def run_episode(session: Session, max_steps: int, sinks: Iterable[Sink] = ()) -> list[StepRecord]:
     """`run` until the session's current episode ends (or `max_steps`); the records."""
     records: list[StepRecord] = []
-    run(session, max_steps, (records.append, *sinks), stop=lambda: bool(records) and records[-1].done)
+    run(
+        session,
+        max_steps,
+        (records.append, *sinks),
+        stop=lambda: bool(records) and records[-1].done,
+    )
     return records

@@ -75,21 +75,40 @@ def build_controller(name: str, cfg: ControllerConfig, agent, seed: int) -> Cont
     if name == "none":
         return NoController(agent.action_dim)
     if name == "jacobian":
-        return JacobianController(agent.action_dim, cfg.eta, cfg.jacobian_mode, cfg.jacobian_leak,
-                                  cfg.damping)
+        return JacobianController(
+            agent.action_dim, cfg.eta, cfg.jacobian_mode, cfg.jacobian_leak, cfg.damping
+        )
     if name == "rwm":
-        return RWMController(agent.latent_dim, agent.action_dim, agent.next, cfg.hidden, cfg.lr,
-                             cfg.optimizer, cfg.horizon, cfg.rho, cfg.leak, cfg.init_gain,
-                             cfg.update_every, seed=seed, precondition=cfg.precondition,
-                             damping=cfg.damping)
+        return RWMController(
+            agent.latent_dim,
+            agent.action_dim,
+            agent.next,
+            cfg.hidden,
+            cfg.lr,
+            cfg.optimizer,
+            cfg.horizon,
+            cfg.rho,
+            cfg.leak,
+            cfg.init_gain,
+            cfg.update_every,
+            seed=seed,
+            precondition=cfg.precondition,
+            damping=cfg.damping,
+        )
     raise ValueError(f"unknown controller {name!r}; accepted: {', '.join(CONTROLLERS)}")
 
 
 class Session:
     """Runs one scene step by step. Not thread-safe: other threads queue commands."""
 
-    def __init__(self, scene: Scene, controller: str | None = None,
-                 perturbation: str | None = None, seed: int | None = None, agent=None):
+    def __init__(
+        self,
+        scene: Scene,
+        controller: str | None = None,
+        perturbation: str | None = None,
+        seed: int | None = None,
+        agent=None,
+    ):
         if seed is not None:
             scene = scene.replace("run", seed=seed)
         if perturbation not in (None, "scene"):
@@ -99,11 +118,14 @@ class Session:
         torch.manual_seed(self.seed)
         self.env = build_env(scene, self.seed)
         self.agent = agent if agent is not None else build_agent(scene, self.env)
-        self.dynamics = dynamics_adapter(self.agent.next, self.agent.fast_dynamics(),
-                                         self.agent.action_jacobian)
+        self.dynamics = dynamics_adapter(
+            self.agent.next, self.agent.fast_dynamics(), self.agent.action_jacobian
+        )
         self.perturbation = Perturbation(scene.perturbation, self.env.actuator_names, self.seed)
-        self._drift_base = (scene.perturbation.drift_tau_steps,
-                            scene.perturbation.drift_sin_period_steps)
+        self._drift_base = (
+            scene.perturbation.drift_tau_steps,
+            scene.perturbation.drift_sin_period_steps,
+        )
         self._controllers: dict[str, Controller] = {}
         self.controller = self._get_controller(controller or scene.controller.name)
         self.rng = np.random.default_rng([self.seed, 99])
@@ -126,8 +148,9 @@ class Session:
     # ---- state changes (loop thread only) --------------------------------------------------
     def _get_controller(self, name: str) -> Controller:
         if name not in self._controllers:
-            self._controllers[name] = build_controller(name, self.scene.controller, self.agent,
-                                                       self.seed)
+            self._controllers[name] = build_controller(
+                name, self.scene.controller, self.agent, self.seed
+            )
         return self._controllers[name]
 
     def set_controller(self, name: str) -> None:
@@ -150,8 +173,11 @@ class Session:
     def set_drift_speed(self, factor: float) -> None:
         """Scale how fast the drift moves (relative to the scene's), keeping its state."""
         base = self._drift_base
-        self.scene = self.scene.replace("perturbation", drift_tau_steps=base[0] / factor,
-                                        drift_sin_period_steps=base[1] / factor)
+        self.scene = self.scene.replace(
+            "perturbation",
+            drift_tau_steps=base[0] / factor,
+            drift_sin_period_steps=base[1] / factor,
+        )
         self.perturbation.reconfigure(self.scene.perturbation)
 
     def reset_episode(self) -> None:
@@ -177,8 +203,10 @@ class Session:
         ac = self.controller.act(z)
         events: list[str] = []
         if not np.isfinite(ac.numpy()).all():  # never hand a NaN to the physics
-            self.messages.append(f"{self.controller.name}: non-finite correction a_c; "
-                                 "controller reset, a_c = 0 for this step")
+            self.messages.append(
+                f"{self.controller.name}: non-finite correction a_c; "
+                "controller reset, a_c = 0 for this step"
+            )
             self.controller.reset()
             ac = torch.zeros_like(a0)
             events.append("controller_reset")
@@ -206,27 +234,57 @@ class Session:
         elif "controller_reset" not in events:
             boundary = bool(done or info.get("boundary", False))
             self.controller.update(Transition(z, a0, z_next, grad, jac, error, boundary))
-        record = self._record(obs, z, a0, ac, action, effective, pert, zhat, latent_error,
-                              reward, done, info, events)
+        record = self._record(
+            obs, z, a0, ac, action, effective, pert, zhat, latent_error, reward, done, info, events
+        )
         self.obs = obs_next
         self._after_step(record, info)
         return record
 
-    def _record(self, obs, z, a0, ac, action, effective, pert: PerturbationState, zhat,
-                latent_error, reward, done, info, events) -> StepRecord:
+    def _record(
+        self,
+        obs,
+        z,
+        a0,
+        ac,
+        action,
+        effective,
+        pert: PerturbationState,
+        zhat,
+        latent_error,
+        reward,
+        done,
+        info,
+        events,
+    ) -> StepRecord:
         task = self.env.task_values()
         if "fell" in task and done:
             events.append("fell" if task["fell"] else "stood")
         self.episode_return += reward
         return StepRecord(
-            step=self.step_count, sim_time=self.sim_time + self.env.control_dt,
-            episode=self.episode, episode_step=self.episode_step, obs=obs,
-            z=z.numpy(), a0=a0.numpy(), ac=ac.numpy().copy(), action=action,
-            effective_action=effective, gains=pert.gains.copy(), angle_deg=pert.angle_deg,
-            perturbation_on=pert.on, cycle=pert.cycle, zhat=zhat.numpy(),
-            latent_error=latent_error, reward=float(reward), controller=self.controller.name,
-            done=bool(done), episode_return=self.episode_return if done else None,
-            reach=info.get("reach"), task=task, events=tuple(events),
+            step=self.step_count,
+            sim_time=self.sim_time + self.env.control_dt,
+            episode=self.episode,
+            episode_step=self.episode_step,
+            obs=obs,
+            z=z.numpy(),
+            a0=a0.numpy(),
+            ac=ac.numpy().copy(),
+            action=action,
+            effective_action=effective,
+            gains=pert.gains.copy(),
+            angle_deg=pert.angle_deg,
+            perturbation_on=pert.on,
+            cycle=pert.cycle,
+            zhat=zhat.numpy(),
+            latent_error=latent_error,
+            reward=float(reward),
+            controller=self.controller.name,
+            done=bool(done),
+            episode_return=self.episode_return if done else None,
+            reach=info.get("reach"),
+            task=task,
+            events=tuple(events),
         )
 
     def _after_step(self, record: StepRecord, info: dict) -> None:
@@ -242,12 +300,26 @@ class Session:
         self.reset_controller()
         nan = np.full_like(z.numpy(), np.nan)
         record = StepRecord(
-            step=self.step_count, sim_time=self.sim_time, episode=self.episode,
-            episode_step=self.episode_step, obs=obs, z=z.numpy(), a0=a0.numpy(),
-            ac=ac.numpy().copy(), action=action, effective_action=effective,
-            gains=pert.gains.copy(), angle_deg=pert.angle_deg, perturbation_on=pert.on,
-            cycle=pert.cycle, zhat=nan, latent_error=float("nan"), reward=0.0,
-            controller=self.controller.name, done=True, episode_return=self.episode_return,
+            step=self.step_count,
+            sim_time=self.sim_time,
+            episode=self.episode,
+            episode_step=self.episode_step,
+            obs=obs,
+            z=z.numpy(),
+            a0=a0.numpy(),
+            ac=ac.numpy().copy(),
+            action=action,
+            effective_action=effective,
+            gains=pert.gains.copy(),
+            angle_deg=pert.angle_deg,
+            perturbation_on=pert.on,
+            cycle=pert.cycle,
+            zhat=nan,
+            latent_error=float("nan"),
+            reward=0.0,
+            controller=self.controller.name,
+            done=True,
+            episode_return=self.episode_return,
             events=("diverged",),
         )
         self.step_count += 1

@@ -10,10 +10,12 @@ from tqdm import tqdm
 class ProgressBar:
     """`with ProgressBar(steps, "walker-step rwm") as bar: run(session, steps, [bar])`."""
 
-    def __init__(self, total: int, desc: str | None = None, disable: bool = False,
-                 mininterval: float = 0.5):
-        self.bar = tqdm(total=total, desc=desc, unit="step", disable=disable,
-                        mininterval=mininterval)
+    def __init__(
+        self, total: int, desc: str | None = None, disable: bool = False, mininterval: float = 0.5
+    ):
+        self.bar = tqdm(
+            total=total, desc=desc, unit="step", disable=disable, mininterval=mininterval
+        )
 
     def __call__(self, record) -> None:
         self.bar.update(1)

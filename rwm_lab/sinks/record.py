@@ -43,15 +43,21 @@ def blueprint(planar: bool) -> rrb.Blueprint:
         right.append(rrb.TimeSeriesView(origin="/reach", name="reach directional error"))
     else:
         right.append(rrb.TimeSeriesView(origin="/task", name="task"))
-    return rrb.Blueprint(rrb.Horizontal(series, rrb.Vertical(*right), column_shares=[3, 2]),
-                         collapse_panels=True)
+    return rrb.Blueprint(
+        rrb.Horizontal(series, rrb.Vertical(*right), column_shares=[3, 2]), collapse_panels=True
+    )
 
 
 class RerunRecorder:
     """A sink writing one recording to `path`."""
 
-    def __init__(self, path: str | Path, scene: Scene, actuator_names: tuple[str, ...],
-                 flush_every: int = 256):
+    def __init__(
+        self,
+        path: str | Path,
+        scene: Scene,
+        actuator_names: tuple[str, ...],
+        flush_every: int = 256,
+    ):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.scene = scene
@@ -70,17 +76,28 @@ class RerunRecorder:
 
     def _log_static(self) -> None:
         rec = self.rec
-        rec.log("metrics/latent_error", rr.SeriesLines(names="latent error", colors=[220, 60, 60]),
-                static=True)
+        rec.log(
+            "metrics/latent_error",
+            rr.SeriesLines(names="latent error", colors=[220, 60, 60]),
+            static=True,
+        )
         rec.log("metrics/reward", rr.SeriesLines(names="reward", colors=[40, 140, 60]), static=True)
         rec.log("controller/ac_norm", rr.SeriesLines(names="|a_c|"), static=True)
-        rec.log("episode/return", rr.SeriesPoints(names="episode return", marker_sizes=4),
-                static=True)
-        rec.log("reach/directional_error_deg",
-                rr.SeriesPoints(names="directional error (deg)", marker_sizes=3), static=True)
-        rec.log("scene", rr.TextDocument(
-            f"scene {self.scene.name}: {self.scene.description}\nfile: {self.scene.path}"),
-            static=True)
+        rec.log(
+            "episode/return", rr.SeriesPoints(names="episode return", marker_sizes=4), static=True
+        )
+        rec.log(
+            "reach/directional_error_deg",
+            rr.SeriesPoints(names="directional error (deg)", marker_sizes=3),
+            static=True,
+        )
+        rec.log(
+            "scene",
+            rr.TextDocument(
+                f"scene {self.scene.name}: {self.scene.description}\nfile: {self.scene.path}"
+            ),
+            static=True,
+        )
 
     def __call__(self, r: StepRecord) -> None:
         self.steps_seen += 1
@@ -127,20 +144,25 @@ class RerunRecorder:
         axes = self.density.axis_labels(), self.density.extent
         if self.density.counts and axes != self._density_axes:  # once fitted (latent-pca)
             (x, y), (x0, x1, y0, y1) = axes
-            self.rec.log("density/axes", rr.TextDocument(
-                f"x: {x}, {x0:.3g} to {x1:.3g}; y: {y}, {y0:.3g} to {y1:.3g}"))
+            self.rec.log(
+                "density/axes",
+                rr.TextDocument(f"x: {x}, {x0:.3g} to {x1:.3g}; y: {y}, {y0:.3g} to {y1:.3g}"),
+            )
             self._density_axes = axes
         for cond in self.density.counts:
-            self.rec.log(f"density/{cond}", rr.Tensor(self.density.normalised(cond),
-                                                      dim_names=["y", "x"]))
+            self.rec.log(
+                f"density/{cond}", rr.Tensor(self.density.normalised(cond), dim_names=["y", "x"])
+            )
 
     def flush(self) -> None:
         """Send the buffered steps as columns."""
         b = self._buf
         if not b["step"]:
             return
-        idx = [rr.TimeColumn("step", sequence=np.asarray(b["step"])),
-               rr.TimeColumn("sim_time", duration=np.asarray(b["sim_time"]))]
+        idx = [
+            rr.TimeColumn("step", sequence=np.asarray(b["step"])),
+            rr.TimeColumn("sim_time", duration=np.asarray(b["sim_time"])),
+        ]
         n = len(b["step"])
         for key, values in b.items():
             if key in ("step", "sim_time"):
@@ -151,8 +173,9 @@ class RerunRecorder:
                 cols = rr.Points2D.columns(positions=pts, radii=np.full(n, radius, np.float32))
                 self.rec.send_columns(key, indexes=idx, columns=cols.partition([1] * n))
             else:
-                self.rec.send_columns(key, indexes=idx,
-                                      columns=rr.Scalars.columns(scalars=np.asarray(values)))
+                self.rec.send_columns(
+                    key, indexes=idx, columns=rr.Scalars.columns(scalars=np.asarray(values))
+                )
         self.steps_written += n
         self._buf = defaultdict(list)
 

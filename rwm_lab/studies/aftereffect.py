@@ -16,12 +16,19 @@ from rwm_lab.sim.conditions import condition_session
 from rwm_lab.sim.run import run
 from rwm_lab.sinks.reaches import ReachCollector, ReachSeries, reach_phase, summarise
 
-__all__ = ["ReachCollector", "ReachSeries", "plot_learning_curves", "reach_phase", "run_aftereffect",
-           "summarise"]
+__all__ = [
+    "ReachCollector",
+    "ReachSeries",
+    "plot_learning_curves",
+    "reach_phase",
+    "run_aftereffect",
+    "summarise",
+]
 
 
-def run_aftereffect(scene: Scene, controller: str, seed: int | None = None,
-                    sinks=()) -> ReachSeries:
+def run_aftereffect(
+    scene: Scene, controller: str, seed: int | None = None, sinks=()
+) -> ReachSeries:
     """The scene's schedule with one condition, through `run`; every reach's error and phase."""
     session = condition_session(scene, controller, seed if seed is not None else scene.run.seed)
     collector = ReachCollector()

@@ -96,8 +96,11 @@ def update_times(repeats: int, updates: int = 20, batch: int = 128) -> dict[str,
     obs = torch.randn(H + 1, batch, 24, generator=gen)
     action = torch.rand(H, batch, 6, generator=gen) * 2 - 1
     reward = torch.rand(H, batch, 1, generator=gen)
-    learners = {f"{dtype} {act}": TDMPC2(24, 6, dataclasses.replace(base, dtype=dtype, act=act))
-                for dtype in ("fp32", "bf16") for act in ("silu", "mish")}
+    learners = {
+        f"{dtype} {act}": TDMPC2(24, 6, dataclasses.replace(base, dtype=dtype, act=act))
+        for dtype in ("fp32", "bf16")
+        for act in ("silu", "mish")
+    }
     best = dict.fromkeys(learners, float("inf"))
     for learner in learners.values():  # warm-up: first calls allocate
         for _ in range(3):
@@ -108,8 +111,10 @@ def update_times(repeats: int, updates: int = 20, batch: int = 128) -> dict[str,
             for _ in range(updates):
                 learner.update(obs, action, reward)
             best[name] = min(best[name], (time.perf_counter() - t) / updates * 1e3)
-    print(f"\nTD-MPC2 update, walker sizes, batch {batch}, horizon {H}, 1 thread "
-          f"(best of {repeats} interleaved rounds of {updates}):")
+    print(
+        f"\nTD-MPC2 update, walker sizes, batch {batch}, horizon {H}, 1 thread "
+        f"(best of {repeats} interleaved rounds of {updates}):"
+    )
     for name, ms in best.items():
         print(f"  {name:12s} {ms:7.1f} ms per update")
     return best

@@ -29,8 +29,9 @@ def bhattacharyya(p: np.ndarray, q: np.ndarray) -> float:
     return float(np.sqrt(p * q).sum())
 
 
-def collect(scene: Scene, controllers: list[str], steps: int, seed: int,
-            progress: bool = True) -> tuple[TrajectoryDensity, dict[str, dict]]:
+def collect(
+    scene: Scene, controllers: list[str], steps: int, seed: int, progress: bool = True
+) -> tuple[TrajectoryDensity, dict[str, dict]]:
     """Run each controller `steps` agent steps on the scene's schedule; bin every step."""
     for c in controllers:  # before any run: refused at once, not after No Adaptation's
         parse_condition(c)
@@ -84,8 +85,14 @@ def plot(density: TrajectoryDensity, summary: dict, path: Path, title: str) -> N
     vmax = max(float(density.normalised(c).max()) for c in conds)
     for ax, cond in zip(axes[0], conds, strict=True):
         s = summary["conditions"][cond]
-        ax.imshow(np.sqrt(density.normalised(cond)), extent=(x0, x1, y0, y1), aspect="auto",
-                  cmap="magma", vmin=0.0, vmax=np.sqrt(vmax))
+        ax.imshow(
+            np.sqrt(density.normalised(cond)),
+            extent=(x0, x1, y0, y1),
+            aspect="auto",
+            cmap="magma",
+            vmin=0.0,
+            vmax=np.sqrt(vmax),
+        )
         label = f"{cond}\n{s['steps']} steps"
         if cond != "unperturbed":
             label += f", overlap {s['bhattacharyya_vs_unperturbed']:.2f}"
@@ -98,12 +105,13 @@ def plot(density: TrajectoryDensity, summary: dict, path: Path, title: str) -> N
     plt.close(fig)
 
 
-def run_density(scene: Scene, controllers: list[str], steps: int, seed: int,
-                out_dir: Path) -> dict:
+def run_density(scene: Scene, controllers: list[str], steps: int, seed: int, out_dir: Path) -> dict:
     density, runs = collect(scene, controllers, steps, seed)
     if "unperturbed" not in density.counts or len(density.counts) < 2:
-        raise ValueError(f"scene {scene.name!r}: {steps} steps held no OFF or no ON period of the "
-                         "perturbation; raise --steps or use a scene with a step schedule")
+        raise ValueError(
+            f"scene {scene.name!r}: {steps} steps held no OFF or no ON period of the "
+            "perturbation; raise --steps or use a scene with a step schedule"
+        )
     summary = {"scene": scene.name, "seed": seed, **summarise(density, runs)}
     out_dir.mkdir(parents=True, exist_ok=True)
     png = out_dir / f"{scene.name}-density.png"
@@ -111,8 +119,10 @@ def run_density(scene: Scene, controllers: list[str], steps: int, seed: int,
     (out_dir / f"{scene.name}-density.json").write_text(json.dumps(summary, indent=2))
     print(f"\n{scene.name}: trajectory density, axes {summary['axes'][0]} x {summary['axes'][1]}")
     for cond, s in summary["conditions"].items():
-        print(f"  {cond:24s} {s['steps']:7d} steps   overlap with unperturbed "
-              f"{s['bhattacharyya_vs_unperturbed']:.3f}   outside its support "
-              f"{s['share_outside_unperturbed_support']:.3f}")
+        print(
+            f"  {cond:24s} {s['steps']:7d} steps   overlap with unperturbed "
+            f"{s['bhattacharyya_vs_unperturbed']:.3f}   outside its support "
+            f"{s['share_outside_unperturbed_support']:.3f}"
+        )
     print(f"figure: {png}")
     return summary

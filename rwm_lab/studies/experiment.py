@@ -35,8 +35,9 @@ class Trace:
         rows: list[tuple] = []
 
         def sink(r: StepRecord) -> None:
-            rows.append((r.reward, r.latent_error, float(np.linalg.norm(r.ac)),
-                         r.perturbation_on, r.cycle))
+            rows.append(
+                (r.reward, r.latent_error, float(np.linalg.norm(r.ac)), r.perturbation_on, r.cycle)
+            )
 
         t = time.perf_counter()
         run(session, steps, (sink, *sinks))
@@ -50,10 +51,12 @@ def cycle_means(t: Trace, k: int) -> dict[str, float]:
     on = (t.cycle == k) & t.on
     off = (t.cycle == k) & ~t.on
     return {
-        "reward_on": float(t.reward[on].mean()), "reward_off": float(t.reward[off].mean()),
+        "reward_on": float(t.reward[on].mean()),
+        "reward_off": float(t.reward[off].mean()),
         "error_on": float(np.nanmean(t.latent_error[on])),
         "error_off": float(np.nanmean(t.latent_error[off])),
-        "ac_on": float(t.ac_norm[on].mean()), "ac_off_end": float(t.ac_norm[off][-50:].mean()),
+        "ac_on": float(t.ac_norm[on].mean()),
+        "ac_off_end": float(t.ac_norm[off][-50:].mean()),
     }
 
 
@@ -79,16 +82,18 @@ def normalised_table(traces: dict[str, Trace], baseline: str = "none") -> dict[s
             "cycles": rows,
             "reward": median_ci(np.array(rew)),
             "control_error": median_ci(np.array(err)),
-            "off_reward_vs_none": float(np.mean([r["reward_off"] for r in rows]) /
-                                        np.mean([cycle_means(base, r["cycle"])["reward_off"]
-                                                 for r in rows])),
+            "off_reward_vs_none": float(
+                np.mean([r["reward_off"] for r in rows])
+                / np.mean([cycle_means(base, r["cycle"])["reward_off"] for r in rows])
+            ),
             "wall_s": t.wall_s,
         }
     return out
 
 
-def half_recovery_steps(adapted: Trace, baseline: Trace, cycles: list[int],
-                        window: int = 50) -> list[float]:
+def half_recovery_steps(
+    adapted: Trace, baseline: Trace, cycles: list[int], window: int = 50
+) -> list[float]:
     """Per cycle: agent steps after ON onset until `adapted`'s smoothed reward first recovers
     half of No Adaptation's drop (baseline ON mean -> OFF mean); nan if never."""
     kernel = np.ones(window) / window

@@ -52,6 +52,7 @@ def parse_seeds(text: str) -> list[int]:
 UPRIGHT_HEAD_HEIGHT = 1.0
 """A step counts as upright while the head is above this (m), as in the walk trainer's eval."""
 
+
 def run_episode(scene: Scene, condition: str, seed: int) -> dict:
     """One Session's first episode (500 agent steps or a fall), through `run`; what it measured."""
     session = condition_session(scene, condition, seed)
@@ -73,24 +74,30 @@ def run_episode(scene: Scene, condition: str, seed: int) -> dict:
     fell = bool(last.task.get("fell", False)) or "diverged" in last.events
     n = len(rewards)
     return {
-        "seed": seed, "fell": fell, "steps": n, "fall_step": n - 1 if fell else -1,
+        "seed": seed,
+        "fell": fell,
+        "steps": n,
+        "fall_step": n - 1 if fell else -1,
         "return": float(np.sum(rewards)),
         "reward_per_step": float(np.sum(rewards)) / steps,  # a fall scores 0 for the rest
         "reward_while_up": float(np.mean(rewards)),
         "min_head_height": float(np.nanmin(heights)),
         "latent_error": float(np.nanmean(errors)),
         "latent_error_first20": float(np.nanmean(errors[:20])),
-        "latent_error_per10": [float(np.nanmean(errors[i: i + 10])) for i in range(0, 100, 10)
-                               if i < n],
-        "head_height_per10": [float(np.nanmean(heights[i: i + 10])) for i in range(0, 100, 10)
-                              if i < n],
+        "latent_error_per10": [
+            float(np.nanmean(errors[i : i + 10])) for i in range(0, 100, 10) if i < n
+        ],
+        "head_height_per10": [
+            float(np.nanmean(heights[i : i + 10])) for i in range(0, 100, 10) if i < n
+        ],
         # Over the whole episode length: after a fall, not upright and not moving.
         "upright_frac": float(np.sum(np.asarray(heights) > UPRIGHT_HEAD_HEIGHT)) / steps,
         "forward_speed": float(np.sum(vx)) / steps,  # NaN where the body has no CoM velocity
         "ac_norm_mean": float(np.mean(ac_norms)),
         "ac_norm_max": float(np.max(ac_norms)),
         "gains": [float(g) for g in session.perturbation.state(0).gains],
-        "steps_per_s": n / wall, "events": list(last.events),
+        "steps_per_s": n / wall,
+        "events": list(last.events),
     }
 
 
@@ -99,7 +106,10 @@ def summarise(episodes: list[dict]) -> dict:
     lo, hi = binomial_ci(falls, n)
     fall_steps = [e["fall_step"] for e in episodes if e["fell"]]
     return {
-        "episodes": n, "falls": falls, "fall_rate": falls / n, "fall_ci95": [lo, hi],
+        "episodes": n,
+        "falls": falls,
+        "fall_rate": falls / n,
+        "fall_ci95": [lo, hi],
         "reward_per_step": float(np.mean([e["reward_per_step"] for e in episodes])),
         "fall_step_median": float(np.median(fall_steps)) if fall_steps else None,
         "fall_steps": fall_steps,
@@ -118,28 +128,40 @@ def cmd_episodes(args) -> int:
     if args.swap:  # two actuators exchanged while the perturbation is ON
         base = base.replace("perturbation", swap=tuple(args.swap.split(",")))
     seeds = parse_seeds(args.seeds)
-    results = {"git_commit": git_commit(), "scene": base.name, "seeds": seeds,
-               "overrides": args.overrides,
-               "checkpoint": base.agent.checkpoint, "swap": args.swap, "variants": {}}
+    results = {
+        "git_commit": git_commit(),
+        "scene": base.name,
+        "seeds": seeds,
+        "overrides": args.overrides,
+        "checkpoint": base.agent.checkpoint,
+        "swap": args.swap,
+        "variants": {},
+    }
     for label in split_conditions(args.variants):
         episodes = [run_episode(base, label, s) for s in seeds]
         summary = summarise(episodes)
         results["variants"][label] = {"summary": summary, "episodes": episodes}
         lo, hi = summary["fall_ci95"]
-        print(f"{label:40s} falls {summary['falls']:2d}/{summary['episodes']} "
-              f"[{lo:.2f}, {hi:.2f}]  reward/step {summary['reward_per_step']:.3f}  "
-              f"upright {summary['upright_frac']:.3f}  v_x {summary['forward_speed']:.3f} m/s  "
-              f"median fall step {summary['fall_step_median']}  latent err "
-              f"{summary['latent_error']:.4g}  max|ac| {summary['ac_norm_max']:.2f}  "
-              f"{summary['steps_per_s']:.0f} steps/s", flush=True)
+        print(
+            f"{label:40s} falls {summary['falls']:2d}/{summary['episodes']} "
+            f"[{lo:.2f}, {hi:.2f}]  reward/step {summary['reward_per_step']:.3f}  "
+            f"upright {summary['upright_frac']:.3f}  v_x {summary['forward_speed']:.3f} m/s  "
+            f"median fall step {summary['fall_step_median']}  latent err "
+            f"{summary['latent_error']:.4g}  max|ac| {summary['ac_norm_max']:.2f}  "
+            f"{summary['steps_per_s']:.0f} steps/s",
+            flush=True,
+        )
     labels = list(results["variants"])
     for label in labels[1:]:  # paired by seed against the first variant
-        paired = paired_falls(results["variants"][labels[0]]["episodes"],
-                              results["variants"][label]["episodes"])
+        paired = paired_falls(
+            results["variants"][labels[0]]["episodes"], results["variants"][label]["episodes"]
+        )
         results["variants"][label]["paired_vs_" + labels[0]] = paired
-        print(f"{label} vs {labels[0]}: {paired['only_first_fell']} seeds only {labels[0]} fell, "
-              f"{paired['only_second_fell']} only {label}; exact sign test p = "
-              f"{paired['p_value']:.3g}")
+        print(
+            f"{label} vs {labels[0]}: {paired['only_first_fell']} seeds only {labels[0]} fell, "
+            f"{paired['only_second_fell']} only {label}; exact sign test p = "
+            f"{paired['p_value']:.3g}"
+        )
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1) + "\n")
@@ -192,12 +214,17 @@ def cmd_long(args) -> int:
         runs = [run_long(base, label, s, args.steps) for s in parse_seeds(args.seeds)]
         results["variants"][label] = runs
         tot = {k: sum(r[k] for r in runs) for k in ("falls_on", "falls_off")}
-        rew = {k: float(np.mean([r[k] for r in runs]))
-               for k in ("reward_per_step_on", "reward_per_step_off")}
+        rew = {
+            k: float(np.mean([r[k] for r in runs]))
+            for k in ("reward_per_step_on", "reward_per_step_off")
+        }
         ac = [a for r in runs for a in r["ac_norm_at_off_ends"]]
-        print(f"{label:40s} falls ON {tot['falls_on']} OFF {tot['falls_off']}  reward/step ON "
-              f"{rew['reward_per_step_on']:.3f} OFF {rew['reward_per_step_off']:.3f}  |ac| at OFF "
-              f"ends {np.round(ac, 2).tolist()}", flush=True)
+        print(
+            f"{label:40s} falls ON {tot['falls_on']} OFF {tot['falls_off']}  reward/step ON "
+            f"{rew['reward_per_step_on']:.3f} OFF {rew['reward_per_step_off']:.3f}  |ac| at OFF "
+            f"ends {np.round(ac, 2).tolist()}",
+            flush=True,
+        )
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1) + "\n")
@@ -209,8 +236,9 @@ def cmd_models(args) -> int:
     scene = load_scene(args.scene, args.overrides)
     env = build_env(scene, 12345)
     controller = compute_standing_lqr(env)
-    data = collect_rollouts(env, controller, args.steps, (0.0, 0.05, 0.1, 0.2, 0.3), (0.0, 0.9),
-                            seed=777)
+    data = collect_rollouts(
+        env, controller, args.steps, (0.0, 0.05, 0.1, 0.2, 0.3), (0.0, 0.9), seed=777
+    )
     out = {}
     for ckpt in args.checkpoints.split(","):
         model, meta = load_world_model(ckpt)
@@ -233,13 +261,17 @@ def cmd_models(args) -> int:
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m rwm_lab.studies.humanoid",
-                                description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m rwm_lab.studies.humanoid", description=__doc__.split("\n\n")[0]
+    )
     sub = p.add_subparsers(dest="command", required=True)
     e = sub.add_parser("episodes", help="falls and reward per controller variant")
-    e.add_argument("--variants", default="none,rwm,jacobian",
-                   help=f"comma-separated conditions: {', '.join(CONDITIONS)} (optionally "
-                   "name[key=value;...])")
+    e.add_argument(
+        "--variants",
+        default="none,rwm,jacobian",
+        help=f"comma-separated conditions: {', '.join(CONDITIONS)} (optionally "
+        "name[key=value;...])",
+    )
     e.add_argument("--swap", default="", help="two actuator names exchanged while ON")
     g = sub.add_parser("long", help="one long Session per seed over the ON/OFF schedule")
     g.add_argument("--variants", default="none,rwm,jacobian", help="as for `episodes`")
@@ -249,8 +281,13 @@ def parser() -> argparse.ArgumentParser:
     m.add_argument("--steps", type=int, default=10_000, help="agent steps of held-out rollouts")
     for q in (e, g, m):
         q.add_argument("--scene", default="humanoid-stand", help="scene name or path")
-        q.add_argument("--set", dest="overrides", action="append", default=[],
-                       help="scene override section.key=value (repeatable)")
+        q.add_argument(
+            "--set",
+            dest="overrides",
+            action="append",
+            default=[],
+            help="scene override section.key=value (repeatable)",
+        )
         q.add_argument("--seeds", default="0-19", help="e.g. 0-19 or 100-129")
         q.add_argument("--out", type=Path, default=None, help="JSON results file")
     for q in (e, g):

@@ -49,10 +49,14 @@ def untrained_scene(name: str, directory: Path) -> Scene:
     domain, task = UNTRAINED[name]
     path = directory / f"{name}.safetensors"
     _export_untrained(domain, task, path)
-    data = {"name": name, "description": f"{domain}-{task}, untrained network (benchmark)",
-            "env": {"kind": "dmc", "domain": domain, "task": task},
-            "agent": {"kind": "tdmpc2", "checkpoint": str(path)},
-            "controller": {"name": "rwm"}, "perturbation": {"mode": "step"}}
+    data = {
+        "name": name,
+        "description": f"{domain}-{task}, untrained network (benchmark)",
+        "env": {"kind": "dmc", "domain": domain, "task": task},
+        "agent": {"kind": "tdmpc2", "checkpoint": str(path)},
+        "controller": {"name": "rwm"},
+        "perturbation": {"mode": "step"},
+    }
     return scene_from_dict(data, directory / f"{name}.toml")
 
 
@@ -70,8 +74,12 @@ def bench_scenes(names: list[str], directory: Path) -> list[tuple[str, Scene | N
         elif scene.agent.kind == "tdmpc2":
             path = directory / f"{name}.safetensors"
             _export_untrained(scene.env.domain, scene.env.task, path)
-            out.append((f"{name} (checkpoint missing: untrained network of the same sizes)",
-                        scene.replace("agent", checkpoint=str(path))))
+            out.append(
+                (
+                    f"{name} (checkpoint missing: untrained network of the same sizes)",
+                    scene.replace("agent", checkpoint=str(path)),
+                )
+            )
         else:
             out.append((f"{name}: skipped, checkpoint {scene.agent.checkpoint} missing", None))
     return out
@@ -83,8 +91,11 @@ def default_scenes() -> list[str]:
     covered = set()
     for n in names:
         scene = load_scene(n)
-        runnable = (scene.agent.kind == "tdmpc2" or not scene.agent.checkpoint
-                    or scene.checkpoint_path().is_file())
+        runnable = (
+            scene.agent.kind == "tdmpc2"
+            or not scene.agent.checkpoint
+            or scene.checkpoint_path().is_file()
+        )
         if scene.env.kind == "dmc" and runnable:
             covered.add(scene.env.domain)
     return names + [n for n, (d, _) in UNTRAINED.items() if d not in covered]
@@ -95,14 +106,26 @@ class RawClient:
 
     def __init__(self, port: int):
         self.ws = websockets.sync.client.connect(
-            f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
-            max_size=None, open_timeout=10)
+            f"ws://127.0.0.1:{port}",
+            subprotocols=[f"viser-v{viser.__version__}"],
+            max_size=None,
+            open_timeout=10,
+        )
         self.times: list[float] = []
         # A browser announces its camera first; only then does viser count it as a client.
-        self._send(_messages.ViewerCameraMessage(
-            wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, -1.0, 1.0), fov=1.0, near=0.01, far=100.0,
-            image_height=720, image_width=1280, look_at=(0.0, 0.0, 0.0),
-            up_direction=(0.0, 0.0, 1.0)))
+        self._send(
+            _messages.ViewerCameraMessage(
+                wxyz=(1.0, 0.0, 0.0, 0.0),
+                position=(0.0, -1.0, 1.0),
+                fov=1.0,
+                near=0.01,
+                far=100.0,
+                image_height=720,
+                image_width=1280,
+                look_at=(0.0, 0.0, 0.0),
+                up_direction=(0.0, 0.0, 1.0),
+            )
+        )
         self._thread = threading.Thread(target=self._recv, daemon=True)
         self._thread.start()
 
@@ -195,8 +218,15 @@ def bench_scene(scene: Scene, seconds: float, repeats: int) -> dict:
         for c in clients:
             c.close()
         app.stop()
-    return {"scene": scene.name, "one": one, "three": three, "max": fast,
-            "applied_ms": applied, "stepped_ms": stepped, "control_dt": app.session.env.control_dt}
+    return {
+        "scene": scene.name,
+        "one": one,
+        "three": three,
+        "max": fast,
+        "applied_ms": applied,
+        "stepped_ms": stepped,
+        "control_dt": app.session.env.control_dt,
+    }
 
 
 def _report(r: dict) -> str:
@@ -204,14 +234,20 @@ def _report(r: dict) -> str:
     lat, st = r["applied_ms"], r["stepped_ms"]
     lines = [f"{r['scene']} (agent step {r['control_dt'] * 1e3:.0f} ms of sim time, RWM on)"]
     for label, m in (("1 client ", one), ("3 clients", three)):
-        lines.append(f"  {label}: frame {m['frame_ms_median']:.2f} ms (p90 {m['frame_ms_p90']:.2f}), "
-                     f"{m['fps_sent']:.1f} fps sent, delivered {_fmt(m['fps_delivered'])}, "
-                     f"sim {m['sim_speed']:.2f}x")
-    lines.append(f"  max speed: {fast['sim_speed']:.2f}x real time at {fast['fps_sent']:.1f} fps "
-                 f"(frame {fast['frame_ms_median']:.2f} ms)")
-    lines.append(f"  RWM toggle -> applied: median {statistics.median(lat):.1f} ms, max "
-                 f"{max(lat):.1f} ms; -> first step with it: median {statistics.median(st):.1f} "
-                 f"ms, max {max(st):.1f} ms ({len(lat)} toggles)")
+        lines.append(
+            f"  {label}: frame {m['frame_ms_median']:.2f} ms (p90 {m['frame_ms_p90']:.2f}), "
+            f"{m['fps_sent']:.1f} fps sent, delivered {_fmt(m['fps_delivered'])}, "
+            f"sim {m['sim_speed']:.2f}x"
+        )
+    lines.append(
+        f"  max speed: {fast['sim_speed']:.2f}x real time at {fast['fps_sent']:.1f} fps "
+        f"(frame {fast['frame_ms_median']:.2f} ms)"
+    )
+    lines.append(
+        f"  RWM toggle -> applied: median {statistics.median(lat):.1f} ms, max "
+        f"{max(lat):.1f} ms; -> first step with it: median {statistics.median(st):.1f} "
+        f"ms, max {max(st):.1f} ms ({len(lat)} toggles)"
+    )
     return "\n".join(lines)
 
 
@@ -221,11 +257,17 @@ def _fmt(rates: list[float]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     configure_process()
-    p = argparse.ArgumentParser(prog="python -m rwm_lab.studies.panel_bench", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenes", default=None,
-                   help="comma-separated scenes (default: every scene file, plus "
-                   "walker-untrained / humanoid-untrained where no scene file covers them)")
+    p = argparse.ArgumentParser(
+        prog="python -m rwm_lab.studies.panel_bench",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--scenes",
+        default=None,
+        help="comma-separated scenes (default: every scene file, plus "
+        "walker-untrained / humanoid-untrained where no scene file covers them)",
+    )
     p.add_argument("--seconds", type=float, default=4.0, help="seconds per measurement")
     p.add_argument("--repeats", type=int, default=10, help="RWM toggles for the latency")
     args = p.parse_args(argv)

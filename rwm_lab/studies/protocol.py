@@ -20,8 +20,9 @@ from rwm_lab.sinks.progress import ProgressBar
 from rwm_lab.studies.experiment import Trace, half_recovery_steps, normalised_table
 
 
-def unperturbed_check(scene: Scene, conditions: list[str], seed: int, steps: int,
-                      out_dir: Path) -> dict[str, float]:
+def unperturbed_check(
+    scene: Scene, conditions: list[str], seed: int, steps: int, out_dir: Path
+) -> dict[str, float]:
     """Mean reward per agent step with the perturbation off, per condition, and its ratio to
     No Adaptation's: does adapting cost anything when nothing is perturbed?"""
     off = scene.replace("perturbation", mode="off")
@@ -31,10 +32,12 @@ def unperturbed_check(scene: Scene, conditions: list[str], seed: int, steps: int
             continue  # would keep training: not a fixed policy to compare
         trace = Trace.collect(condition_session(off, cond, seed), steps)
         means[cond] = float(trace.reward.mean())
-    result = {c: {"reward_per_step": m, "ratio_to_none": m / means["none"]}
-              for c, m in means.items()}
-    (out_dir / f"{scene.name}-unperturbed.json").write_text(json.dumps(
-        {"seed": seed, "steps": steps, "conditions": result}, indent=2))
+    result = {
+        c: {"reward_per_step": m, "ratio_to_none": m / means["none"]} for c, m in means.items()
+    }
+    (out_dir / f"{scene.name}-unperturbed.json").write_text(
+        json.dumps({"seed": seed, "steps": steps, "conditions": result}, indent=2)
+    )
     print(f"\nperturbation off, seed {seed}, {steps} agent steps: reward per step (ratio to none)")
     for c, r in result.items():
         print(f"  {c:14s} {r['reward_per_step']:.4f} ({r['ratio_to_none']:.4f})")
@@ -49,8 +52,9 @@ def trace_digest(scene: Scene, condition: str, seed: int, steps: int) -> str:
         parts["controller"] = dataclasses.asdict(scene.controller)
         fields = parse_condition(condition)[0].fields
         if fields:  # the condition's own settings (the same digest as before for plain names)
-            parts["condition_fields"] = {k: list(v) if isinstance(v, tuple) else v
-                                         for k, v in sorted(fields.items())}
+            parts["condition_fields"] = {
+                k: list(v) if isinstance(v, tuple) else v for k, v in sorted(fields.items())
+            }
     parts["run"] = [condition, seed, steps]
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
 
@@ -82,8 +86,9 @@ def pooled_table(per_seed: dict[int, dict[str, Trace]]) -> dict[str, dict]:
             p["cycles"] += [{"seed": seed, **row} for row in res["cycles"]]
             p["off_ratio"].append(res["off_reward_vs_none"])
             if name != "none":
-                p["recovery"] += half_recovery_steps(traces[name], traces["none"],
-                                                     [r["cycle"] for r in res["cycles"]])
+                p["recovery"] += half_recovery_steps(
+                    traces[name], traces["none"], [r["cycle"] for r in res["cycles"]]
+                )
     for name, p in pooled.items():
         rew = np.array([r["norm_reward_on"] for r in p["cycles"]])
         err = np.array([r["norm_error_on"] for r in p["cycles"]])
@@ -91,14 +96,23 @@ def pooled_table(per_seed: dict[int, dict[str, Trace]]) -> dict[str, dict]:
         p["control_error"] = median_ci(err)
         p["off_reward_vs_none"] = float(np.mean(p.pop("off_ratio")))
         rec = np.array(p.pop("recovery"), dtype=float)
-        p["half_recovery_steps_median"] = float(np.nanmedian(rec)) if np.isfinite(rec).any() else None
+        p["half_recovery_steps_median"] = (
+            float(np.nanmedian(rec)) if np.isfinite(rec).any() else None
+        )
         p["half_recovery_never"] = int(np.isnan(rec).sum())
         p["ac_off_end"] = [r["ac_off_end"] for r in p["cycles"]]
     return pooled
 
 
-def run_step_protocol(scene: Scene, conditions: list[str], seeds: list[int], steps: int,
-                      out_dir: Path, reuse: str = "no", unperturbed_steps: int = 0) -> int:
+def run_step_protocol(
+    scene: Scene,
+    conditions: list[str],
+    seeds: list[int],
+    steps: int,
+    out_dir: Path,
+    reuse: str = "no",
+    unperturbed_steps: int = 0,
+) -> int:
     """Run every (seed, condition) and report; `reuse`: "no" (run all), "yes" (load traces
     already in out_dir, run the rest) or "only" (load what exists, skip what is missing:
     pools runs made by several processes)."""
@@ -129,21 +143,33 @@ def run_step_protocol(scene: Scene, conditions: list[str], seeds: list[int], ste
         return _report_drift(scene, per_seed, seeds, steps, out_dir)
     table = pooled_table(per_seed)
     path = out_dir / f"{scene.name}-protocol.json"
-    path.write_text(json.dumps({"scene": scene.name, "seeds": seeds, "steps": steps,
-                                "conditions": table}, indent=2))
-    print(f"\n{scene.name}: {len(table['none']['cycles'])} cycles over seeds {seeds}; "
-          "normalised ON medians [95% CI] (n = cycles per condition)")
-    print(f"{'condition (n)':14s} {'reward':>24s} {'control error':>24s} {'OFF/none':>9s} "
-          f"{'half-rec.':>9s} {'s/1k steps':>10s}")
+    path.write_text(
+        json.dumps(
+            {"scene": scene.name, "seeds": seeds, "steps": steps, "conditions": table}, indent=2
+        )
+    )
+    print(
+        f"\n{scene.name}: {len(table['none']['cycles'])} cycles over seeds {seeds}; "
+        "normalised ON medians [95% CI] (n = cycles per condition)"
+    )
+    print(
+        f"{'condition (n)':14s} {'reward':>24s} {'control error':>24s} {'OFF/none':>9s} "
+        f"{'half-rec.':>9s} {'s/1k steps':>10s}"
+    )
     for name, p in table.items():
         r, e = p["reward"], p["control_error"]
         rec = p["half_recovery_steps_median"]
-        wall = np.mean([float(per_seed[s][name].wall_s) for s in seeds
-                        if name in per_seed[s]]) / steps * 1000
+        wall = (
+            np.mean([float(per_seed[s][name].wall_s) for s in seeds if name in per_seed[s]])
+            / steps
+            * 1000
+        )
         label = f"{name} ({len(p['cycles'])})"
-        print(f"{label:14s} {r[0]:8.3f} [{r[1]:6.3f},{r[2]:6.3f}] {e[0]:8.3f} [{e[1]:6.3f},"
-              f"{e[2]:6.3f}] {p['off_reward_vs_none']:9.3f} "
-              f"{'-' if rec is None else f'{rec:.0f}':>9s} {wall:10.1f}")
+        print(
+            f"{label:14s} {r[0]:8.3f} [{r[1]:6.3f},{r[2]:6.3f}] {e[0]:8.3f} [{e[1]:6.3f},"
+            f"{e[2]:6.3f}] {p['off_reward_vs_none']:9.3f} "
+            f"{'-' if rec is None else f'{rec:.0f}':>9s} {wall:10.1f}"
+        )
     plot_protocol(table, per_seed[seeds[0]], out_dir / f"{scene.name}-protocol.png", scene.name)
     print(f"summary: {path}")
     return 0
@@ -157,14 +183,17 @@ def plot_protocol(table: dict, traces: dict[str, Trace], path: Path, title: str)
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4), gridspec_kw={"width_ratios": [1, 1, 2.2]})
     names = list(table)
-    for ax, key, label in ((axes[0], "norm_reward_on", "normalised ON reward"),
-                           (axes[1], "norm_error_on", "normalised ON control error")):
+    for ax, key, label in (
+        (axes[0], "norm_reward_on", "normalised ON reward"),
+        (axes[1], "norm_error_on", "normalised ON control error"),
+    ):
         for i, name in enumerate(names):
             vals = [r[key] for r in table[name]["cycles"]]
             ax.scatter(np.full(len(vals), i) + np.linspace(-0.15, 0.15, len(vals)), vals, s=12)
             med = table[name]["reward" if key == "norm_reward_on" else "control_error"]
-            ax.errorbar(i, med[0], yerr=[[med[0] - med[1]], [med[2] - med[0]]], fmt="k_",
-                        capsize=6, ms=20)
+            ax.errorbar(
+                i, med[0], yerr=[[med[0] - med[1]], [med[2] - med[0]]], fmt="k_", capsize=6, ms=20
+            )
         ax.set_xticks(range(len(names)), names, rotation=30)
         ax.axhline(0, color="grey", lw=0.5)
         ax.axhline(1, color="grey", lw=0.5, ls="--")
@@ -189,8 +218,9 @@ def plot_protocol(table: dict, traces: dict[str, Trace], path: Path, title: str)
     plt.close(fig)
 
 
-def _report_drift(scene: Scene, per_seed: dict[int, dict[str, Trace]], seeds: list[int],
-                  steps: int, out_dir: Path) -> int:
+def _report_drift(
+    scene: Scene, per_seed: dict[int, dict[str, Trace]], seeds: list[int], steps: int, out_dir: Path
+) -> int:
     """Slow (drifting) perturbations have no OFF periods: report per-episode returns (500
     agent steps) and control error, medians over episodes of all seeds with 95% intervals."""
     from rwm_lab.core.metrics import median_ci
@@ -204,18 +234,28 @@ def _report_drift(scene: Scene, per_seed: dict[int, dict[str, Trace]], seeds: li
             n = len(t.reward) // block
             rets += list(t.reward[: n * block].reshape(n, block).sum(1))
             errs += list(np.nanmean(t.latent_error[: n * block].reshape(n, block), axis=1))
-        table[name] = {"episode_return": median_ci(np.array(rets)),
-                       "control_error": median_ci(np.array(errs)), "episodes": len(rets),
-                       "returns": rets}
+        table[name] = {
+            "episode_return": median_ci(np.array(rets)),
+            "control_error": median_ci(np.array(errs)),
+            "episodes": len(rets),
+            "returns": rets,
+        }
     path = out_dir / f"{scene.name}-protocol.json"
-    path.write_text(json.dumps({"scene": scene.name, "seeds": seeds, "steps": steps,
-                                "conditions": table}, indent=2))
-    print(f"\n{scene.name}: drifting gains; medians over {table['none']['episodes']} episodes "
-          "[95% CI]")
+    path.write_text(
+        json.dumps(
+            {"scene": scene.name, "seeds": seeds, "steps": steps, "conditions": table}, indent=2
+        )
+    )
+    print(
+        f"\n{scene.name}: drifting gains; medians over {table['none']['episodes']} episodes "
+        "[95% CI]"
+    )
     print(f"{'condition':14s} {'episode return':>28s} {'control error':>28s}")
     for name, p in table.items():
         r, e = p["episode_return"], p["control_error"]
-        print(f"{name:14s} {r[0]:10.1f} [{r[1]:7.1f},{r[2]:7.1f}] {e[0]:10.4f} [{e[1]:7.4f},"
-              f"{e[2]:7.4f}]")
+        print(
+            f"{name:14s} {r[0]:10.1f} [{r[1]:7.1f},{r[2]:7.1f}] {e[0]:10.4f} [{e[1]:7.4f},"
+            f"{e[2]:7.4f}]"
+        )
     print(f"summary: {path}")
     return 0

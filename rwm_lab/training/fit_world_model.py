@@ -45,8 +45,13 @@ from rwm_lab.core.world_model import soft_ce, two_hot_inv
 from rwm_lab.training.runfolder import git_commit
 
 
-def model_loss(model: nn.Module, feats: torch.Tensor, actions: torch.Tensor,
-               rewards: torch.Tensor, cfg: FitConfig) -> tuple[torch.Tensor, dict]:
+def model_loss(
+    model: nn.Module,
+    feats: torch.Tensor,
+    actions: torch.Tensor,
+    rewards: torch.Tensor,
+    cfg: FitConfig,
+) -> tuple[torch.Tensor, dict]:
     """Loss on (H+1, B, F) features, (H, B, A) actions, (H, B, 1) rewards; returns metrics."""
     H = actions.shape[0]
     if model.kind == "state":
@@ -64,11 +69,13 @@ def model_loss(model: nn.Module, feats: torch.Tensor, actions: torch.Tensor,
     if model.kind == "state":
         return consistency, {"consistency_loss": float(consistency.detach())}
     rho = (cfg.rho ** torch.arange(H, dtype=torch.float32)).view(H, 1, 1)
-    reward_loss = (soft_ce(model.reward(torch.stack(zs[:-1]), actions), rewards) * rho)
+    reward_loss = soft_ce(model.reward(torch.stack(zs[:-1]), actions), rewards) * rho
     reward_loss = reward_loss.mean(dim=(1, 2)).sum() / H
     total = cfg.consistency_coef * consistency + cfg.reward_coef * reward_loss
-    return total, {"consistency_loss": float(consistency.detach()),
-                   "reward_loss": float(reward_loss.detach())}
+    return total, {
+        "consistency_loss": float(consistency.detach()),
+        "reward_loss": float(reward_loss.detach()),
+    }
 
 
 # ---- data ---------------------------------------------------------------------------------
@@ -103,14 +110,28 @@ class Rollouts:
         a_off = np.concatenate([[0], np.cumsum(self.lengths)])
 
         def pick(x: np.ndarray, off: np.ndarray, extra: int) -> np.ndarray:
-            return np.concatenate([x[off[e]: off[e] + self.lengths[e] + extra] for e in episodes])
+            return np.concatenate([x[off[e] : off[e] + self.lengths[e] + extra] for e in episodes])
 
-        return Rollouts(pick(self.features, f_off, 1), pick(self.actions, a_off, 0),
-                        pick(self.rewards, a_off, 0), self.lengths[episodes], self.fell[episodes])
+        return Rollouts(
+            pick(self.features, f_off, 1),
+            pick(self.actions, a_off, 0),
+            pick(self.rewards, a_off, 0),
+            self.lengths[episodes],
+            self.fell[episodes],
+        )
 
 
-def collect_rollouts(env, controller, steps: int, noise_levels, noise_corr, seed: int,
-                     episode_steps: int = 0, progress=None, policy=None) -> Rollouts:
+def collect_rollouts(
+    env,
+    controller,
+    steps: int,
+    noise_levels,
+    noise_corr,
+    seed: int,
+    episode_steps: int = 0,
+    progress=None,
+    policy=None,
+) -> Rollouts:
     """Base-policy episodes from standing initial states with AR(1) Gaussian action noise; the
     episodes cycle through noise_levels x noise_corr. No perturbation.
 
@@ -146,10 +167,13 @@ def collect_rollouts(env, controller, steps: int, noise_levels, noise_corr, seed
         lengths.append(len(ep_a))
         fell.append(bool(getattr(env, "fell", False)))
         episode += 1
-    return Rollouts(np.concatenate(feats).astype(np.float32),
-                    np.concatenate(acts).astype(np.float32),
-                    np.concatenate(rews).astype(np.float32), np.asarray(lengths),
-                    np.asarray(fell))
+    return Rollouts(
+        np.concatenate(feats).astype(np.float32),
+        np.concatenate(acts).astype(np.float32),
+        np.concatenate(rews).astype(np.float32),
+        np.asarray(lengths),
+        np.asarray(fell),
+    )
 
 
 def split(data: Rollouts, val_fraction: float, seed: int) -> tuple[Rollouts, Rollouts]:
@@ -163,8 +187,11 @@ def split(data: Rollouts, val_fraction: float, seed: int) -> tuple[Rollouts, Rol
 def _batch(data: Rollouts, f_idx, a_idx, horizon: int):
     steps_f = f_idx[None, :] + np.arange(horizon + 1)[:, None]
     steps_a = a_idx[None, :] + np.arange(horizon)[:, None]
-    return (torch.from_numpy(data.features[steps_f]), torch.from_numpy(data.actions[steps_a]),
-            torch.from_numpy(data.rewards[steps_a])[..., None])
+    return (
+        torch.from_numpy(data.features[steps_f]),
+        torch.from_numpy(data.actions[steps_a]),
+        torch.from_numpy(data.rewards[steps_a])[..., None],
+    )
 
 
 # ---- fitting and validation -----------------------------------------------------------------
@@ -179,8 +206,10 @@ def fit(model: nn.Module, train: Rollouts, cfg: FitConfig, progress=None) -> lis
         model.std.copy_(std.clamp(min=1e-2 * float(std.max())))
     groups = [{"params": model._dynamics.parameters()}]
     if model.kind == "learned":
-        groups += [{"params": model._encoder.parameters(), "lr": cfg.lr * cfg.enc_lr_scale},
-                   {"params": model._reward.parameters()}]
+        groups += [
+            {"params": model._encoder.parameters(), "lr": cfg.lr * cfg.enc_lr_scale},
+            {"params": model._reward.parameters()},
+        ]
     opt = torch.optim.Adam(groups, lr=cfg.lr)
     f_idx, a_idx = train.starts(cfg.horizon)
     updates = max(1, int(cfg.epochs * len(f_idx) / cfg.batch_size))
@@ -190,8 +219,9 @@ def fit(model: nn.Module, train: Rollouts, cfg: FitConfig, progress=None) -> lis
     model.train()
     for i in range(updates):
         pick = rng.integers(0, len(f_idx), cfg.batch_size)
-        loss, metrics = model_loss(model, *_batch(train, f_idx[pick], a_idx[pick], cfg.horizon),
-                                   cfg)
+        loss, metrics = model_loss(
+            model, *_batch(train, f_idx[pick], a_idx[pick], cfg.horizon), cfg
+        )
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -205,22 +235,28 @@ def fit(model: nn.Module, train: Rollouts, cfg: FitConfig, progress=None) -> lis
     return history
 
 
-def whiten_actions(model: StateWorldModel, train: Rollouts, cfg: FitConfig,
-                   samples: int = 2000) -> list[float]:
+def whiten_actions(
+    model: StateWorldModel, train: Rollouts, cfg: FitConfig, samples: int = 2000
+) -> list[float]:
     """`set_action_whitening` on training transitions (all episodes: on humanoid-stand's dev
     seeds this beat whitening on the standing episodes only, 4 vs 8 falls in 20); the singular
     values of dF/da before it."""
     f_idx, a_idx = train.starts(1)
-    pick = np.random.default_rng([cfg.seed, 43]).choice(len(a_idx), min(samples, len(a_idx)),
-                                                        replace=False)
-    eig = model.set_action_whitening(torch.from_numpy(train.features[f_idx[pick]]),
-                                     torch.from_numpy(train.actions[a_idx[pick]]), cfg.whiten)
+    pick = np.random.default_rng([cfg.seed, 43]).choice(
+        len(a_idx), min(samples, len(a_idx)), replace=False
+    )
+    eig = model.set_action_whitening(
+        torch.from_numpy(train.features[f_idx[pick]]),
+        torch.from_numpy(train.actions[a_idx[pick]]),
+        cfg.whiten,
+    )
     return [float(x) for x in eig[: model.action_dim].clamp(min=0).sqrt()]
 
 
 @torch.no_grad()
-def validate(model: nn.Module, data: Rollouts, horizon: int, max_samples: int = 20_000,
-             seed: int = 0) -> dict:
+def validate(
+    model: nn.Module, data: Rollouts, horizon: int, max_samples: int = 20_000, seed: int = 0
+) -> dict:
     """k-step latent prediction errors (k = 1..horizon), F rolled open-loop with the recorded
     actions: `mse_k` = mean over dimensions of (zhat_{t+k} - z_{t+k})^2 and `nmse_k` = that over
     the persistence baseline's (z_t - z_{t+k})^2, which makes the two latents comparable."""
@@ -270,37 +306,75 @@ def parser() -> argparse.ArgumentParser:
         description="Fit RWM's encoder and latent dynamics to rollouts of the scene's base policy "
         "(LQR stand controller, or a SAC policy on the state-observation humanoid) with Gaussian "
         "exploration noise, no perturbation, standing initial states. Writes weights "
-        "(safetensors) and a manifest (.json) beside them.")
-    p.add_argument("scene", metavar="SCENE",
-                   help="scene name or .toml path (agent kind lqr or sac, state observations)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scene value, e.g. --set agent.checkpoint=runs/x.safetensors "
-                   "(repeatable; validated like the scene file)")
-    p.add_argument("--steps", type=int, default=d.steps,
-                   help=f"agent steps of rollouts (default {d.steps})")
-    p.add_argument("--epochs", type=float, default=d.epochs,
-                   help=f"passes over the training transitions (default {d.epochs:g})")
-    p.add_argument("--latent", choices=LATENTS, default=d.latent,
-                   help="state: z = normalised state features, MLP dynamics; learned: "
-                   "TD-MPC2-style SimNorm encoder + latent dynamics + reward head "
-                   f"(default {d.latent})")
-    p.add_argument("--out", type=Path, default=None,
-                   help="weights path (default: the scene's agent.checkpoint for lqr, "
-                   "agent.world_model for sac); the manifest goes to the same path with .json")
+        "(safetensors) and a manifest (.json) beside them.",
+    )
+    p.add_argument(
+        "scene",
+        metavar="SCENE",
+        help="scene name or .toml path (agent kind lqr or sac, state observations)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scene value, e.g. --set agent.checkpoint=runs/x.safetensors "
+        "(repeatable; validated like the scene file)",
+    )
+    p.add_argument(
+        "--steps", type=int, default=d.steps, help=f"agent steps of rollouts (default {d.steps})"
+    )
+    p.add_argument(
+        "--epochs",
+        type=float,
+        default=d.epochs,
+        help=f"passes over the training transitions (default {d.epochs:g})",
+    )
+    p.add_argument(
+        "--latent",
+        choices=LATENTS,
+        default=d.latent,
+        help="state: z = normalised state features, MLP dynamics; learned: "
+        "TD-MPC2-style SimNorm encoder + latent dynamics + reward head "
+        f"(default {d.latent})",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="weights path (default: the scene's agent.checkpoint for lqr, "
+        "agent.world_model for sac); the manifest goes to the same path with .json",
+    )
     p.add_argument("--seed", type=int, default=d.seed, help=f"seed (default {d.seed})")
-    p.add_argument("--noise-levels", default=",".join(f"{x:g}" for x in d.noise_levels),
-                   help="comma-separated std of the action noise, one per episode in turn")
-    p.add_argument("--noise-corr", default=",".join(f"{x:g}" for x in d.noise_corr),
-                   help="comma-separated per-step correlations of the noise (AR(1)); episodes "
-                   "cycle through noise levels x correlations")
-    p.add_argument("--episode-steps", type=int, default=d.episode_steps,
-                   help="agent steps per rollout episode at most (default: the task's 500)")
+    p.add_argument(
+        "--noise-levels",
+        default=",".join(f"{x:g}" for x in d.noise_levels),
+        help="comma-separated std of the action noise, one per episode in turn",
+    )
+    p.add_argument(
+        "--noise-corr",
+        default=",".join(f"{x:g}" for x in d.noise_corr),
+        help="comma-separated per-step correlations of the noise (AR(1)); episodes "
+        "cycle through noise levels x correlations",
+    )
+    p.add_argument(
+        "--episode-steps",
+        type=int,
+        default=d.episode_steps,
+        help="agent steps per rollout episode at most (default: the task's 500)",
+    )
     p.add_argument("--hidden-dim", type=int, default=d.hidden_dim, help="dynamics MLP width")
-    p.add_argument("--whiten", type=float, default=d.whiten,
-                   help="state latent: > 0 stretches the weakly actuated directions (regulariser, "
-                   f"e.g. 0.01); 0 = plain normalised state (default {d.whiten:g})")
-    p.add_argument("--latent-dim", type=int, default=d.latent_dim,
-                   help="learned latent size (multiple of 8)")
+    p.add_argument(
+        "--whiten",
+        type=float,
+        default=d.whiten,
+        help="state latent: > 0 stretches the weakly actuated directions (regulariser, "
+        f"e.g. 0.01); 0 = plain normalised state (default {d.whiten:g})",
+    )
+    p.add_argument(
+        "--latent-dim", type=int, default=d.latent_dim, help="learned latent size (multiple of 8)"
+    )
     p.add_argument("--horizon", type=int, default=d.horizon, help="H of the rollout loss")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="subsequences per update")
     p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
@@ -323,22 +397,36 @@ def cli(argv: list[str] | None = None) -> int:
         scene = load_scene(args.scene, args.overrides)
         levels = tuple(float(x) for x in args.noise_levels.split(","))
         corr = tuple(float(x) for x in args.noise_corr.split(","))
-        cfg = FitConfig(latent=args.latent, steps=args.steps, epochs=args.epochs,
-                        noise_levels=levels, noise_corr=corr, episode_steps=args.episode_steps,
-                        whiten=args.whiten, hidden_dim=args.hidden_dim,
-                        latent_dim=args.latent_dim, horizon=args.horizon,
-                        batch_size=args.batch_size, lr=args.lr, seed=args.seed)
+        cfg = FitConfig(
+            latent=args.latent,
+            steps=args.steps,
+            epochs=args.epochs,
+            noise_levels=levels,
+            noise_corr=corr,
+            episode_steps=args.episode_steps,
+            whiten=args.whiten,
+            hidden_dim=args.hidden_dim,
+            latent_dim=args.latent_dim,
+            horizon=args.horizon,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            seed=args.seed,
+        )
     except (SceneError, ValueError) as exc:
         print(f"rwm-lab train world-model: error: {exc}", file=sys.stderr)
         return 2
     if scene.agent.kind not in ("lqr", "sac") or scene.env.obs_mode != "state":
-        print(f"rwm-lab train world-model: error: scene {scene.name!r} has agent.kind="
-              f"{scene.agent.kind!r}, env.obs_mode={scene.env.obs_mode!r}; accepted: an lqr or "
-              "sac agent on a state-observation humanoid", file=sys.stderr)
+        print(
+            f"rwm-lab train world-model: error: scene {scene.name!r} has agent.kind="
+            f"{scene.agent.kind!r}, env.obs_mode={scene.env.obs_mode!r}; accepted: an lqr or "
+            "sac agent on a state-observation humanoid",
+            file=sys.stderr,
+        )
         return 2
     wm_key = "checkpoint" if scene.agent.kind == "lqr" else "world_model"
-    out = args.out or (scene.checkpoint_path() if wm_key == "checkpoint"
-                       else scene.world_model_path())
+    out = args.out or (
+        scene.checkpoint_path() if wm_key == "checkpoint" else scene.world_model_path()
+    )
     if not args.out and not getattr(scene.agent, wm_key):
         out = PROJECT_DIR / "checkpoints" / f"{scene.name}-wm.safetensors"
     torch.manual_seed(cfg.seed)
@@ -351,12 +439,22 @@ def cli(argv: list[str] | None = None) -> int:
         print(f"rwm-lab train world-model: error: {exc}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    data = collect_rollouts(env, controller, cfg.steps, cfg.noise_levels, cfg.noise_corr,
-                            cfg.seed, cfg.episode_steps, policy=policy)
+    data = collect_rollouts(
+        env,
+        controller,
+        cfg.steps,
+        cfg.noise_levels,
+        cfg.noise_corr,
+        cfg.seed,
+        cfg.episode_steps,
+        policy=policy,
+    )
     t_collect = time.perf_counter() - t0
     train, val = split(data, 0.1, cfg.seed)
-    say(f"rollouts: {cfg.steps} agent steps, {len(data.lengths)} episodes "
-        f"({int(data.fell.sum())} falls) in {t_collect:.0f} s")
+    say(
+        f"rollouts: {cfg.steps} agent steps, {len(data.lengths)} episodes "
+        f"({int(data.fell.sum())} falls) in {t_collect:.0f} s"
+    )
     model = build_model(cfg, data.features.shape[1], data.actions.shape[1])
     t1 = time.perf_counter()
     history = fit(model, train, cfg)
@@ -365,8 +463,10 @@ def cli(argv: list[str] | None = None) -> int:
         singular_values = whiten_actions(model, train, cfg)
     t_fit = time.perf_counter() - t1
     metrics = validate(model, val, cfg.horizon)
-    say(f"fit: {history[-1]['update'] + 1} updates in {t_fit:.0f} s; validation "
-        + ", ".join(f"{k} {v:.3g}" for k, v in metrics.items()))
+    say(
+        f"fit: {history[-1]['update'] + 1} updates in {t_fit:.0f} s; validation "
+        + ", ".join(f"{k} {v:.3g}" for k, v in metrics.items())
+    )
     save_world_model(Path(out), model, cfg, controller.q_ref)
     manifest = {
         "command": ["rwm-lab", "train", "world-model", *(sys.argv[1:] if argv is None else argv)],
@@ -384,8 +484,11 @@ def cli(argv: list[str] | None = None) -> int:
         "final_losses": history[-1],
         "action_singular_values": singular_values,
         "config": dataclasses.asdict(cfg),
-        "versions": {"python": platform.python_version(), "torch": torch.__version__,
-                     "mujoco": _mujoco_version()},
+        "versions": {
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "mujoco": _mujoco_version(),
+        },
         "git_commit": git_commit(),
         **base,
     }
@@ -405,16 +508,22 @@ def _base_policy(scene, env) -> tuple:
     path = load_checked_path(scene)
     agent = HumanoidWalkAgent.load(path, env=env)
     if agent.obs_dim != env.obs_dim:
-        raise ValueError(f"SAC policy {str(path)!r} takes {agent.obs_dim} observations, the "
-                         f"scene's state has {env.obs_dim}; accepted: a --residual-lqr policy")
+        raise ValueError(
+            f"SAC policy {str(path)!r} takes {agent.obs_dim} observations, the "
+            f"scene's state has {env.obs_dim}; accepted: a --residual-lqr policy"
+        )
 
     @torch.no_grad()
     def policy(obs: np.ndarray) -> np.ndarray:
         return agent.base_action(torch.from_numpy(obs)).numpy()
 
-    return policy, {"base_policy": {"kind": "sac", "checkpoint": scene.agent.checkpoint,
-                                    "residual_scale": agent.residual.scale if agent.residual
-                                    else None}}
+    return policy, {
+        "base_policy": {
+            "kind": "sac",
+            "checkpoint": scene.agent.checkpoint,
+            "residual_scale": agent.residual.scale if agent.residual else None,
+        }
+    }
 
 
 def _mujoco_version() -> str:

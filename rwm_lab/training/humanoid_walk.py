@@ -261,7 +261,12 @@ def evaluate(learner: SAC, env: DMCEnv, episodes: int, seed: int) -> dict:
         rest = env.episode_steps - t  # after a divergence: fallen and still for the rest
         diverged.append(rest > 0)
         fall = min(fall, t)
-        up, tu, vx, vh = up + [False] * rest, tu + [False] * rest, vx + [0.0] * rest, vh + [0.0] * rest
+        up, tu, vx, vh = (
+            up + [False] * rest,
+            tu + [False] * rest,
+            vx + [0.0] * rest,
+            vh + [0.0] * rest,
+        )
         returns.append(total)
         upright.append(float(np.mean(up)))
         torso_up.append(float(np.mean(tu)))
@@ -439,7 +444,9 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
         learner.load_weights(weights)
     else:
         w = lstate["weights"]
-        layers = sorted(int(k.split(".")[2]) for k in w if k.startswith("actor.net.") and k.endswith(".weight"))
+        layers = sorted(
+            int(k.split(".")[2]) for k in w if k.startswith("actor.net.") and k.endswith(".weight")
+        )
         obs_dim = w["actor.net.0.weight"].shape[1]
         action_dim = w[f"actor.net.{layers[-1]}.weight"].shape[0] // 2  # mean and log-std
         learner = SAC(obs_dim, action_dim, SACConfig(**state["sac_config"]))
@@ -455,9 +462,14 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
     goal = ev.get("mean_upright_frac", 0) >= 0.999 and ev.get("mean_forward_speed", 0) >= 0.5
     # The actor is first updated after the random steps and the critic warm-up.
     trained = agent_steps > cfg.seed_steps + cfg.critic_warmup
-    untrained_note = "" if trained else (
-        "; the exported actor was never updated (pi0 = the LQR stand: zero residual)"
-        if cfg.residual_lqr else "; the exported actor was never updated"
+    untrained_note = (
+        ""
+        if trained
+        else (
+            "; the exported actor was never updated (pi0 = the LQR stand: zero residual)"
+            if cfg.residual_lqr
+            else "; the exported actor was never updated"
+        )
     )
     manifest = {
         "command": " ".join(state["command"]),
@@ -549,8 +561,11 @@ def plot_learning_curve(manifest: dict, path: Path) -> None:
         top.set_xlabel("training wall time (h)")
     axes[2].axhline(0.5, color="grey", ls="--", lw=1)  # the goal speed
     kind = "LQR stand + SAC residual" if manifest.get("residual_lqr") else "SAC"
-    fig.suptitle(f"humanoid-walk, {kind}, seed {manifest['seed']} (exported: {manifest['which']} "
-                 f"at {manifest['agent_steps']} agent steps)", fontsize=10)
+    fig.suptitle(
+        f"humanoid-walk, {kind}, seed {manifest['seed']} (exported: {manifest['which']} "
+        f"at {manifest['agent_steps']} agent steps)",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
