@@ -3,9 +3,9 @@
 import pytest
 import torch
 
+from rwm_lab.agents.world_models import LatentWorldModel, StateWorldModel
 from rwm_lab.core.fastmlp import FastDynamics
 from rwm_lab.core.world_model import WorldModel
-from rwm_lab.agents.world_models import LatentWorldModel, StateWorldModel
 
 
 def _autograd(model, z, a, z_next):

@@ -11,13 +11,13 @@ import torch
 
 from rwm_lab.agents import lqr
 from rwm_lab.agents.checkpoint import CheckpointError
+from rwm_lab.agents.world_models import load_world_model
 from rwm_lab.config.scene import load_scene
+from rwm_lab.core.dynamics import NumpyF
 from rwm_lab.envs import standing
 from rwm_lab.envs.dmc import DMCEnv
 from rwm_lab.sim.run import run
 from rwm_lab.sim.session import Session
-from rwm_lab.agents.world_models import load_world_model
-from rwm_lab.core.dynamics import NumpyF
 from rwm_lab.training import fit_world_model as fwm
 
 TINY = [
