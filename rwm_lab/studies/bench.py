@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 from rwm_lab.agents.tdmpc2 import TDMPC2, TDMPC2Agent, TDMPC2Config, world_model_kwargs
 from rwm_lab.config.scene import load_scene
 from rwm_lab.core.world_model import WorldModel
@@ -65,20 +67,60 @@ def steps_per_second(session: Session, steps: int) -> float:
     return steps / (time.perf_counter() - t)
 
 
+BARE = "bare dm_control loop (physics only)"
+"""The scene's dm_control task stepped directly (action repeat included, a zero action, no
+agent, no lab): the ceiling the lab's No Adaptation loop is compared with."""
+
+
+class BareDMCLoop:
+    """`suite.load(domain, task)` stepped `action_repeat` times per agent step, reset at its
+    episode ends: what a user's own loop costs before any network runs."""
+
+    def __init__(self, scene):
+        from dm_control import suite
+
+        self.env = suite.load(scene.env.domain, scene.env.task, task_kwargs={"random": 0})
+        self.repeat = scene.env.action_repeat
+        self.action = np.zeros(self.env.action_spec().shape)
+        self.env.reset()
+
+    def steps_per_second(self, steps: int) -> float:
+        env, a = self.env, self.action
+        t = time.perf_counter()
+        for _ in range(steps):
+            for _ in range(self.repeat):
+                ts = env.step(a)
+            if ts.last():
+                env.reset()
+        return steps / (time.perf_counter() - t)
+
+
 def run_bench(scenes: list[str], steps: int, repeats: int) -> dict[str, dict[str, float]]:
     results: dict[str, dict[str, float]] = {}
     for scene_name in scenes:
         table = variants(scene_name)
         sessions = {name: _session(scene_name, c) for name, c in table.items()}
-        best = {name: 0.0 for name in table}
+        measures = {name: (lambda n, s=s: steps_per_second(s, n)) for name, s in sessions.items()}
+        scene = sessions["none"].scene
+        if scene.env.kind == "dmc" and scene_name != "walker-untrained":
+            measures[BARE] = BareDMCLoop(scene).steps_per_second
+        best = dict.fromkeys(measures, 0.0)
         for _ in range(repeats):
-            for name, s in sessions.items():
+            for name, measure in measures.items():
                 n = max(steps // 20, 50) if "online" in name else steps  # ~70 ms per step
-                best[name] = max(best[name], steps_per_second(s, n))
+                best[name] = max(best[name], measure(n))
         results[scene_name] = best
         print(f"\n{scene_name}: agent steps/s (best of {repeats} interleaved rounds of {steps})")
         for name, sps in best.items():
-            print(f"  {name:32s} {sps:9.1f} steps/s   {best['none'] / sps:5.2f}x the time of none")
+            if name == BARE:
+                print(
+                    f"  {name:32s} {sps:9.1f} steps/s   none runs at "
+                    f"{best['none'] / sps:5.0%} of it"
+                )
+            else:
+                print(
+                    f"  {name:32s} {sps:9.1f} steps/s   {best['none'] / sps:5.2f}x the time of none"
+                )
     return results
 
 
