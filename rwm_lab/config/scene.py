@@ -10,6 +10,9 @@ is accepted.
 from __future__ import annotations
 
 import dataclasses
+import math
+import os
+import re
 import tomllib
 import types
 import typing
@@ -23,6 +26,37 @@ PROJECT_DIR = SCENES_DIR.parent
 
 class SceneError(ValueError):
     """A scene could not be found or did not validate."""
+
+
+SEED_MAX = 2**32 - 1
+"""Seeds are 0..2^32-1 (NumPy's and torch's seeding accept that range everywhere)."""
+NAME_RULE = "1 to 64 characters from A-Z a-z 0-9 . _ -, starting with a letter or digit"
+_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+MAX_SCENE_BYTES = 1 << 20
+"""A scene file is a small text file; anything larger is refused unread."""
+MAX_HIDDEN, MAX_LAYERS = 4096, 8
+"""Bounds of the controller network (2 x 4096 is ~17M parameters, already slow per step)."""
+MAX_STEPS = 10**9
+
+
+def check_seed(seed) -> int:
+    """`seed` if it is an integer in 0..2^32-1, else a SceneError saying so."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
+        raise SceneError(f"seed={seed!r}: accepted: an integer in [0, {SEED_MAX}] (0..2^32-1)")
+    return seed
+
+
+def check_scene_name(name: str, where: str = "name") -> str:
+    """`name` if it keeps to the safe character set (it names recording files), else SceneError."""
+    if not isinstance(name, str) or not _NAME_RE.fullmatch(name) or name in (".", ".."):
+        raise SceneError(f"{where} = {name!r}; accepted: {NAME_RULE}")
+    return name
+
+
+def safe_name(text: str) -> str:
+    """`text` reduced to the safe character set (for default names taken from file names)."""
+    cleaned = re.sub(r"[^A-Za-z0-9._-]+", "-", str(text)).strip(".-_")[:64]
+    return cleaned or "scene"
 
 
 @dataclass(frozen=True)
@@ -53,12 +87,31 @@ class EnvConfig:
     small seeded noise)."""
 
     def check(self) -> None:
-        _at_least(self, "action_repeat", 1)
-        _at_least(self, "trial_steps", 10)
-        _positive(self, "action_bound")
-        _positive(self, "target_radius")
-        _at_least(self, "episode_steps", 0)
-        _at_least(self, "fall_height", 0.0)
+        _in_range(self, "action_repeat", 1, 100)
+        _in_range(self, "trial_steps", 10, 100_000)
+        _positive(self, "action_bound", 100.0)
+        _positive(self, "target_radius", 10.0)
+        _in_range(self, "episode_steps", 0, MAX_STEPS)
+        _in_range(self, "fall_height", 0.0, 10.0)
+        if self.kind == "dmc":
+            tasks = dmc_tasks()
+            if tasks and self.domain not in {d for d, _ in tasks}:
+                raise ValueError(
+                    f"domain={self.domain!r}: accepted dm_control domains: "
+                    + ", ".join(sorted({d for d, _ in tasks}))
+                )
+            if tasks and (self.domain, self.task) not in tasks:
+                raise ValueError(
+                    f"task={self.task!r} for domain {self.domain!r}: accepted: "
+                    + ", ".join(t for d, t in tasks if d == self.domain)
+                )
+        if self.initial_state == "standing" and not (
+            self.kind == "dmc" and self.domain == "humanoid"
+        ):
+            raise ValueError(
+                "initial_state='standing' needs kind='dmc' and domain='humanoid'; "
+                f"got kind={self.kind!r}, domain={self.domain!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -81,9 +134,9 @@ class AgentConfig:
     """Point mass: agent steps of unperturbed rollouts (with exploration noise) used to fit F."""
 
     def check(self) -> None:
-        _positive(self, "kp")
-        _at_least(self, "kd", 0.0)
-        _at_least(self, "fit_steps", 200)
+        _positive(self, "kp", 1e5)
+        _in_range(self, "kd", 0.0, 1e4)
+        _in_range(self, "fit_steps", 200, 1_000_000)
         if self.kind == "sac" and not (self.checkpoint and self.world_model):
             raise ValueError(
                 f"kind='sac' needs checkpoint (the policy) and world_model; got checkpoint="
@@ -131,19 +184,34 @@ class ControllerConfig:
     accumulated Gauss-Newton steps a_c <- (1 - leak) a_c - eta (J^T J + damping ||J||^2 I)^-1 J^T e."""
     jacobian_leak: float = 0.01
     """Jacobian (integral): fraction of a_c forgotten per step, keeps it bounded."""
+    windup_gain: float = 0.1
+    """RWM: anti-windup back-calculation gain: a raw output beyond the usable correction (the
+    executed action saturates) is pulled back by the gradient of `gain / 2 |raw - clip(raw)|^2`."""
+    guard: float = 5.0
+    """Divergence guard (every controller): a raw |a_c| component beyond `guard` x the action
+    bound, or a non-finite one, restores the last good controller state (counted as a reset)."""
 
     def check(self) -> None:
-        if not self.hidden or any(h < 1 for h in self.hidden):
-            raise ValueError(f"hidden={list(self.hidden)}: accepted: a non-empty list of ints >= 1")
-        _positive(self, "lr")
-        _at_least(self, "horizon", 1)
+        if (
+            not self.hidden
+            or len(self.hidden) > MAX_LAYERS
+            or any(not 1 <= h <= MAX_HIDDEN for h in self.hidden)
+        ):
+            raise ValueError(
+                f"hidden={list(self.hidden)}: accepted: a list of 1 to {MAX_LAYERS} layer "
+                f"widths, each in [1, {MAX_HIDDEN}]"
+            )
+        _positive(self, "lr", 10.0)
+        _in_range(self, "horizon", 1, 64)
         _in_range(self, "rho", 0.0, 1.0)
-        _at_least(self, "leak", 0.0)
-        _positive(self, "init_gain")
-        _at_least(self, "update_every", 1)
+        _in_range(self, "leak", 0.0, 1000.0)
+        _positive(self, "init_gain", 10.0)
+        _in_range(self, "update_every", 1, 100_000)
         _in_range(self, "eta", 1e-6, 0.999)
         _in_range(self, "jacobian_leak", 0.0, 1.0)
-        _positive(self, "damping")
+        _at_least(self, "windup_gain", 0.0)
+        _at_least(self, "guard", 1.0)
+        _positive(self, "damping", 1000.0)
         if self.precondition != "none" and (self.horizon != 1 or self.update_every != 1):
             raise ValueError(
                 f"precondition={self.precondition!r} needs horizon = 1 and "
@@ -206,18 +274,20 @@ class PerturbationConfig:
             raise ValueError(f"gains={list(self.gains)}: accepted: factors in [0, 5]")
         _in_range(self, "gain_low", -1.0, 10.0)
         _in_range(self, "gain_high", -1.0, 10.0)
-        _at_least(self, "offset_steps", 0)
-        _at_least(self, "on_steps", 1)
-        _at_least(self, "on_steps_max", 0)
-        _at_least(self, "off_steps", 0)
-        _at_least(self, "cycles", 0)
+        _in_range(self, "offset_steps", 0, MAX_STEPS)
+        _in_range(self, "on_steps", 1, MAX_STEPS)
+        _in_range(self, "on_steps_max", 0, MAX_STEPS)
+        _in_range(self, "off_steps", 0, MAX_STEPS)
+        _in_range(self, "cycles", 0, 1_000_000)
         _in_range(self, "rotation_deg", -180.0, 180.0)
         _in_range(self, "drift_mean", -1.0, 1.0)
-        _at_least(self, "drift_sigma", 0.0)
-        _positive(self, "drift_tau_steps")
-        _at_least(self, "drift_sin_amp", 0.0)
-        _positive(self, "drift_sin_period_steps")
+        _in_range(self, "drift_sigma", 0.0, 10.0)
+        _positive(self, "drift_tau_steps", 1e9)
+        _in_range(self, "drift_sin_amp", 0.0, 10.0)
+        _positive(self, "drift_sin_period_steps", 1e9)
         _in_range(self, "gain_min", 0.0, 1.0)
+        if len(self.gains) > 64 or len(self.actuators) > 64 or len(self.swap) > 128:
+            raise ValueError("gains, actuators and swap: accepted: at most 64 actuators")
 
 
 @dataclass(frozen=True)
@@ -242,14 +312,22 @@ class RunConfig:
     """Steps the latent-pca axes are fitted on (they are binned too, once fitted)."""
 
     def check(self) -> None:
-        _at_least(self, "steps", 1)
-        if self.density_pair[0] == self.density_pair[1] or min(self.density_pair) < 0:
+        _in_range(self, "steps", 1, MAX_STEPS)
+        if not 0 <= self.seed <= SEED_MAX:
+            raise ValueError(f"seed={self.seed!r}: accepted: an integer in [0, {SEED_MAX}]")
+        if (
+            self.density_pair[0] == self.density_pair[1]
+            or min(self.density_pair) < 0
+            or max(self.density_pair) > 10_000
+        ):
             raise ValueError(
-                f"density_pair={list(self.density_pair)}: accepted: two different indices >= 0"
+                f"density_pair={list(self.density_pair)}: accepted: two different observation "
+                "indices in [0, 10000] (checked against the observation size when the session "
+                "is built)"
             )
-        _at_least(self, "density_bins", 4)
-        _at_least(self, "density_every", 1)
-        _at_least(self, "density_pca_steps", 3)
+        _in_range(self, "density_bins", 4, 1024)
+        _in_range(self, "density_every", 1, MAX_STEPS)
+        _in_range(self, "density_pca_steps", 3, 1_000_000)
         x0, x1, y0, y1 = self.density_extent
         if not (x0 < x1 and y0 < y1):
             raise ValueError(
@@ -303,9 +381,17 @@ def available_scenes() -> dict[str, Path]:
 def resolve_scene_path(scene: str | Path) -> Path:
     """A scene name or a path to a scene file -> the file, or a SceneError listing the names."""
     p = Path(scene)
+    if str(scene) == "":
+        raise SceneError(
+            "empty scene name; accepted: a scene name (see `rwm-lab scenes`) or a path"
+        )
     if p.suffix == ".toml" or p.exists():
-        if not p.is_file():
+        if p.is_dir():
+            raise SceneError(f"scene file {str(p)!r} is a directory; accepted: a .toml file")
+        if not p.exists():
             raise SceneError(f"scene file {str(p)!r} does not exist")
+        if not p.is_file():
+            raise SceneError(f"scene file {str(p)!r} is not a regular file; accepted: a .toml file")
         return p
     scenes = available_scenes()
     if str(scene) not in scenes:
@@ -319,14 +405,42 @@ def resolve_scene_path(scene: str | Path) -> Path:
 def load_scene(scene: str | Path, overrides: typing.Sequence[str] = ()) -> Scene:
     """Load and validate a scene by name or path; `overrides` are "section.key=value" strings."""
     path = resolve_scene_path(scene)
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise SceneError(f"{path}: not valid TOML: {exc}") from None
+    data = _read_scene_file(path)
     for item in overrides:
         section, key, value = _parse_override(item, path)
         data.setdefault(section, {})[key] = value
     return scene_from_dict(data, path)
+
+
+def _read_scene_file(path: Path) -> dict:
+    """The parsed scene file, or a SceneError saying what the file is instead."""
+    try:
+        size = path.stat().st_size
+        if size > MAX_SCENE_BYTES:
+            raise SceneError(
+                f"{path}: {size} bytes; accepted: a scene file of at most {MAX_SCENE_BYTES} bytes"
+            )
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise SceneError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    if b"\0" in raw:
+        raise SceneError(f"{path}: is a binary file, not a TOML scene file")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise SceneError(
+            f"{path}: is not UTF-8 text (a binary file?); accepted: a TOML file"
+        ) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(f"{path}: not valid TOML: {exc}") from None
+    if not data:
+        raise SceneError(
+            f"{path}: is empty; accepted: a TOML file with the sections "
+            f"{', '.join(f'[{k}]' for k in SECTIONS)} (see scenes/)"
+        )
+    return data
 
 
 def scene_from_dict(data: dict, path: Path) -> Scene:
@@ -341,10 +455,17 @@ def scene_from_dict(data: dict, path: Path) -> Scene:
         if not isinstance(table, dict):
             raise SceneError(f"{path}: [{section}] must be a table, got {table!r}")
         sections[section] = _build(cls, table, section, path)
-    name = data.get("name", path.stem)
+    try:
+        _check_kinds(sections["env"], sections["agent"])
+    except ValueError as exc:
+        raise SceneError(f"{path}: {exc}") from None
+    name = data.get("name", safe_name(path.stem))
     description = data.get("description", "")
     if not isinstance(name, str) or not isinstance(description, str):
         raise SceneError(f"{path}: 'name' and 'description' must be strings")
+    check_scene_name(name, f"{path}: name")
+    if len(description) > 10_000:
+        raise SceneError(f"{path}: description: accepted: at most 10000 characters")
     return Scene(name=name, description=description, path=path, **sections)
 
 
@@ -424,16 +545,87 @@ def _type_name(hint) -> str:
     )
 
 
-def _positive(obj, name: str) -> None:
-    if not getattr(obj, name) > 0:
-        raise ValueError(f"{name}={getattr(obj, name)!r}: accepted: a number > 0")
+def _value(obj, name: str):
+    v = getattr(obj, name)
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ValueError(f"{name}={v!r}: accepted: a finite number")
+    return v
+
+
+def _positive(obj, name: str, high: float = math.inf) -> None:
+    v = _value(obj, name)
+    if not 0 < v <= high:
+        upper = "" if math.isinf(high) else f" and <= {high:g}"
+        raise ValueError(f"{name}={v!r}: accepted: a number > 0{upper}")
 
 
 def _at_least(obj, name: str, low: float) -> None:
-    if not getattr(obj, name) >= low:
-        raise ValueError(f"{name}={getattr(obj, name)!r}: accepted: a number >= {low}")
+    v = _value(obj, name)
+    if not v >= low:
+        raise ValueError(f"{name}={v!r}: accepted: a number >= {low}")
 
 
 def _in_range(obj, name: str, low: float, high: float) -> None:
-    if not low <= getattr(obj, name) <= high:
-        raise ValueError(f"{name}={getattr(obj, name)!r}: accepted: a number in [{low}, {high}]")
+    v = _value(obj, name)
+    if not low <= v <= high:
+        raise ValueError(f"{name}={v!r}: accepted: a number in [{low:g}, {high:g}]")
+
+
+_DMC_TASKS: tuple[tuple[str, str], ...] | None = None
+
+
+def dmc_tasks() -> tuple[tuple[str, str], ...]:
+    """dm_control's (domain, task) pairs (read once; empty if dm_control is not installed)."""
+    global _DMC_TASKS
+    if _DMC_TASKS is None:
+        os.environ.setdefault("MUJOCO_GL", "disable")  # no renderer: see rwm_lab.envs.dmc
+        try:
+            from dm_control import suite
+        except ImportError:  # pragma: no cover - a dm_control scene fails later with its import
+            return ()
+        _DMC_TASKS = tuple(suite.ALL_TASKS)
+    return _DMC_TASKS
+
+
+AGENT_ENVS = {"pd": ("pointmass",), "tdmpc2": ("dmc",), "lqr": ("dmc",), "sac": ("dmc",)}
+"""Which environments each agent kind can drive."""
+
+
+def _check_kinds(env: EnvConfig, agent: AgentConfig) -> None:
+    """Env and agent kinds that fit together (checked once all sections are built)."""
+    if env.kind not in AGENT_ENVS[agent.kind]:
+        fits = ", ".join(f"{a} -> {'/'.join(e)}" for a, e in AGENT_ENVS.items())
+        raise ValueError(
+            f"agent.kind={agent.kind!r} cannot drive env.kind={env.kind!r}; accepted: {fits}"
+        )
+    if agent.kind in ("lqr", "sac") and (env.domain != "humanoid" or env.obs_mode != "state"):
+        raise ValueError(
+            f"agent.kind={agent.kind!r} needs env.domain='humanoid' and env.obs_mode='state'; "
+            f"got {env.domain!r} and {env.obs_mode!r}"
+        )
+
+
+def check_fits(scene: Scene, obs_dim: int, actuator_names: typing.Sequence[str]) -> None:
+    """The scene's lists and indices against the environment it runs on (known only once the
+    environment is built): one gain per actuator, actuator names that exist, density indices
+    inside the observation. SceneError naming the key otherwise."""
+    p, run = scene.perturbation, scene.run
+    n = len(actuator_names)
+    where = f"{scene.path}:"
+    if p.gains and len(p.gains) != n:
+        raise SceneError(
+            f"{where} [perturbation] gains has {len(p.gains)} factors; accepted: exactly one "
+            f"per actuator, {n} ({', '.join(actuator_names)})"
+        )
+    for key in ("actuators", "swap"):
+        unknown = [a for a in getattr(p, key) if a not in actuator_names]
+        if unknown:
+            raise SceneError(
+                f"{where} [perturbation] {key}: unknown actuator(s) {unknown}; accepted: "
+                + ", ".join(actuator_names)
+            )
+    if run.density_axes == "obs" and max(run.density_pair) >= obs_dim:
+        raise SceneError(
+            f"{where} [run] density_pair={list(run.density_pair)}: accepted: indices in "
+            f"[0, {obs_dim - 1}] (the observation has {obs_dim} components)"
+        )
