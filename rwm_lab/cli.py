@@ -1,16 +1,32 @@
-"""`rwm-lab`: the lab's command line (argparse; every option has help text)."""
+"""`rwm-lab`: the lab's command line (argparse; every option has help text).
+
+One error boundary (`main`): an anticipated failure (scene, checkpoint, file system, option
+values, a blow-up while building a session) prints one line `rwm-lab: error: ...` and exits
+2 for bad usage or input, 1 for a runtime failure; `--debug` (anywhere on the line) shows the
+traceback. SIGTERM and SIGHUP are handled like Ctrl-C: `record` closes its file with its
+footer, `serve` stops and closes an open recording, other commands stop; the exit status is
+128 + the signal's number (130 for Ctrl-C, 143 for SIGTERM, 129 for SIGHUP).
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
 import time
+import traceback
 from pathlib import Path
 
-from rwm_lab.config.scene import PROJECT_DIR, SceneError, available_scenes, load_scene
+from rwm_lab.config.scene import (
+    PROJECT_DIR,
+    SEED_MAX,
+    SceneError,
+    available_scenes,
+    load_scene,
+)
 from rwm_lab.sim.conditions import CONDITIONS
 
 DEFAULT_SCENE = "pointmass-aftereffect"
@@ -31,14 +47,48 @@ def _count(low: int):
     return parse
 
 
-def _seed_list(text: str) -> list[int]:
-    """argparse type: comma-separated integer seeds."""
+def _seed(text: str) -> int:
+    """argparse type: a seed in 0..2^32-1."""
     try:
-        return [int(x) for x in text.split(",") if x.strip()]
+        value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"{text!r}: accepted: comma-separated integers, e.g. 0,1,2"
+            f"{text!r} is not an integer; accepted: 0..{SEED_MAX}"
         ) from None
+    if not 0 <= value <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"{value} is out of range; accepted: 0..{SEED_MAX}")
+    return value
+
+
+def _seed_list(text: str) -> list[int]:
+    """argparse type: comma-separated integer seeds, each in 0..2^32-1."""
+    seeds = [_seed(x.strip()) for x in text.split(",") if x.strip()]
+    if not seeds:
+        raise argparse.ArgumentTypeError(f"{text!r}: accepted: comma-separated seeds, e.g. 0,1,2")
+    return seeds
+
+
+def _port(text: str) -> int:
+    """argparse type: a TCP port, 0..65535 (0: a free one)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port; accepted: 0..65535") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(
+            f"{value} is out of range; accepted: 0..65535 (0 picks a free port)"
+        )
+    return value
+
+
+def _host(text: str) -> str:
+    """argparse type: a non-empty address to bind."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(
+            "an empty host would bind every interface; accepted: an address or name, e.g. "
+            "127.0.0.1 (or 0.0.0.0 to expose the panel on purpose)"
+        )
+    return text.strip()
 
 
 RECORDINGS_DIR = PROJECT_DIR / "recordings"
@@ -70,9 +120,9 @@ def _add_scene_args(p: argparse.ArgumentParser, default: str | None = None) -> N
     )
     p.add_argument(
         "--seed",
-        type=int,
+        type=_seed,
         default=None,
-        help="seed of env, perturbation schedule and controller (default: the scene's)",
+        help="seed of env, perturbation schedule and controller, 0..2^32-1 (default: the scene's)",
     )
 
 
@@ -103,6 +153,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Reflexive World Models lab: run scenes with RWM on or off, perturb the "
         "actuators, record, serve a live panel, reproduce the paper's experiments.",
     )
+    parser.add_argument(
+        "--debug",
+        action="store_true",
+        help="show the Python traceback of an error (accepted anywhere on the line)",
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     sub.add_parser(
@@ -121,12 +176,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scene_args(p, default=DEFAULT_SCENE)
     p.add_argument(
         "--host",
+        type=_host,
         default="127.0.0.1",
         help="address to bind (default 127.0.0.1; another address exposes the panel, "
         "which has no authentication, to the network)",
     )
     p.add_argument(
-        "--port", type=_count(0), default=8080, help="port (default 8080; 0 picks a free one)"
+        "--port",
+        type=_port,
+        default=8080,
+        help="port, 0..65535 (default 8080; a port in use is an error; 0 picks a free one)",
     )
 
     p = sub.add_parser(
@@ -141,7 +200,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--out",
         type=Path,
         default=None,
-        help="output .rrd path (default: recordings/<scene>-<time>.rrd)",
+        help="output .rrd path (default: recordings/<scene>-<time>.rrd); an existing file "
+        "is refused unless --overwrite",
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing --out file (and its .reaches.png)",
     )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
@@ -263,30 +328,103 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class UsageError(ValueError):
+    """A bad combination of options or values (exit 2)."""
+
+
+_signal_seen: list[int] = []
+"""The stop signals received, in order (the exit status is 128 + the first)."""
+
+
+def _on_stop_signal(signum, frame) -> None:
+    _signal_seen.append(signum)
+    raise KeyboardInterrupt
+
+
+def _install_stop_signals() -> dict:
+    """SIGTERM and SIGHUP raise KeyboardInterrupt, as Ctrl-C does (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    previous = {}
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        previous[sig] = signal.signal(sig, _on_stop_signal)
+    return previous
+
+
+def _error(message: str) -> None:
+    print(f"rwm-lab: error: {message}", file=sys.stderr, flush=True)
+
+
+def _os_message(exc: OSError) -> str:
+    name = exc.filename if exc.filename is not None else ""
+    text = exc.strerror or str(exc)
+    return f"{name}: {text}" if name else text
+
+
+# Anticipated input failures (exit 2); everything else is a runtime failure (exit 1).
+def _input_errors() -> tuple[type[BaseException], ...]:
+    from rwm_lab.agents.checkpoint import CheckpointError
+    from rwm_lab.sim.preflight import SessionBuildError
+
+    return (SceneError, CheckpointError, SessionBuildError, UsageError)
+
+
 def main(argv: list[str] | None = None) -> int:
     from rwm_lab.config.process import configure_process
 
-    configure_process()
-    argv = sys.argv[1:] if argv is None else argv
-    if len(argv) >= 2 and argv[0] == "train" and argv[1] in TRAINERS:  # trainers own their options
-        return _train(argv[1], argv[2:])
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
+    _signal_seen.clear()
+    previous = _install_stop_signals()
     try:
-        return COMMANDS[args.command](args)
-    except SceneError as exc:
-        print(f"rwm-lab: error: {exc}", file=sys.stderr)
-        return 2
+        configure_process()
+        if len(argv) >= 2 and argv[0] == "train" and argv[1] in TRAINERS:  # own options
+            code = _train(argv[1], argv[2:])
+        else:
+            args = build_parser().parse_args(argv)
+            code = COMMANDS[args.command](args)
+        sys.stdout.flush()
+        return code
+    except KeyboardInterrupt:
+        sig = _signal_seen[0] if _signal_seen else signal.SIGINT
+        if debug:
+            traceback.print_exc()
+        print(f"rwm-lab: interrupted ({signal.Signals(sig).name})", file=sys.stderr, flush=True)
+        return 128 + int(sig)
+    except BrokenPipeError:  # `rwm-lab scenes | head`: the reader left; nothing to report
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
+    except SystemExit:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the one error boundary
+        if debug:
+            traceback.print_exc()
+        if isinstance(exc, _input_errors()):
+            _error(str(exc))
+            return 2
+        if isinstance(exc, OSError):
+            _error(_os_message(exc))
+            return 1
+        if isinstance(exc, MemoryError):
+            _error("out of memory")
+            return 1
+        _error(
+            f"{type(exc).__name__}: {exc}"
+            + ("" if debug else " (run with --debug for the traceback)")
+        )
+        return 1
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def _serve(args) -> int:
     from rwm_lab.panel import serve
 
-    try:
-        serve(args.scene, host=args.host, port=args.port, overrides=args.overrides, seed=args.seed)
-    except ValueError as exc:  # SceneError, CheckpointError
-        print(f"rwm-lab: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    serve(args.scene, host=args.host, port=args.port, overrides=args.overrides, seed=args.seed)
+    return 128 + _signal_seen[0] if _signal_seen else 0
 
 
 def _scenes(args) -> int:
@@ -304,41 +442,55 @@ def _load(args):
 
 
 def _record(args) -> int:
+    from rwm_lab.sim.preflight import build_session
     from rwm_lab.sim.run import run
-    from rwm_lab.sim.session import Session
     from rwm_lab.sinks.progress import ProgressBar
-    from rwm_lab.sinks.record import RerunRecorder
+    from rwm_lab.sinks.record import RerunRecorder, check_destination, default_recording_path
 
     scene = _load(args)
-    session = Session(
+    if args.out is not None:  # refuse an unusable place before any work
+        out = check_destination(args.out, overwrite=args.overwrite)
+        if scene.env.kind == "pointmass":
+            check_destination(out.with_suffix(".reaches.png"), overwrite=args.overwrite)
+    else:
+        out = check_destination(default_recording_path(RECORDINGS_DIR, scene.name))
+    session = build_session(
         scene, controller=args.controller, perturbation=args.perturbation, seed=args.seed
     )
     steps = args.steps or scene.run.steps
-    out = args.out or RECORDINGS_DIR / f"{scene.name}-{time.strftime('%Y%m%d-%H%M%S')}.rrd"
     recorder = RerunRecorder(out, session.scene, session.env.actuator_names)
     reaches = _ReachFigureSink() if scene.env.kind == "pointmass" else None
     bar = ProgressBar(steps, disable=args.no_progress)
     sinks = [recorder, *([reaches] if reaches else []), bar]
     stop: list[int] = []
 
-    def on_sigint(signum, frame):  # stop between steps, so every written step is whole
-        if stop:  # a second Ctrl-C: stop now
+    def on_signal(signum, frame):  # stop between steps, so every written step is whole
+        if stop:  # a second signal: stop now
             raise KeyboardInterrupt
         stop.append(signum)
 
     main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
+    stop_signals = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    previous = {s: signal.signal(s, on_signal) for s in stop_signals} if main_thread else {}
     done = 0
+    failure: OSError | None = None
     try:
         done = run(session, steps, sinks, stop=lambda: bool(stop))
     except KeyboardInterrupt:
-        stop.append(signal.SIGINT)
+        stop.append(stop[0] if stop else signal.SIGINT)
         done = recorder.steps_seen
+    except OSError as exc:  # RecordingWriteError: a full disk, an I/O error
+        failure = exc
+        done = recorder.steps_written
     finally:
-        if main_thread:
-            signal.signal(signal.SIGINT, previous)
         bar.close()
-        recorder.close()
+        try:
+            recorder.close()
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+    if failure is not None:
+        raise failure
     interrupted = bool(stop)
     if reaches is not None and reaches.collector.errors:
         png = out.with_suffix(".reaches.png")
@@ -346,9 +498,12 @@ def _record(args) -> int:
         print(f"reach learning curve: {png}")
     for message in session.messages:
         print(f"note: {message}", file=sys.stderr)
-    status = "interrupted after" if interrupted else "wrote"
-    print(f"{status} {done} steps to {out}")
-    return 130 if interrupted else 0
+    if interrupted:
+        name = signal.Signals(stop[0]).name
+        print(f"interrupted after {done} steps to {out} ({name}; the file is closed)")
+        return 128 + int(stop[0])
+    print(f"wrote {done} steps to {out}")
+    return 0
 
 
 class _ReachFigureSink:
@@ -366,10 +521,36 @@ class _ReachFigureSink:
         plot_learning_curves([self.collector.series(controller)], path, title)
 
 
+def _check_out_dir(path: Path) -> None:
+    """OSError unless `path` is (or can be made) a folder we can write in."""
+    from rwm_lab.sinks.record import check_destination
+
+    if path.exists() and not path.is_dir():
+        raise NotADirectoryError(
+            20, "is not a folder; accepted: a folder for the results", str(path)
+        )
+    check_destination(path / "probe.tmp", overwrite=True)
+
+
+def _preflight(scene, seeds: list[int]) -> None:
+    """Seeds, lists against the environment and (dm_control) the checkpoint, before a study."""
+    from rwm_lab.config.scene import check_seed
+    from rwm_lab.sim.preflight import build_session, check_env
+
+    for seed in seeds:
+        check_seed(seed)
+    if scene.env.kind == "pointmass":
+        check_env(scene, seeds[0])
+    else:
+        build_session(scene, seed=seeds[0])
+
+
 def _experiment(args) -> int:
     from rwm_lab.studies.aftereffect import plot_learning_curves, run_aftereffect, summarise
 
     scene = _load(args)
+    _check_out_dir(args.out_dir)
+    _preflight(scene, args.seeds or [args.seed if args.seed is not None else scene.run.seed])
     if scene.env.kind != "pointmass":
         from rwm_lab.studies.protocol import run_step_protocol
 
@@ -408,6 +589,8 @@ def _density(args) -> int:
 
     scene = _load(args)
     seed = args.seed if args.seed is not None else scene.run.seed
+    _check_out_dir(args.out_dir)
+    _preflight(scene, [seed])
     try:
         run_density(
             scene,

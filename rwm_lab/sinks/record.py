@@ -12,10 +12,21 @@ Layout (a public interface, documented in the README):
   "perturbed-<controller>", refreshed every `run.density_every` steps
 Scalars are buffered and sent with `send_columns` (far cheaper than one call per value);
 `close()` flushes whatever is buffered, so an interrupted run keeps every step it made.
+
+Files: `check_destination` refuses a place that cannot be written before a run starts;
+`default_recording_path` keeps default names (from a sanitised scene name) inside the
+recordings folder. While recording, every flush checks that the file grew and that the file
+system keeps a reserve for the rest of the buffer and the footer: a full disk (or any write
+failure) raises `RecordingWriteError` at once, and `close()` still ends the file with its footer
+where the reserve allows, so the file stays readable with every step up to the failure.
 """
 
 from __future__ import annotations
 
+import errno
+import os
+import re
+import time
 import uuid
 from collections import defaultdict
 from pathlib import Path
@@ -48,6 +59,71 @@ def blueprint(planar: bool) -> rrb.Blueprint:
     )
 
 
+RESERVE_BYTES = 256 * 1024
+"""Free space kept on the recording's file system for the last buffer and the footer."""
+
+
+class RecordingWriteError(OSError):
+    """The recording could not be written (full disk, I/O error); the run must stop."""
+
+
+def check_destination(path: str | Path, overwrite: bool = False) -> Path:
+    """`path` if a recording can be written there, else an OSError naming the problem.
+
+    Refused: a directory, anything that is not a regular file, an existing file unless
+    `overwrite`, a folder that cannot be created or written to."""
+    p = Path(path)
+    if p.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "is a directory; accepted: a file path", str(p))
+    if p.exists() or p.is_symlink():
+        if not p.is_file():
+            raise OSError(errno.EINVAL, "is not a regular file; accepted: a file path", str(p))
+        if not overwrite:
+            raise FileExistsError(
+                errno.EEXIST, "exists; pass --overwrite to replace it, or another --out", str(p)
+            )
+        if not os.access(p, os.W_OK):
+            raise PermissionError(errno.EACCES, "is not writable", str(p))
+    parent = p.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise type(exc)(exc.errno, f"cannot create the folder ({exc.strerror})", str(parent))
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise PermissionError(errno.EACCES, "the folder is not writable", str(parent))
+    probe = parent / f".rwm-lab-probe-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:  # os.access says yes to root on a read-only mount: try it
+        probe.write_bytes(b"x")
+    except OSError as exc:
+        raise type(exc)(exc.errno, f"cannot write in the folder ({exc.strerror})", str(parent))
+    finally:
+        probe.unlink(missing_ok=True)
+    return p
+
+
+def safe_file_stem(name: str) -> str:
+    """A scene name reduced to A-Z a-z 0-9 . _ - (never a path, never hidden)."""
+    stem = re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip(".-_")[:64]
+    return stem or "recording"
+
+
+def default_recording_path(
+    directory: str | Path, scene_name: str, stamp: str | None = None
+) -> Path:
+    """`directory/<scene>-<time>.rrd` from a sanitised scene name, numbered if it exists;
+    always inside `directory`."""
+    base = Path(directory).resolve()
+    stamp = stamp or time.strftime("%Y%m%d-%H%M%S")
+    stem = f"{safe_file_stem(scene_name)}-{stamp}"
+    path, k = base / f"{stem}.rrd", 1
+    while path.exists():
+        k += 1
+        path = base / f"{stem}-{k}.rrd"
+    if path.resolve().parent != base:  # cannot happen with a safe stem; kept as the rule
+        raise ValueError(f"recording name {path.name!r} would leave {base}")
+    return path
+
+
 class RerunRecorder:
     """A sink writing one recording to `path`."""
 
@@ -60,6 +136,10 @@ class RerunRecorder:
     ):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.failed: RecordingWriteError | None = None
+        """The write failure that stopped this recording, if any."""
+        self._low_space = False
+        self._size = -1
         self.scene = scene
         self.actuator_names = actuator_names
         self.planar = scene.env.kind == "pointmass"
@@ -155,10 +235,51 @@ class RerunRecorder:
             )
 
     def flush(self) -> None:
-        """Send the buffered steps as columns."""
+        """Send the buffered steps as columns; RecordingWriteError if the file stopped growing
+        or the disk is about to fill (the buffered steps then stay for `close`)."""
         b = self._buf
         if not b["step"]:
             return
+        if self.failed is not None:
+            raise self.failed
+        self._check_space()
+        self._send()
+        self._check_written()
+
+    def _fail(self, message: str, code: int = errno.EIO) -> None:
+        self.failed = RecordingWriteError(code, message, str(self.path))
+        raise self.failed
+
+    def _check_space(self) -> None:
+        try:
+            st = os.statvfs(self.path.parent)
+        except OSError:
+            return
+        free = st.f_bavail * st.f_frsize
+        if free < RESERVE_BYTES:
+            self._low_space = True
+            self._fail(
+                f"disk full: {free // 1024} kB left on the file system (the recording keeps "
+                f"{RESERVE_BYTES // 1024} kB for its end); stopped after {self.steps_written} "
+                "steps, the file is closed and readable",
+                errno.ENOSPC,
+            )
+
+    def _check_written(self) -> None:
+        try:
+            self.rec.flush(timeout_sec=30.0)
+            size = self.path.stat().st_size
+        except Exception as exc:  # noqa: BLE001 - rerun raises its own types
+            self._fail(f"writing the recording failed: {type(exc).__name__}: {exc}")
+        if size <= self._size:
+            self._fail(
+                f"writing the recording failed: the file stopped growing at {size} bytes "
+                f"(disk full or I/O error); stopped after {self.steps_written} steps"
+            )
+        self._size = size
+
+    def _send(self) -> None:
+        b = self._buf
         idx = [
             rr.TimeColumn("step", sequence=np.asarray(b["step"])),
             rr.TimeColumn("sim_time", duration=np.asarray(b["sim_time"])),
@@ -180,12 +301,20 @@ class RerunRecorder:
         self._buf = defaultdict(list)
 
     def close(self) -> None:
-        """Flush everything buffered and finish the file (safe to call twice)."""
+        """Flush everything buffered and finish the file with its footer (safe to call twice).
+
+        After a write failure only what the reserve can hold is written: the buffered steps
+        and the footer when the disk was about to fill, nothing more after a failed write."""
         if self.rec is None:
             return
-        self.flush()
-        if self.density.counts:
-            self._log_density(self.steps_written - 1)
-        self.rec.flush()
-        self.rec.disconnect()
-        self.rec = None
+        rec = self.rec
+        try:
+            if self.failed is None or self._low_space:
+                if self._buf["step"]:
+                    self._send()
+                if self.density.counts and self.failed is None:
+                    self._log_density(self.steps_written - 1)
+            rec.flush(timeout_sec=30.0)
+        finally:
+            rec.disconnect()
+            self.rec = None
