@@ -138,9 +138,14 @@ class DMCEnv:
             return float(phys.head_height())
         return float(phys.torso_height())
 
+    def forward_speed(self) -> float:
+        """x velocity of the body's centre of mass (the subtree of its root body), m/s."""
+        return float(self._env.physics.data.subtree_linvel[1, 0])
+
     def task_values(self) -> dict:
-        """Per-step task values for the records: head height and, if falls count, `fell`."""
-        values = {"head_height": self.head_height()}
+        """Per-step task values for the records: head height, forward speed and, if falls
+        count, `fell`."""
+        values = {"head_height": self.head_height(), "forward_speed": self.forward_speed()}
         if self.fall_height > 0:
             values["fell"] = self.fell
         return values
