@@ -70,7 +70,7 @@ def test_no_import_circle():
         state[m] = 1
         for t in graph[m]:
             if state.get(t) == 1:
-                cycles.append(" -> ".join(stack[stack.index(t):] + [t]))
+                cycles.append(" -> ".join(stack[stack.index(t) :] + [t]))
             elif t not in state:
                 visit(t, [*stack, t])
         state[m] = 2
@@ -79,3 +79,23 @@ def test_no_import_circle():
         if m not in state:
             visit(m, [m])
     assert not cycles, "import circles:\n" + "\n".join(cycles)
+
+
+def test_only_run_steps_a_session():
+    """One loop: outside `rwm_lab/sim/run.py` nothing calls `<session>.step()` itself."""
+    offenders = []
+    files = [*MODULES.values(), *(PACKAGE.parent / "scripts").glob("*.py")]
+    for path in files:
+        if path == PACKAGE / "sim" / "run.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if (
+                isinstance(node, ast.Call)
+                and isinstance(node.func, ast.Attribute)
+                and node.func.attr == "step"
+                and not node.args
+            ):
+                receiver = ast.unparse(node.func.value)
+                if "session" in receiver.lower() or receiver in ("s", "sess"):
+                    offenders.append(f"{path.name}:{node.lineno} {receiver}.step()")
+    assert not offenders, "sessions stepped outside run():\n" + "\n".join(offenders)
