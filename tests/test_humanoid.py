@@ -11,7 +11,7 @@ import torch
 
 from rwm_lab.agents import lqr
 from rwm_lab.agents.checkpoint import CheckpointError
-from rwm_lab.agents.world_models import load_world_model
+from rwm_lab.agents.world_models import LATENTS, load_world_model
 from rwm_lab.config.scene import load_scene
 from rwm_lab.core.dynamics import NumpyF
 from rwm_lab.envs import standing
@@ -41,7 +41,7 @@ TINY = [
 def checkpoints(tmp_path_factory) -> dict[str, str]:
     """Tiny world models of both latents, fitted by the CLI."""
     out = {}
-    for latent in fwm.LATENTS:
+    for latent in LATENTS:
         path = tmp_path_factory.mktemp(latent) / "wm.safetensors"
         assert fwm.cli(["humanoid-stand", "--latent", latent, "--out", str(path), *TINY]) == 0
         out[latent] = str(path)
@@ -53,7 +53,7 @@ def _scene(checkpoint: str, **perturbation):
     return scene.replace("perturbation", **perturbation) if perturbation else scene
 
 
-@pytest.mark.parametrize("latent", fwm.LATENTS)
+@pytest.mark.parametrize("latent", LATENTS)
 def test_fit_writes_a_loadable_checkpoint_and_manifest(checkpoints, latent) -> None:
     model, meta = load_world_model(checkpoints[latent])
     assert meta["kind"] == latent == model.kind

@@ -25,6 +25,7 @@ from torch import nn
 from rwm_lab.agents.base import FrozenAgent, freeze
 from rwm_lab.agents.checkpoint import CheckpointError, load_checked_path, read_safetensors
 from rwm_lab.agents.lqr import LQRStandController, compute_standing_lqr, lqr_world_model_agent
+from rwm_lab.agents.tdmpc2 import Precision
 
 
 @dataclass(frozen=True)
@@ -49,7 +50,7 @@ class SACConfig:
     """Lower bound of the actor's log standard deviation."""
     log_std_max: float = 2.0
     """Upper bound of the actor's log standard deviation."""
-    dtype: str = "fp32"
+    dtype: Precision = "fp32"
     """Update precision: 'fp32', or 'bf16' (CPU autocast of the hidden layers, AMX; every
     network's output layer, the losses and the optimiser state stay fp32)."""
 

@@ -12,6 +12,7 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, get_args
 
 import numpy as np
 import torch
@@ -22,6 +23,9 @@ from torch import nn
 from rwm_lab.agents.base import FrozenAgent, freeze, mirror
 from rwm_lab.agents.checkpoint import read_safetensors
 from rwm_lab.core.world_model import WorldModel, soft_ce
+
+Precision = Literal["fp32", "bf16"]
+Activation = Literal["silu", "mish"]
 
 
 @dataclass(frozen=True)
@@ -36,7 +40,7 @@ class TDMPC2Config:
     """Hidden units of the encoder."""
     num_q: int = 2
     """Q heads in the ensemble (TD-MPC2 uses 5; 2 on a CPU)."""
-    act: str = "silu"
+    act: Activation = "silu"
     """Hidden activation: 'mish' (TD-MPC2's) or 'silu' (cheaper)."""
     dropout: float = 0.01
     """Dropout on the first layer of each Q head."""
@@ -62,13 +66,13 @@ class TDMPC2Config:
     """Polyak rate of the target Q heads."""
     episode_length: int = 500
     """Agent steps per episode; sets the discount (TD-MPC2's heuristic)."""
-    dtype: str = "fp32"
+    dtype: Precision = "fp32"
     """Update precision: 'fp32' or 'bf16' (CPU autocast, AMX)."""
 
     def __post_init__(self):
-        if self.dtype not in ("fp32", "bf16"):
+        if self.dtype not in get_args(Precision):
             raise ValueError(f"dtype must be 'fp32' or 'bf16', got {self.dtype!r}")
-        if self.act not in ("mish", "silu"):
+        if self.act not in get_args(Activation):
             raise ValueError(f"act must be 'mish' or 'silu', got {self.act!r}")
 
     @property

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, get_args
 
 import torch
 from torch import nn
@@ -18,14 +19,15 @@ from rwm_lab.agents.checkpoint import read_safetensors
 from rwm_lab.core.simnorm import SimNorm
 from rwm_lab.core.world_model import NUM_BINS, mlp, weight_init
 
-LATENTS = ("state", "learned")
+Latent = Literal["state", "learned"]
+LATENTS = get_args(Latent)
 
 
 @dataclass(frozen=True)
 class FitConfig:
     """Rollouts, network sizes and optimisation of the world-model fit."""
 
-    latent: str = "state"
+    latent: Latent = "state"
     """'state' (z = normalised state features) or 'learned' (TD-MPC2-style SimNorm encoder)."""
     steps: int = 40_000
     """Agent steps of base-policy rollouts (10% of the episodes are held out for validation)."""

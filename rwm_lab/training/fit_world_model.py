@@ -29,20 +29,27 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import torch
 import torch.nn.functional as F
 from safetensors.torch import save_file
 from torch import nn
 
+from rwm_lab.agents.checkpoint import CheckpointError, load_checked_path
+from rwm_lab.agents.lqr import compute_standing_lqr
+from rwm_lab.agents.sac import HumanoidWalkAgent
 from rwm_lab.agents.world_models import (
-    LATENTS,
     FitConfig,
     StateWorldModel,
     build_model,
 )
+from rwm_lab.config.scene import PROJECT_DIR, SceneError, load_scene
 from rwm_lab.core.world_model import soft_ce, two_hot_inv
-from rwm_lab.training.runfolder import git_commit
+from rwm_lab.envs.registry import build_env
+from rwm_lab.envs.standing import reset_to_standing, state_features
+from rwm_lab.training.options import add_options, build
+from rwm_lab.training.runfolder import atomic_write, git_commit, write_manifest
 
 
 def model_loss(
@@ -138,8 +145,6 @@ def collect_rollouts(
     `controller` (an `LQRStandController`) gives the standing pose and the features' reference;
     `policy` (state obs -> action, NumPy) is the base policy, by default `controller.act`."""
     policy = policy or controller.act
-    from rwm_lab.envs.standing import reset_to_standing, state_features
-
     rng = np.random.default_rng([seed, 17])
     feats, acts, rews, lengths, fell = [], [], [], [], []
     done_steps, episode = 0, 0
@@ -292,15 +297,15 @@ def save_world_model(path: Path, model: nn.Module, cfg: FitConfig, q_ref: np.nda
         "q_ref": json.dumps([float(x) for x in q_ref]),
     }
     tensors = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    save_file(tensors, str(path), metadata=meta)
+    atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
 
 
 # ---- the command ------------------------------------------------------------------------------
 
 
 def parser() -> argparse.ArgumentParser:
-    d = FitConfig()
+    """Every option of `rwm-lab train world-model`: the scene, the output, one per `FitConfig`
+    field."""
     p = argparse.ArgumentParser(
         prog="rwm-lab train world-model",
         description="Fit RWM's encoder and latent dynamics to rollouts of the scene's base policy "
@@ -323,95 +328,27 @@ def parser() -> argparse.ArgumentParser:
         "(repeatable; validated like the scene file)",
     )
     p.add_argument(
-        "--steps", type=int, default=d.steps, help=f"agent steps of rollouts (default {d.steps})"
-    )
-    p.add_argument(
-        "--epochs",
-        type=float,
-        default=d.epochs,
-        help=f"passes over the training transitions (default {d.epochs:g})",
-    )
-    p.add_argument(
-        "--latent",
-        choices=LATENTS,
-        default=d.latent,
-        help="state: z = normalised state features, MLP dynamics; learned: "
-        "TD-MPC2-style SimNorm encoder + latent dynamics + reward head "
-        f"(default {d.latent})",
-    )
-    p.add_argument(
         "--out",
         type=Path,
         default=None,
         help="weights path (default: the scene's agent.checkpoint for lqr, "
         "agent.world_model for sac); the manifest goes to the same path with .json",
     )
-    p.add_argument("--seed", type=int, default=d.seed, help=f"seed (default {d.seed})")
-    p.add_argument(
-        "--noise-levels",
-        default=",".join(f"{x:g}" for x in d.noise_levels),
-        help="comma-separated std of the action noise, one per episode in turn",
-    )
-    p.add_argument(
-        "--noise-corr",
-        default=",".join(f"{x:g}" for x in d.noise_corr),
-        help="comma-separated per-step correlations of the noise (AR(1)); episodes "
-        "cycle through noise levels x correlations",
-    )
-    p.add_argument(
-        "--episode-steps",
-        type=int,
-        default=d.episode_steps,
-        help="agent steps per rollout episode at most (default: the task's 500)",
-    )
-    p.add_argument("--hidden-dim", type=int, default=d.hidden_dim, help="dynamics MLP width")
-    p.add_argument(
-        "--whiten",
-        type=float,
-        default=d.whiten,
-        help="state latent: > 0 stretches the weakly actuated directions (regulariser, "
-        f"e.g. 0.01); 0 = plain normalised state (default {d.whiten:g})",
-    )
-    p.add_argument(
-        "--latent-dim", type=int, default=d.latent_dim, help="learned latent size (multiple of 8)"
-    )
-    p.add_argument("--horizon", type=int, default=d.horizon, help="H of the rollout loss")
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help="subsequences per update")
-    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    add_options(p, FitConfig)
     return p
 
 
 def cli(argv: list[str] | None = None) -> int:
     """Entry point of `rwm-lab train world-model`."""
-    from rwm_lab.agents.checkpoint import CheckpointError
-    from rwm_lab.agents.lqr import compute_standing_lqr
-    from rwm_lab.config.scene import PROJECT_DIR, SceneError, load_scene
-    from rwm_lab.envs.registry import build_env
-
+    cpu0 = time.process_time()
     args = parser().parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     try:
         scene = load_scene(args.scene, args.overrides)
-        levels = tuple(float(x) for x in args.noise_levels.split(","))
-        corr = tuple(float(x) for x in args.noise_corr.split(","))
-        cfg = FitConfig(
-            latent=args.latent,
-            steps=args.steps,
-            epochs=args.epochs,
-            noise_levels=levels,
-            noise_corr=corr,
-            episode_steps=args.episode_steps,
-            whiten=args.whiten,
-            hidden_dim=args.hidden_dim,
-            latent_dim=args.latent_dim,
-            horizon=args.horizon,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            seed=args.seed,
-        )
+        cfg = build(FitConfig, args)
     except (SceneError, ValueError) as exc:
         print(f"rwm-lab train world-model: error: {exc}", file=sys.stderr)
         return 2
@@ -487,13 +424,13 @@ def cli(argv: list[str] | None = None) -> int:
         "versions": {
             "python": platform.python_version(),
             "torch": torch.__version__,
-            "mujoco": _mujoco_version(),
+            "mujoco": mujoco.__version__,
         },
+        "cpu_hours": (time.process_time() - cpu0) / 3600,
         "git_commit": git_commit(),
         **base,
     }
-    Path(out).with_suffix(".json").write_text(json.dumps(manifest, indent=2) + "\n")
-    say(f"wrote {out} and {Path(out).with_suffix('.json')}")
+    say(f"wrote {out} and {write_manifest(Path(out), manifest)}")
     return 0
 
 
@@ -502,9 +439,6 @@ def _base_policy(scene, env) -> tuple:
     the scene's base policy (none for lqr, so humanoid-stand's manifest is unchanged)."""
     if scene.agent.kind == "lqr":
         return None, {}
-    from rwm_lab.agents.checkpoint import load_checked_path
-    from rwm_lab.agents.sac import HumanoidWalkAgent
-
     path = load_checked_path(scene)
     agent = HumanoidWalkAgent.load(path, env=env)
     if agent.obs_dim != env.obs_dim:
@@ -524,12 +458,6 @@ def _base_policy(scene, env) -> tuple:
             "residual_scale": agent.residual.scale if agent.residual else None,
         }
     }
-
-
-def _mujoco_version() -> str:
-    import mujoco
-
-    return mujoco.__version__
 
 
 if __name__ == "__main__":

@@ -36,7 +36,6 @@ import dataclasses
 import functools
 import json
 import os
-import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -54,6 +53,15 @@ from rwm_lab.core.replay import action_cost
 from rwm_lab.envs import SimulationDiverged
 from rwm_lab.envs.dmc import DMCEnv
 from rwm_lab.envs.standing import FOOT_GEOMS, standing_pose
+from rwm_lab.training.options import add_options, add_run_options, build, resumed
+from rwm_lab.training.runfolder import (
+    Loop,
+    RunFolder,
+    atomic_write,
+    new_state,
+    run_manifest,
+    write_manifest,
+)
 
 UPRIGHT_HEAD_HEIGHT = 1.0
 """Evaluation counts a step as upright while the head is above this height (m; ~1.47 standing)."""
@@ -290,37 +298,6 @@ def evaluate(learner: SAC, env: DMCEnv, episodes: int, seed: int) -> dict:
     }
 
 
-def _atomic_write_json(path: Path, obj) -> None:
-    """Write JSON to a temp file, then rename over `path`."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
-
-
-def save_checkpoint(run: Path, learner: SAC, replay: Replay, state: dict) -> None:
-    """Learner + RNG + replay tail + loop state into `ckpt/step_N`; `latest.json` points at it."""
-    name = f"step_{state['step']:08d}"
-    tmp, final = run / "ckpt" / (name + ".tmp"), run / "ckpt" / name
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    torch.save({**learner.state_dict(), "torch_rng": torch.get_rng_state()}, tmp / "learner.pt")
-    replay.save(run / "replay", tmp / "replay_tail.npz")
-    (tmp / "state.json").write_text(json.dumps(state, indent=1))
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(tmp, final)
-    _atomic_write_json(run / "latest.json", {"dir": f"ckpt/{name}"})
-    for old in (run / "ckpt").iterdir():
-        if old.name != name:
-            shutil.rmtree(old, ignore_errors=True)
-
-
-def load_checkpoint(run: Path) -> tuple[dict, Path, dict]:
-    """(learner state, checkpoint folder, loop state) of the latest checkpoint; no unpickling."""
-    ckpt = run / json.loads((run / "latest.json").read_text())["dir"]
-    learner = torch.load(ckpt / "learner.pt", map_location="cpu", weights_only=True)
-    return learner, ckpt, json.loads((ckpt / "state.json").read_text())
-
-
 def _eval_row(ev: dict) -> dict:
     """The learning-curve point of one evaluation."""
     keys = ("step", "wall_time_s", "mean_return", "mean_upright_frac", "mean_forward_speed")
@@ -329,6 +306,7 @@ def _eval_row(ev: dict) -> dict:
 
 def train(run: Path, cfg: TrainConfig, sac_cfg: SACConfig, resume: bool, command: list[str]):
     """The training loop; returns the final loop state."""
+    folder = RunFolder(run)
     env = make_env(cfg, cfg.seed, cfg.fall_height)
     eval_env = make_env(cfg, cfg.seed + 10_000, 0.0)
     learner = SAC(env.obs_dim, env.action_dim, sac_cfg)
@@ -339,31 +317,23 @@ def train(run: Path, cfg: TrainConfig, sac_cfg: SACConfig, resume: bool, command
     replay = Replay(cfg.steps + env.episode_steps, env.obs_dim, env.action_dim)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    state = {
-        "step": 0, "episode": 0, "wall_time_s": 0.0, "update_time_s": 0.0, "updates": 0,
-        "evals": [], "best_return": -1.0, "last_eval": 0, "last_ckpt": 0,
-        "command": command,
-    }  # fmt: skip
+    state = new_state(command)
     if resume:
-        lstate, ckpt, saved = load_checkpoint(run)
-        learner.load_state_dict(lstate)
-        torch.set_rng_state(lstate["torch_rng"])
+        ckpt = folder.resume(learner, rng, state)
         replay.load(run / "replay", ckpt / "replay_tail.npz")
-        rng.bit_generator.state = saved.pop("numpy_rng")
-        state.update(saved)
     state.update(train_config=dataclasses.asdict(cfg), sac_config=dataclasses.asdict(sac_cfg))
-    run.mkdir(parents=True, exist_ok=True)
-    log = (run / "metrics.jsonl").open("a")
-    t_start, wall0 = time.perf_counter(), state["wall_time_s"]
+
+    def save_replay(folder: Path) -> None:
+        replay.save(run / "replay", folder / "replay_tail.npz")
+
+    loop = Loop(folder, state, cfg.steps, mininterval=30, smoothing=0.02)
 
     def out_of_time() -> bool:
-        return cfg.max_wall_s > 0 and wall0 + time.perf_counter() - t_start >= cfg.max_wall_s
+        return cfg.max_wall_s > 0 and loop.wall_time() >= cfg.max_wall_s
 
-    bar = tqdm(total=cfg.steps, initial=state["step"], unit="step", mininterval=30, smoothing=0.02)
     metrics: dict = {}
     gamma = sac_cfg.gamma
     while state["step"] < cfg.steps and not out_of_time():
-        # --- one training episode ---
         obs = env.reset(seed=cfg.seed * 1_000_003 + state["episode"])
         ep_return, ep_train, ep_len, done, fell = 0.0, 0.0, 0, False, False
         while not done:
@@ -388,57 +358,36 @@ def train(run: Path, cfg: TrainConfig, sac_cfg: SACConfig, resume: bool, command
                     metrics = learner.update(*replay.sample(rng, cfg.batch_size), actor=actor)
                 state["update_time_s"] += time.perf_counter() - t0
                 state["updates"] += cfg.updates_per_step
-            state["step"] += 1
-            bar.update(1)
-        state["episode"] += 1
-        state["wall_time_s"] = wall0 + time.perf_counter() - t_start
-        ms = 1000 * state["update_time_s"] / max(state["updates"], 1)
-        row = {
-            "kind": "episode", "step": state["step"], "episode": state["episode"],
-            "return": ep_return, "train_return": ep_train, "length": ep_len, "fell": fell,
-            "update_ms": ms, "wall_time_s": state["wall_time_s"], **metrics,
-        }  # fmt: skip
-        log.write(json.dumps(row) + "\n")
-        bar.set_postfix(
+            loop.step()
+        ms = loop.end_episode(metrics, **{"return": ep_return, "train_return": ep_train,
+                                          "length": ep_len, "fell": fell})  # fmt: skip
+        loop.bar.set_postfix(
             len=ep_len, ret=f"{ep_return:.0f}", upd_ms=f"{ms:.1f}",
             best=f"{state['best_return']:.0f}", refresh=False,
         )  # fmt: skip
-        # --- evaluation, best weights ---
         last = state["step"] >= cfg.steps or out_of_time()
-        if state["step"] - state["last_eval"] >= cfg.eval_every or last:
+        if loop.due("last_eval", cfg.eval_every, last):
             ev = evaluate(learner, eval_env, cfg.eval_episodes, seed=cfg.seed + 20_000)
-            ev.update(step=state["step"], wall_time_s=state["wall_time_s"])
-            state["evals"].append(ev)
-            state["last_eval"] = state["step"]
-            log.write(json.dumps({"kind": "eval", **ev}) + "\n")
+            loop.evaluated(ev, lambda path: learner.export(path, cfg.policy_metadata()))
             tqdm.write(
                 f"eval step {state['step']}: return {ev['mean_return']:.1f} "
                 f"{[round(x) for x in ev['returns']]} upright {ev['mean_upright_frac']:.2f} "
                 f"v_x {ev['mean_forward_speed']:.2f} m/s |a|>0.95 {ev['frac_above_0.95']:.3f} "
                 f"wall {state['wall_time_s']:.0f}s upd {ms:.1f}ms"
             )
-            if ev["mean_return"] > state["best_return"]:
-                state["best_return"] = ev["mean_return"]
-                learner.export(run / "best.safetensors.tmp", cfg.policy_metadata())
-                os.replace(run / "best.safetensors.tmp", run / "best.safetensors")
-                _atomic_write_json(run / "best.json", {**ev, "updates": state["updates"]})
-        log.flush()
-        # --- resumable checkpoint ---
-        if state["step"] - state["last_ckpt"] >= cfg.checkpoint_every or last:
-            state["last_ckpt"] = state["step"]
-            save_checkpoint(run, learner, replay, {**state, "numpy_rng": rng.bit_generator.state})
-    bar.close()
-    save_checkpoint(run, learner, replay, {**state, "numpy_rng": rng.bit_generator.state})
-    return state
+        if loop.due("last_ckpt", cfg.checkpoint_every, last):
+            loop.checkpoint(learner, rng, save_replay)
+    return loop.close(learner, rng, save_replay)
 
 
 def export(run: Path, dest: Path, which: str = "best") -> dict:
     """Copy the best (or latest) weights to `dest` and write the manifest `dest.json`."""
-    lstate, _, state = load_checkpoint(run)
+    folder = RunFolder(run)
+    lstate, _, state = folder.load_checkpoint()
     cfg = TrainConfig(**state["train_config"])
-    if which == "best" and (run / "best.safetensors").exists():
-        weights, meta = read_safetensors(run / "best.safetensors")
-        ev = json.loads((run / "best.json").read_text())
+    ev = folder.best() if which == "best" else None
+    if ev is not None:
+        weights, meta = read_safetensors(folder.best_weights)
         learner = SAC(int(meta["obs_dim"]), int(meta["action_dim"]),
                       SACConfig(**json.loads(meta["config"])))  # fmt: skip
         learner.load_weights(weights)
@@ -452,16 +401,12 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
         learner = SAC(obs_dim, action_dim, SACConfig(**state["sac_config"]))
         learner.load_state_dict(lstate)
         ev = state["evals"][-1] if state["evals"] else {}
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.with_name(dest.name + ".tmp")
-    steps_meta = {"agent_steps": str(ev.get("step", state["step"]))}
-    learner.export(tmp, {**cfg.policy_metadata(), **steps_meta})
-    os.replace(tmp, dest)
-    agent_steps = int(ev.get("step", state["step"]))
-    updates = max(state["updates"], 1)
+    base = run_manifest(state, ev, "humanoid-walk")
+    steps_meta = {"agent_steps": str(base["agent_steps"])}
+    atomic_write(dest, lambda tmp: learner.export(tmp, {**cfg.policy_metadata(), **steps_meta}))
     goal = ev.get("mean_upright_frac", 0) >= 0.999 and ev.get("mean_forward_speed", 0) >= 0.5
     # The actor is first updated after the random steps and the critic warm-up.
-    trained = agent_steps > cfg.seed_steps + cfg.critic_warmup
+    trained = base["agent_steps"] > cfg.seed_steps + cfg.critic_warmup
     untrained_note = (
         ""
         if trained
@@ -472,10 +417,7 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
         )
     )
     manifest = {
-        "command": " ".join(state["command"]),
-        "seed": state["train_config"]["seed"],
-        "env": "humanoid-walk",
-        "action_repeat": 2,
+        **base,
         "which": which,
         "policy": (
             f"LQR stand + {cfg.residual_scale} * SAC residual, clipped to [-2, 2]; the actor sees "
@@ -485,15 +427,6 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
         ),
         "residual_lqr": cfg.residual_lqr,
         "residual_scale": cfg.residual_scale if cfg.residual_lqr else None,
-        "agent_steps": agent_steps,
-        "env_steps": 2 * agent_steps,
-        "agent_steps_run": state["step"],
-        "env_steps_run": 2 * state["step"],
-        "wall_time_s": ev.get("wall_time_s", state["wall_time_s"]),
-        "wall_time_s_run": state["wall_time_s"],
-        "update_time_s_run": state["update_time_s"],
-        "updates_run": state["updates"],
-        "update_ms_mean": 1000 * state["update_time_s"] / updates,
         "goal_upright_whole_episodes_at_0.5_m_per_s": goal,
         "status": (
             "goal reached"
@@ -504,9 +437,9 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
         ),
         "actor_trained": trained,
         "reward_for_training": (
-            f"{state['train_config']['alive_bonus']} * [head >= "
-            f"{state['train_config']['fall_height']} m] + {state['train_config']['speed_weight']}"
-            " * clip(v_x / 1 m/s, 0, 1) - 0.2 * sum max(0, |a| - 0.5)^2 per agent step; episode "
+            f"{cfg.alive_bonus} * [head >= {cfg.fall_height} m] + {cfg.speed_weight}"
+            f" * clip(v_x / 1 m/s, 0, 1) - {cfg.action_cost} * sum max(0, |a| - "
+            f"{cfg.action_threshold})^2 per agent step; episode "
             "ends when the head drops below fall_height"
         ),
         "evaluation_protocol": (
@@ -514,16 +447,10 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
             "tanh(mean) action, true task return (no costs); upright = head above "
             f"{UPRIGHT_HEAD_HEIGHT} m; forward speed = mean centre-of-mass v_x"
         ),
-        "evaluation": ev,
         "learning_curve": [_eval_row(e) for e in state["evals"]],
         "sac_config": state["sac_config"],
-        "train_config": state["train_config"],
-        "pi0_frac_abs_action_above_0.5": ev.get("frac_above_0.5"),
-        "pi0_frac_abs_action_above_0.95": ev.get("frac_above_0.95"),
-        "torch": torch.__version__,
-        "threads": torch.get_num_threads(),
     }
-    _atomic_write_json(dest.with_suffix(".json"), manifest)
+    write_manifest(dest, manifest)
     if manifest["learning_curve"]:
         plot_learning_curve(manifest, learning_curve_path(dest))
     return manifest
@@ -571,96 +498,28 @@ def plot_learning_curve(manifest: dict, path: Path) -> None:
     plt.close(fig)
 
 
+PROG = "rwm-lab train humanoid-walk"
+EXPORT_TO = "checkpoints/humanoid-walk.safetensors"
+"""Where `--export-only` writes without `--export-to`."""
+CONFIGS = (TrainConfig, SACConfig)
+"""The config dataclasses whose fields are this trainer's options."""
+RESUMABLE = ("steps", "max_wall_s")
+"""The settings that `--resume` may change; the others are the run's."""
+SMOKE = {
+    TrainConfig: {"steps": 200, "seed_steps": 100, "batch_size": 32, "eval_every": 200,
+                  "eval_episodes": 1, "checkpoint_every": 100},
+    SACConfig: {"hidden_dim": 32},
+}  # fmt: skip
+"""`--smoke`: tiny networks and ~2 episodes (a test); `--steps` still applies."""
+
+
 def parser() -> argparse.ArgumentParser:
-    """Every option of `rwm-lab train humanoid-walk`."""
-    d, s = TrainConfig(), SACConfig()
-    p = argparse.ArgumentParser(
-        prog="rwm-lab train humanoid-walk", description=__doc__.split("\n")[0]
-    )
-    p.add_argument("--out", default="runs/humanoid-walk", help="run folder (checkpoints, logs)")
-    p.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue from the run folder's latest checkpoint with its stored settings "
-        "(--steps and --max-wall-s may change)",
-    )
-    p.add_argument("--steps", type=int, default=None, help=f"agent steps in total ({d.steps})")
-    p.add_argument(
-        "--max-wall-s",
-        type=float,
-        default=None,
-        help=f"stop after this much training wall time, resumes included ({d.max_wall_s}: no cap)",
-    )
-    p.add_argument("--seed-steps", type=int, default=d.seed_steps, help="random steps first")
-    p.add_argument(
-        "--critic-warmup",
-        type=int,
-        default=d.critic_warmup,
-        help="agent steps after the random ones in which only the critics learn",
-    )
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help="transitions per update")
-    p.add_argument(
-        "--updates-per-step", type=int, default=d.updates_per_step, help="updates per agent step"
-    )
-    p.add_argument("--eval-every", type=int, default=d.eval_every, help="agent steps between evals")
-    p.add_argument("--eval-episodes", type=int, default=d.eval_episodes, help="episodes per eval")
-    p.add_argument(
-        "--checkpoint-every",
-        type=int,
-        default=d.checkpoint_every,
-        help="agent steps between resumable checkpoints",
-    )
-    p.add_argument("--seed", type=int, default=d.seed, help="random seed")
-    p.add_argument(
-        "--fall-height", type=float, default=d.fall_height, help="head height that ends an episode"
-    )
-    p.add_argument("--alive-bonus", type=float, default=d.alive_bonus, help="reward per step up")
-    p.add_argument(
-        "--speed-weight", type=float, default=d.speed_weight, help="weight of the speed term"
-    )
-    p.add_argument("--action-cost", type=float, default=d.action_cost, help="lambda of the cost")
-    p.add_argument("--action-threshold", type=float, default=d.action_threshold, help="c of it")
-    p.add_argument("--pose-noise", type=float, default=d.pose_noise, help="initial pose noise")
-    p.add_argument(
-        "--velocity-noise", type=float, default=d.velocity_noise, help="initial velocity noise"
-    )
-    p.add_argument(
-        "--residual-lqr",
-        action="store_true",
-        help="pi0 = LQR stand + residual-scale * the actor's action, on the state obs",
-    )
-    p.add_argument(
-        "--residual-scale",
-        type=float,
-        default=d.residual_scale,
-        help=f"largest residual per actuator with --residual-lqr ({d.residual_scale})",
-    )
-    p.add_argument("--hidden-dim", type=int, default=s.hidden_dim, help="MLP hidden units")
-    p.add_argument("--lr", type=float, default=s.lr, help="Adam learning rate (actor, critics)")
-    p.add_argument("--init-alpha", type=float, default=s.init_alpha, help="initial temperature")
-    p.add_argument("--gamma", type=float, default=s.gamma, help="discount per agent step")
-    p.add_argument("--tau", type=float, default=s.tau, help="Polyak rate of the target critics")
-    p.add_argument(
-        "--dtype",
-        choices=["fp32", "bf16"],
-        default=s.dtype,
-        help="update precision (bf16: hidden layers under CPU autocast, ~15%% faster here)",
-    )
-    # One thread: on 2 shared cores, more threads only add contention (see train_walker).
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    """Every option of `rwm-lab train humanoid-walk`: the run's, then one per config field."""
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n")[0])
+    add_run_options(p, "runs/humanoid-walk", EXPORT_TO, RESUMABLE)
     p.add_argument("--smoke", action="store_true", help="tiny networks and ~2 episodes (a test)")
-    p.add_argument(
-        "--export-only", action="store_true", help="export from the run folder, no training"
-    )
-    p.add_argument(
-        "--export-to",
-        default=None,
-        help="write weights + manifest here after training or with --export-only "
-        "(default checkpoints/humanoid-walk.safetensors with --export-only)",
-    )
-    p.add_argument(
-        "--export-which", choices=["best", "latest"], default="best", help="which weights to export"
-    )
+    for cls in CONFIGS:
+        add_options(p, cls)
     return p
 
 
@@ -671,7 +530,7 @@ def cli(argv: list[str] | None = None) -> int:
     torch.set_flush_denormal(True)
     run = Path(args.out)
     if args.export_only:
-        dest = Path(args.export_to or "checkpoints/humanoid-walk.safetensors")
+        dest = Path(args.export_to or EXPORT_TO)
         man = export(run, dest, args.export_which)
         ev = man["evaluation"]
         print(
@@ -681,40 +540,14 @@ def cli(argv: list[str] | None = None) -> int:
         )
         return 0
     if args.resume:
-        _, _, saved = load_checkpoint(run)
-        cfg = TrainConfig(**saved["train_config"])
-        cfg = dataclasses.replace(
-            cfg,
-            steps=args.steps or cfg.steps,
-            max_wall_s=cfg.max_wall_s if args.max_wall_s is None else args.max_wall_s,
-        )
-        sac_cfg = SACConfig(**saved["sac_config"])
+        saved = RunFolder(run).stored_state()
+        cfg = resumed(TrainConfig(**saved["train_config"]), args, RESUMABLE, PROG)
+        sac_cfg = resumed(SACConfig(**saved["sac_config"]), args, RESUMABLE, PROG)
     else:
-        fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"steps", "max_wall_s"}
-        cfg = TrainConfig(
-            steps=args.steps or TrainConfig.steps,
-            max_wall_s=args.max_wall_s or 0.0,
-            **{k: getattr(args, k) for k in fields},
-        )
-        sac_cfg = SACConfig(
-            hidden_dim=args.hidden_dim,
-            lr=args.lr,
-            init_alpha=args.init_alpha,
-            gamma=args.gamma,
-            tau=args.tau,
-            dtype=args.dtype,
-        )
-        if args.smoke:
-            cfg = dataclasses.replace(
-                cfg,
-                steps=args.steps or 200,
-                seed_steps=100,
-                batch_size=32,
-                eval_every=200,
-                eval_episodes=1,
-                checkpoint_every=100,
-            )
-            sac_cfg = dataclasses.replace(sac_cfg, hidden_dim=32)
+        smoke = SMOKE if args.smoke else {TrainConfig: {}, SACConfig: {}}
+        steps = {"steps": args.steps} if args.steps else {}
+        cfg = build(TrainConfig, args, **{**smoke[TrainConfig], **steps})
+        sac_cfg = build(SACConfig, args, **smoke[SACConfig])
     if cfg.steps < 1 or cfg.batch_size < 1 or cfg.updates_per_step < 1:
         raise ValueError(
             f"--steps, --batch-size and --updates-per-step must be >= 1; got {cfg.steps}, "

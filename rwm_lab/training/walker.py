@@ -13,8 +13,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -29,6 +27,15 @@ from rwm_lab.agents.checkpoint import read_safetensors
 from rwm_lab.agents.tdmpc2 import TDMPC2, TDMPC2Config
 from rwm_lab.core.replay import Replay, action_cost
 from rwm_lab.envs.dmc import DMCEnv
+from rwm_lab.training.options import add_options, add_run_options, build, resumed
+from rwm_lab.training.runfolder import (
+    Loop,
+    RunFolder,
+    atomic_write,
+    new_state,
+    run_manifest,
+    write_manifest,
+)
 
 
 @dataclass(frozen=True)
@@ -79,39 +86,6 @@ def evaluate(learner: TDMPC2, env: DMCEnv, episodes: int, seed: int) -> dict:
     }
 
 
-def _atomic_write_json(path: Path, obj) -> None:
-    """Write JSON to a temp file, then rename over `path`."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
-
-
-def save_checkpoint(run: Path, learner: TDMPC2, replay: Replay, state: dict) -> None:
-    """Learner + replay + loop state into `ckpt/step_N`, then point `latest.json` at it."""
-    name = f"step_{state['step']:08d}"
-    tmp, final = run / "ckpt" / (name + ".tmp"), run / "ckpt" / name
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    torch.save({**learner.state_dict(), "torch_rng": torch.get_rng_state()}, tmp / "learner.pt")
-    np.savez(tmp / "replay.npz", **replay.arrays())
-    (tmp / "state.json").write_text(json.dumps(state, indent=1))
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(tmp, final)
-    _atomic_write_json(run / "latest.json", {"dir": f"ckpt/{name}"})
-    for old in (run / "ckpt").iterdir():
-        if old.name != name:
-            shutil.rmtree(old, ignore_errors=True)
-
-
-def load_checkpoint(run: Path) -> tuple[dict, dict, dict]:
-    """(learner state, replay arrays, loop state) of the latest checkpoint; no unpickling."""
-    ckpt = run / json.loads((run / "latest.json").read_text())["dir"]
-    learner = torch.load(ckpt / "learner.pt", map_location="cpu", weights_only=True)
-    with np.load(ckpt / "replay.npz", allow_pickle=False) as f:
-        replay = {k: f[k] for k in f.files}
-    return learner, replay, json.loads((ckpt / "state.json").read_text())
-
-
 def _finished(state: dict, cfg: TrainConfig) -> bool:
     """All steps done, or the target return reached `target_count` evaluations in a row."""
     reached = cfg.target_return > 0 and state["streak"] >= cfg.target_count
@@ -120,6 +94,7 @@ def _finished(state: dict, cfg: TrainConfig) -> bool:
 
 def train(run: Path, cfg: TrainConfig, model_cfg: TDMPC2Config, resume: bool, command: list[str]):
     """The training loop; returns the final loop state."""
+    folder = RunFolder(run)
     env = DMCEnv("walker", "walk", action_repeat=2, action_bound=2.0, seed=cfg.seed)
     eval_env = DMCEnv("walker", "walk", action_repeat=2, action_bound=2.0, seed=cfg.seed + 10_000)
     learner = TDMPC2(env.obs_dim, env.action_dim, model_cfg)
@@ -127,34 +102,17 @@ def train(run: Path, cfg: TrainConfig, model_cfg: TDMPC2Config, resume: bool, co
     replay = Replay(episodes, env.episode_steps, env.obs_dim, env.action_dim)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    state = {
-        "step": 0,
-        "episode": 0,
-        "wall_time_s": 0.0,
-        "update_time_s": 0.0,
-        "updates": 0,
-        "evals": [],
-        "best_return": -1.0,
-        "last_eval": 0,
-        "last_ckpt": 0,
-        "streak": 0,
-        "command": command,
-        "train_config": dataclasses.asdict(cfg),
-        "model_config": dataclasses.asdict(model_cfg),
-    }
+    state = new_state(command, streak=0)
     if resume:
-        lstate, rstate, saved = load_checkpoint(run)
-        learner.load_state_dict(lstate)
-        torch.set_rng_state(lstate["torch_rng"])
-        replay.load_arrays(rstate)
-        rng.bit_generator.state = saved.pop("numpy_rng")
-        state.update(
-            saved, train_config=dataclasses.asdict(cfg), model_config=dataclasses.asdict(model_cfg)
-        )
-    run.mkdir(parents=True, exist_ok=True)
-    log = (run / "metrics.jsonl").open("a")
-    t_start, wall0 = time.perf_counter(), state["wall_time_s"]
-    bar = tqdm(total=cfg.steps, initial=state["step"], unit="step", mininterval=5, smoothing=0.05)
+        ckpt = folder.resume(learner, rng, state)
+        with np.load(ckpt / "replay.npz", allow_pickle=False) as f:
+            replay.load_arrays({k: f[k] for k in f.files})
+    state.update(train_config=dataclasses.asdict(cfg), model_config=dataclasses.asdict(model_cfg))
+
+    def save_replay(folder: Path) -> None:
+        np.savez(folder / "replay.npz", **replay.arrays())
+
+    loop = Loop(folder, state, cfg.steps, mininterval=5, smoothing=0.05)
     metrics: dict = {}
     while not _finished(state, cfg):
         obs = env.reset(seed=cfg.seed * 1_000_003 + state["episode"])
@@ -174,59 +132,34 @@ def train(run: Path, cfg: TrainConfig, model_cfg: TDMPC2Config, resume: bool, co
                 metrics = learner.update(*replay.sample(rng, cfg.batch_size, model_cfg.horizon))
                 state["update_time_s"] += time.perf_counter() - t0
                 state["updates"] += 1
-            state["step"] += 1
-            bar.update(1)
-        state["episode"] += 1
-        state["wall_time_s"] = wall0 + time.perf_counter() - t_start
-        ms = 1000 * state["update_time_s"] / max(state["updates"], 1)
-        row = {
-            "kind": "episode",
-            "step": state["step"],
-            "episode": state["episode"],
-            "return": ep_return,
-            "action_cost": ep_cost,
-            "update_ms": ms,
-            "wall_time_s": state["wall_time_s"],
-            **metrics,
-        }
-        log.write(json.dumps(row) + "\n")
-        bar.set_postfix(
+            loop.step()
+        ms = loop.end_episode(metrics, **{"return": ep_return, "action_cost": ep_cost})
+        loop.bar.set_postfix(
             ret=f"{ep_return:.0f}", upd_ms=f"{ms:.0f}", best=f"{state['best_return']:.0f}"
         )
-        if state["step"] - state["last_eval"] >= cfg.eval_every or state["step"] >= cfg.steps:
+        last = state["step"] >= cfg.steps
+        if loop.due("last_eval", cfg.eval_every, last):
             ev = evaluate(learner, eval_env, cfg.eval_episodes, seed=cfg.seed + 20_000)
-            ev.update(step=state["step"], wall_time_s=state["wall_time_s"])
-            state["evals"].append(ev)
-            state["last_eval"] = state["step"]
             state["streak"] = state["streak"] + 1 if ev["mean_return"] >= cfg.target_return else 0
-            log.write(json.dumps({"kind": "eval", **ev}) + "\n")
+            loop.evaluated(ev, lambda path: learner.export(path, env.obs_dim, env.action_dim))
             tqdm.write(
                 f"eval step {state['step']}: return {ev['mean_return']:.1f} "
                 f"{[round(x) for x in ev['returns']]} |a|>0.5 {ev['frac_above_0.5']:.3f} "
                 f"|a|>0.95 {ev['frac_above_0.95']:.3f} wall {state['wall_time_s']:.0f}s"
             )
-            if ev["mean_return"] > state["best_return"]:
-                state["best_return"] = ev["mean_return"]
-                learner.export(run / "best.safetensors.tmp", env.obs_dim, env.action_dim)
-                os.replace(run / "best.safetensors.tmp", run / "best.safetensors")
-                _atomic_write_json(run / "best.json", {**ev, "updates": state["updates"]})
-        log.flush()
-        if state["step"] - state["last_ckpt"] >= cfg.checkpoint_every or state["step"] >= cfg.steps:
-            state["last_ckpt"] = state["step"]
-            save_checkpoint(run, learner, replay, {**state, "numpy_rng": rng.bit_generator.state})
-    bar.close()
-    save_checkpoint(run, learner, replay, {**state, "numpy_rng": rng.bit_generator.state})
-    return state
+        if loop.due("last_ckpt", cfg.checkpoint_every, last):
+            loop.checkpoint(learner, rng, save_replay)
+    return loop.close(learner, rng, save_replay)
 
 
 def export(run: Path, dest: Path, which: str = "best") -> dict:
     """Copy the best (or latest) weights to `dest` and write the manifest `dest.json`."""
-    _, _, state = load_checkpoint(run)
-    if which == "best" and (run / "best.safetensors").exists():
-        weights, meta = read_safetensors(run / "best.safetensors")
-        ev = json.loads((run / "best.json").read_text())
+    folder = RunFolder(run)
+    lstate, _, state = folder.load_checkpoint()
+    ev = folder.best() if which == "best" else None
+    if ev is not None:
+        weights, meta = read_safetensors(folder.best_weights)
     else:
-        lstate, _, _ = load_checkpoint(run)
         learner = TDMPC2(24, 6, TDMPC2Config(**state["model_config"]))
         learner.load_state_dict(lstate)
         weights, meta = (
@@ -234,95 +167,42 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
             {"config": json.dumps(state["model_config"]), "obs_dim": "24", "action_dim": "6"},
         )
         ev = state["evals"][-1] if state["evals"] else {}
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    save_file(weights, str(dest), metadata=meta)
-    agent_steps = int(ev.get("step", state["step"]))
-    ms = 1000 * state["update_time_s"] / max(state["updates"], 1)
+    atomic_write(dest, lambda tmp: save_file(weights, str(tmp), metadata=meta))
     manifest = {
-        "command": " ".join(state["command"]),
-        "seed": state["train_config"]["seed"],
-        "env": "walker-walk",
-        "action_repeat": 2,
-        "agent_steps": agent_steps,
-        "env_steps": 2 * agent_steps,
-        "agent_steps_run": state["step"],
-        "wall_time_s": ev.get("wall_time_s", state["wall_time_s"]),
-        "wall_time_s_run": state["wall_time_s"],
-        "update_ms_mean": ms,
+        **run_manifest(state, ev, "walker-walk"),
         "model_config": state["model_config"],
-        "train_config": state["train_config"],
-        "evaluation": ev,
         "evaluations": [
             {"step": e["step"], "mean_return": e["mean_return"]} for e in state["evals"]
         ],
-        "pi0_frac_abs_action_above_0.5": ev.get("frac_above_0.5"),
-        "pi0_frac_abs_action_above_0.95": ev.get("frac_above_0.95"),
-        "torch": torch.__version__,
-        "threads": torch.get_num_threads(),
     }
-    _atomic_write_json(dest.with_suffix(".json"), manifest)
+    write_manifest(dest, manifest)
     return manifest
 
 
+PROG = "rwm-lab train walker"
+EXPORT_TO = "checkpoints/walker.safetensors"
+"""Where `--export-only` writes without `--export-to`."""
+CONFIGS = (TrainConfig, TDMPC2Config)
+"""The config dataclasses whose fields are this trainer's options."""
+DEFAULTS = {"dtype": "bf16"}
+"""The trainer's defaults where they differ from the dataclasses'."""
+RESUMABLE = ("steps", "target_return", "target_count", "dtype")
+"""The settings that `--resume` may change; the others are the run's."""
+SMOKE = {
+    TrainConfig: {"steps": 500, "seed_steps": 200, "batch_size": 16, "eval_every": 500,
+                  "eval_episodes": 1, "checkpoint_every": 500},
+    TDMPC2Config: {"latent_dim": 16, "hidden_dim": 32, "enc_dim": 32},
+}  # fmt: skip
+"""`--smoke`: a tiny model and one episode (a test); `--steps` still applies."""
+
+
 def parser() -> argparse.ArgumentParser:
-    """Every option of `rwm-lab train walker`."""
-    d, m = TrainConfig(), TDMPC2Config()
-    p = argparse.ArgumentParser(prog="rwm-lab train walker", description=__doc__.split("\n")[0])
-    p.add_argument("--out", default="runs/walker", help="run folder (checkpoints, logs)")
-    p.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue from the run folder's latest "
-        "checkpoint with its stored settings (--steps and --target-* may change)",
-    )
-    p.add_argument("--steps", type=int, default=None, help=f"agent steps in total ({d.steps})")
-    p.add_argument("--seed-steps", type=int, default=d.seed_steps, help="random steps first")
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help="subsequences per update")
-    p.add_argument("--eval-every", type=int, default=d.eval_every, help="agent steps between evals")
-    p.add_argument("--eval-episodes", type=int, default=d.eval_episodes, help="episodes per eval")
-    p.add_argument(
-        "--checkpoint-every",
-        type=int,
-        default=d.checkpoint_every,
-        help="agent steps between resumable checkpoints",
-    )
-    p.add_argument("--seed", type=int, default=d.seed, help="random seed")
-    p.add_argument("--action-cost", type=float, default=d.action_cost, help="lambda of the cost")
-    p.add_argument("--action-threshold", type=float, default=d.action_threshold, help="c of it")
-    p.add_argument(
-        "--target-return",
-        type=float,
-        default=d.target_return,
-        help="stop after --target-count evals in a row at this return (0: never)",
-    )
-    p.add_argument("--target-count", type=int, default=d.target_count, help="see --target-return")
-    p.add_argument("--latent-dim", type=int, default=m.latent_dim, help="latent size")
-    p.add_argument("--hidden-dim", type=int, default=m.hidden_dim, help="MLP hidden units")
-    p.add_argument("--enc-dim", type=int, default=m.enc_dim, help="encoder hidden units")
-    p.add_argument("--num-q", type=int, default=m.num_q, help="Q heads")
-    p.add_argument("--act", choices=["silu", "mish"], default=m.act, help="hidden activation")
-    p.add_argument(
-        "--dtype",
-        choices=["fp32", "bf16"],
-        default=None,
-        help="update precision (default bf16; may change on --resume)",
-    )
-    p.add_argument("--lr", type=float, default=m.lr, help="Adam learning rate")
-    # One thread: on 2 shared cores, 2 threads ran 10x slower whenever another job was busy.
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    """Every option of `rwm-lab train walker`: the run's, then one per config field."""
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n")[0])
+    add_run_options(p, "runs/walker", EXPORT_TO, RESUMABLE)
     p.add_argument("--smoke", action="store_true", help="tiny model and 1 episode (a test)")
-    p.add_argument(
-        "--export-only", action="store_true", help="export from the run folder, no training"
-    )
-    p.add_argument(
-        "--export-to",
-        default=None,
-        help="write weights + manifest here after training "
-        "or with --export-only (default checkpoints/walker.safetensors with --export-only)",
-    )
-    p.add_argument(
-        "--export-which", choices=["best", "latest"], default="best", help="which weights to export"
-    )
+    for cls in CONFIGS:
+        add_options(p, cls, DEFAULTS)
     return p
 
 
@@ -333,7 +213,7 @@ def cli(argv: list[str] | None = None) -> int:
     torch.set_flush_denormal(True)
     run = Path(args.out)
     if args.export_only:
-        dest = Path(args.export_to or "checkpoints/walker.safetensors")
+        dest = Path(args.export_to or EXPORT_TO)
         man = export(run, dest, args.export_which)
         print(
             f"exported {dest} (agent steps {man['agent_steps']}, "
@@ -341,43 +221,14 @@ def cli(argv: list[str] | None = None) -> int:
         )
         return 0
     if args.resume:
-        _, _, saved = load_checkpoint(run)
-        cfg = TrainConfig(**saved["train_config"])
-        cfg = dataclasses.replace(
-            cfg,
-            steps=args.steps or cfg.steps,
-            target_return=args.target_return,
-            target_count=args.target_count,
-        )
-        model_cfg = TDMPC2Config(**saved["model_config"])
-        model_cfg = dataclasses.replace(model_cfg, dtype=args.dtype or model_cfg.dtype)
+        saved = RunFolder(run).stored_state()
+        cfg = resumed(TrainConfig(**saved["train_config"]), args, RESUMABLE, PROG)
+        model_cfg = resumed(TDMPC2Config(**saved["model_config"]), args, RESUMABLE, PROG)
     else:
-        cfg = TrainConfig(
-            **{
-                f.name: getattr(args, f.name) if f.name != "steps" else (args.steps or f.default)
-                for f in dataclasses.fields(TrainConfig)
-            }
-        )
-        model_cfg = TDMPC2Config(
-            latent_dim=args.latent_dim,
-            hidden_dim=args.hidden_dim,
-            enc_dim=args.enc_dim,
-            num_q=args.num_q,
-            act=args.act,
-            dtype=args.dtype or "bf16",
-            lr=args.lr,
-        )
-        if args.smoke:
-            cfg = dataclasses.replace(
-                cfg,
-                steps=args.steps or 500,
-                seed_steps=200,
-                batch_size=16,
-                eval_every=500,
-                eval_episodes=1,
-                checkpoint_every=500,
-            )
-            model_cfg = dataclasses.replace(model_cfg, latent_dim=16, hidden_dim=32, enc_dim=32)
+        smoke = SMOKE if args.smoke else {TrainConfig: {}, TDMPC2Config: {}}
+        steps = {"steps": args.steps} if args.steps else {}
+        cfg = build(TrainConfig, args, DEFAULTS, **{**smoke[TrainConfig], **steps})
+        model_cfg = build(TDMPC2Config, args, DEFAULTS, **smoke[TDMPC2Config])
     command = ["rwm-lab", "train", "walker", *(sys.argv[1:] if argv is None else argv)]
     state = train(run, cfg, model_cfg, args.resume, command)
     if args.export_to:
