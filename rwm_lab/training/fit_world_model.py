@@ -303,6 +303,10 @@ def save_world_model(path: Path, model: nn.Module, cfg: FitConfig, q_ref: np.nda
 # ---- the command ------------------------------------------------------------------------------
 
 
+CONFIGS = (FitConfig,)
+"""The config dataclasses whose fields are this trainer's options."""
+
+
 def parser() -> argparse.ArgumentParser:
     """Every option of `rwm-lab train world-model`: the scene, the output, one per `FitConfig`
     field."""
@@ -336,7 +340,8 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     p.add_argument("--quiet", action="store_true", help="no progress output")
-    add_options(p, FitConfig)
+    for cls in CONFIGS:
+        add_options(p, cls)
     return p
 
 

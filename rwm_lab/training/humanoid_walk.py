@@ -523,6 +523,26 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def configs(args: argparse.Namespace) -> tuple[TrainConfig, SACConfig]:
+    """The run's settings: the stored ones with `RESUMABLE` options applied on `--resume`,
+    else the options given (`--smoke`'s first), else the defaults."""
+    if args.resume:
+        saved = RunFolder(args.out).stored_state()
+        cfg = resumed(TrainConfig(**saved["train_config"]), args, RESUMABLE, PROG)
+        sac_cfg = resumed(SACConfig(**saved["sac_config"]), args, RESUMABLE, PROG)
+    else:
+        smoke = SMOKE if args.smoke else {TrainConfig: {}, SACConfig: {}}
+        steps = {"steps": args.steps} if args.steps else {}
+        cfg = build(TrainConfig, args, **{**smoke[TrainConfig], **steps})
+        sac_cfg = build(SACConfig, args, **smoke[SACConfig])
+    if cfg.steps < 1 or cfg.batch_size < 1 or cfg.updates_per_step < 1:
+        raise ValueError(
+            f"--steps, --batch-size and --updates-per-step must be >= 1; got {cfg.steps}, "
+            f"{cfg.batch_size}, {cfg.updates_per_step}"
+        )
+    return cfg, sac_cfg
+
+
 def cli(argv: list[str] | None = None) -> int:
     """Entry point of `rwm-lab train humanoid-walk`."""
     args = parser().parse_args(argv)
@@ -539,20 +559,7 @@ def cli(argv: list[str] | None = None) -> int:
             f"v_x {ev.get('mean_forward_speed')})"
         )
         return 0
-    if args.resume:
-        saved = RunFolder(run).stored_state()
-        cfg = resumed(TrainConfig(**saved["train_config"]), args, RESUMABLE, PROG)
-        sac_cfg = resumed(SACConfig(**saved["sac_config"]), args, RESUMABLE, PROG)
-    else:
-        smoke = SMOKE if args.smoke else {TrainConfig: {}, SACConfig: {}}
-        steps = {"steps": args.steps} if args.steps else {}
-        cfg = build(TrainConfig, args, **{**smoke[TrainConfig], **steps})
-        sac_cfg = build(SACConfig, args, **smoke[SACConfig])
-    if cfg.steps < 1 or cfg.batch_size < 1 or cfg.updates_per_step < 1:
-        raise ValueError(
-            f"--steps, --batch-size and --updates-per-step must be >= 1; got {cfg.steps}, "
-            f"{cfg.batch_size}, {cfg.updates_per_step}"
-        )
+    cfg, sac_cfg = configs(args)
     command = ["rwm-lab", "train", "humanoid-walk", *(sys.argv[1:] if argv is None else argv)]
     state = train(run, cfg, sac_cfg, args.resume, command)
     if args.export_to:

@@ -206,6 +206,21 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def configs(args: argparse.Namespace) -> tuple[TrainConfig, TDMPC2Config]:
+    """The run's settings: the stored ones with `RESUMABLE` options applied on `--resume`,
+    else the options given (`--smoke`'s first), else the defaults."""
+    if args.resume:
+        saved = RunFolder(args.out).stored_state()
+        cfg = resumed(TrainConfig(**saved["train_config"]), args, RESUMABLE, PROG)
+        model_cfg = resumed(TDMPC2Config(**saved["model_config"]), args, RESUMABLE, PROG)
+    else:
+        smoke = SMOKE if args.smoke else {TrainConfig: {}, TDMPC2Config: {}}
+        steps = {"steps": args.steps} if args.steps else {}
+        cfg = build(TrainConfig, args, DEFAULTS, **{**smoke[TrainConfig], **steps})
+        model_cfg = build(TDMPC2Config, args, DEFAULTS, **smoke[TDMPC2Config])
+    return cfg, model_cfg
+
+
 def cli(argv: list[str] | None = None) -> int:
     """Entry point of `rwm-lab train walker`."""
     args = parser().parse_args(argv)
@@ -220,15 +235,7 @@ def cli(argv: list[str] | None = None) -> int:
             f"eval {man['evaluation'].get('mean_return')})"
         )
         return 0
-    if args.resume:
-        saved = RunFolder(run).stored_state()
-        cfg = resumed(TrainConfig(**saved["train_config"]), args, RESUMABLE, PROG)
-        model_cfg = resumed(TDMPC2Config(**saved["model_config"]), args, RESUMABLE, PROG)
-    else:
-        smoke = SMOKE if args.smoke else {TrainConfig: {}, TDMPC2Config: {}}
-        steps = {"steps": args.steps} if args.steps else {}
-        cfg = build(TrainConfig, args, DEFAULTS, **{**smoke[TrainConfig], **steps})
-        model_cfg = build(TDMPC2Config, args, DEFAULTS, **smoke[TDMPC2Config])
+    cfg, model_cfg = configs(args)
     command = ["rwm-lab", "train", "walker", *(sys.argv[1:] if argv is None else argv)]
     state = train(run, cfg, model_cfg, args.resume, command)
     if args.export_to:
