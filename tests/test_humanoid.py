@@ -1,4 +1,4 @@
-"""humanoid-stand: the world-model fit, the LQR agent through the Session, falls (issue 5)."""
+"""humanoid-stand: the world-model fit, the LQR agent through the Session, falls."""
 
 from __future__ import annotations
 

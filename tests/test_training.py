@@ -38,6 +38,11 @@ OLD_OPTIONS = {
 }
 
 
+def _configs(trainer) -> tuple[type, ...]:
+    command = getattr(trainer, "COMMAND", None)
+    return tuple(command.configs.values()) if command else trainer.CONFIGS
+
+
 def _options(parser: argparse.ArgumentParser) -> dict[str, argparse.Action]:
     return {s: a for a in parser._actions for s in a.option_strings}
 
@@ -50,7 +55,7 @@ def _as_help(doc: str, names: set[str]) -> str:
 @pytest.mark.parametrize("trainer", TRAINERS, ids=lambda m: m.__name__.rsplit(".", 1)[1])
 def test_every_config_field_is_an_option_with_its_docstring_as_help(trainer) -> None:
     options = _options(trainer.parser())
-    for cls in trainer.CONFIGS:
+    for cls in _configs(trainer):
         docs = field_docs(cls)
         names = {f.name for f in dataclasses.fields(cls)}
         for f in dataclasses.fields(cls):
@@ -84,11 +89,19 @@ def test_the_old_option_names_stay(trainer) -> None:
 def test_defaults_are_the_dataclasses(trainer) -> None:
     argv = ["humanoid-stand"] if trainer is fit_world_model else []
     args = trainer.parser().parse_args(argv)
-    defaults = getattr(trainer, "DEFAULTS", {})
-    for cls in trainer.CONFIGS:
+    defaults = trainer.COMMAND.defaults if trainer is not fit_world_model else {}
+    for cls in _configs(trainer):
         own = {k: v for k, v in defaults.items() if k in {f.name for f in dataclasses.fields(cls)}}
         assert build(cls, args, defaults) == dataclasses.replace(cls(), **own)
-    assert walker.DEFAULTS == {"dtype": "bf16"}  # the walker trains in bf16 unless told
+    assert walker.COMMAND.defaults == {"dtype": "bf16"}  # the walker trains in bf16 unless told
+
+
+def test_smoke_settings_yield_to_steps() -> None:
+    args = humanoid_walk.parser().parse_args(["--smoke", "--steps", "120", "--seed-steps", "7"])
+    cfg, sac_cfg = humanoid_walk.COMMAND.settings(args)
+    assert (cfg.steps, cfg.seed_steps, sac_cfg.hidden_dim) == (120, 100, 32)
+    with pytest.raises(ValueError, match="must be >= 1"):
+        humanoid_walk.COMMAND.settings(humanoid_walk.parser().parse_args(["--batch-size", "0"]))
 
 
 @pytest.mark.parametrize(
@@ -102,7 +115,7 @@ def test_defaults_are_the_dataclasses(trainer) -> None:
 def test_shipped_commands_rebuild_their_configs(name, trainer, configs) -> None:
     manifest = json.loads((CHECKPOINTS / f"{name}.json").read_text())
     args = trainer.parser().parse_args(shlex.split(manifest["command"])[3:])
-    built = trainer.configs(args)
+    built = trainer.COMMAND.settings(args)
     for cfg, key in zip(built, configs, strict=True):
         assert dataclasses.asdict(cfg) == manifest[key], key
 
@@ -124,7 +137,7 @@ def test_tuple_fields_are_comma_separated() -> None:
 def test_resume_changes_only_the_resumable_settings(capsys) -> None:
     stored = walker.TrainConfig(steps=1000, seed=3, target_return=500.0)
     args = walker.parser().parse_args(["--resume", "--steps", "2000", "--seed", "4"])
-    cfg = resumed(stored, args, walker.RESUMABLE, walker.PROG)
+    cfg = resumed(stored, args, walker.COMMAND.resumable, walker.COMMAND.prog)
     assert cfg == dataclasses.replace(stored, steps=2000)  # the stored target stays
     assert "--seed 4 ignored on --resume" in capsys.readouterr().err
 

@@ -1,6 +1,6 @@
 """An LQR standing controller for dm_control's humanoid, computed from the model itself.
 
-Four steps, each from MuJoCo, none hand-tuned per joint (issue 5, humanoid-stand):
+Four steps, each from MuJoCo, none hand-tuned per joint:
 
 1. `standing_pose`: from the model's default pose, a short least-squares fit of root height,
    roll/pitch and the abdomen and leg joints so that both feet are flat, the centre of mass is

@@ -24,19 +24,16 @@ above is on a). The LQR is computed from the env's model (`lqr.compute_standing_
 actor's output layer starts at zero: the mean residual is 0, so pi0 starts as the LQR stand, and
 the exploration std is the same for every actuator (0.22 before tanh).
 
-Run folder (git-ignored, default `runs/humanoid-walk/`): `replay/chunk_N.npz` (append-only),
-`ckpt/step_N/` (learner + optimisers + RNG, replay tail, loop state; written to a temp folder
-then renamed), `latest.json`, `best.safetensors` + `best.json`, `metrics.jsonl`.
+The run folder (default `runs/humanoid-walk/`) is `training.runfolder`'s, with the replay as
+append-only chunks `replay/chunk_N.npz` and each checkpoint's `replay_tail.npz`.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import json
 import os
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,7 +50,7 @@ from rwm_lab.core.replay import action_cost
 from rwm_lab.envs import SimulationDiverged
 from rwm_lab.envs.dmc import DMCEnv
 from rwm_lab.envs.standing import FOOT_GEOMS, standing_pose
-from rwm_lab.training.options import add_options, add_run_options, build, resumed
+from rwm_lab.training.options import TrainerCommand
 from rwm_lab.training.runfolder import (
     Loop,
     RunFolder,
@@ -117,6 +114,11 @@ class TrainConfig:
     v_x asks for ~2.6, saturated), so this leaves the residual little authority to walk."""
 
     def __post_init__(self):
+        if self.steps < 1 or self.batch_size < 1 or self.updates_per_step < 1:
+            raise ValueError(
+                f"steps, batch_size and updates_per_step must be >= 1; got {self.steps}, "
+                f"{self.batch_size}, {self.updates_per_step}"
+            )
         if self.residual_lqr and not self.residual_scale > 0:
             raise ValueError(f"residual_scale must be > 0, got {self.residual_scale!r}")
 
@@ -498,74 +500,41 @@ def plot_learning_curve(manifest: dict, path: Path) -> None:
     plt.close(fig)
 
 
-PROG = "rwm-lab train humanoid-walk"
-EXPORT_TO = "checkpoints/humanoid-walk.safetensors"
-"""Where `--export-only` writes without `--export-to`."""
-CONFIGS = (TrainConfig, SACConfig)
-"""The config dataclasses whose fields are this trainer's options."""
-RESUMABLE = ("steps", "max_wall_s")
-"""The settings that `--resume` may change; the others are the run's."""
-SMOKE = {
-    TrainConfig: {"steps": 200, "seed_steps": 100, "batch_size": 32, "eval_every": 200,
-                  "eval_episodes": 1, "checkpoint_every": 100},
-    SACConfig: {"hidden_dim": 32},
-}  # fmt: skip
-"""`--smoke`: tiny networks and ~2 episodes (a test); `--steps` still applies."""
+COMMAND = TrainerCommand(
+    prog="rwm-lab train humanoid-walk",
+    description=__doc__.split("\n")[0],
+    out="runs/humanoid-walk",
+    export_to="checkpoints/humanoid-walk.safetensors",
+    configs={"train_config": TrainConfig, "sac_config": SACConfig},
+    resumable=("steps", "max_wall_s"),
+    smoke={
+        TrainConfig: {
+            "steps": 200,
+            "seed_steps": 100,
+            "batch_size": 32,
+            "eval_every": 200,
+            "eval_episodes": 1,
+            "checkpoint_every": 100,
+        },
+        SACConfig: {"hidden_dim": 32},
+    },
+    smoke_help="tiny networks and ~2 episodes (a test)",
+)
+"""`rwm-lab train humanoid-walk`'s options and what they build."""
+parser = COMMAND.parser
 
 
-def parser() -> argparse.ArgumentParser:
-    """Every option of `rwm-lab train humanoid-walk`: the run's, then one per config field."""
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n")[0])
-    add_run_options(p, "runs/humanoid-walk", EXPORT_TO, RESUMABLE)
-    p.add_argument("--smoke", action="store_true", help="tiny networks and ~2 episodes (a test)")
-    for cls in CONFIGS:
-        add_options(p, cls)
-    return p
-
-
-def configs(args: argparse.Namespace) -> tuple[TrainConfig, SACConfig]:
-    """The run's settings: the stored ones with `RESUMABLE` options applied on `--resume`,
-    else the options given (`--smoke`'s first), else the defaults."""
-    if args.resume:
-        saved = RunFolder(args.out).stored_state()
-        cfg = resumed(TrainConfig(**saved["train_config"]), args, RESUMABLE, PROG)
-        sac_cfg = resumed(SACConfig(**saved["sac_config"]), args, RESUMABLE, PROG)
-    else:
-        smoke = SMOKE if args.smoke else {TrainConfig: {}, SACConfig: {}}
-        steps = {"steps": args.steps} if args.steps else {}
-        cfg = build(TrainConfig, args, **{**smoke[TrainConfig], **steps})
-        sac_cfg = build(SACConfig, args, **smoke[SACConfig])
-    if cfg.steps < 1 or cfg.batch_size < 1 or cfg.updates_per_step < 1:
-        raise ValueError(
-            f"--steps, --batch-size and --updates-per-step must be >= 1; got {cfg.steps}, "
-            f"{cfg.batch_size}, {cfg.updates_per_step}"
-        )
-    return cfg, sac_cfg
+def _exported(m: dict) -> str:
+    ev = m["evaluation"]
+    return (
+        f"agent steps {m['agent_steps']}, return {ev.get('mean_return')}, upright "
+        f"{ev.get('mean_upright_frac')}, v_x {ev.get('mean_forward_speed')}"
+    )
 
 
 def cli(argv: list[str] | None = None) -> int:
     """Entry point of `rwm-lab train humanoid-walk`."""
-    args = parser().parse_args(argv)
-    torch.set_num_threads(args.threads)
-    torch.set_flush_denormal(True)
-    run = Path(args.out)
-    if args.export_only:
-        dest = Path(args.export_to or EXPORT_TO)
-        man = export(run, dest, args.export_which)
-        ev = man["evaluation"]
-        print(
-            f"exported {dest} (agent steps {man['agent_steps']}, return "
-            f"{ev.get('mean_return')}, upright {ev.get('mean_upright_frac')}, "
-            f"v_x {ev.get('mean_forward_speed')})"
-        )
-        return 0
-    cfg, sac_cfg = configs(args)
-    command = ["rwm-lab", "train", "humanoid-walk", *(sys.argv[1:] if argv is None else argv)]
-    state = train(run, cfg, sac_cfg, args.resume, command)
-    if args.export_to:
-        export(run, Path(args.export_to), args.export_which)
-    print(f"done: {state['step']} agent steps, best eval {state['best_return']:.1f}")
-    return 0
+    return COMMAND.main(argv, train, export, _exported)
 
 
 if __name__ == "__main__":

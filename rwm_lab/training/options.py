@@ -1,5 +1,6 @@
-"""Command-line options generated from config dataclasses: one `--field-name` per field, its
-docstring (the string literal right after the field) as the help, the dataclass's default.
+"""The trainers' command lines: options generated from config dataclasses (one `--field-name`
+per field, its docstring, the string literal right after the field, as the help, the dataclass's
+default) and `TrainerCommand`, the command of a trainer with a run folder.
 
 Every generated option parses to None when it is not given, so that a trainer can tell the
 options given on the command line (`given`) from the defaults (`build`); `--resume` uses that to
@@ -18,6 +19,11 @@ import sys
 import textwrap
 import typing
 from collections.abc import Iterable
+from pathlib import Path
+
+import torch
+
+from rwm_lab.training.runfolder import RunFolder
 
 
 @functools.cache
@@ -164,3 +170,74 @@ def add_run_options(
     p.add_argument(
         "--export-which", choices=["best", "latest"], default="best", help="which weights to export"
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainerCommand:
+    """The command line of a trainer with a run folder (`rwm-lab train walker`, ...): the run's
+    options, then one per field of each config dataclass."""
+
+    prog: str
+    description: str
+    out: str
+    """The default run folder."""
+    export_to: str
+    """Where `--export-only` writes without `--export-to`."""
+    configs: dict[str, type]
+    """The config dataclasses, by their key in the run's `state.json`; `train` takes them in
+    this order."""
+    resumable: tuple[str, ...]
+    """The settings that `--resume` may change; the others are the run's."""
+    smoke: dict[type, dict]
+    """`--smoke`'s settings (a test); `--steps` still applies."""
+    smoke_help: str
+    defaults: dict = dataclasses.field(default_factory=dict)
+    """The trainer's defaults where they differ from the dataclasses'."""
+
+    def parser(self) -> argparse.ArgumentParser:
+        p = argparse.ArgumentParser(prog=self.prog, description=self.description)
+        add_run_options(p, self.out, self.export_to, self.resumable)
+        p.add_argument("--smoke", action="store_true", help=self.smoke_help)
+        for cls in self.configs.values():
+            add_options(p, cls, self.defaults)
+        return p
+
+    def settings(self, args: argparse.Namespace, stored: dict | None = None) -> tuple:
+        """The run's configs: with `stored` (a resumed run's state), its settings with the
+        `resumable` options given; else the options given (`--smoke`'s first), else the
+        defaults."""
+        if stored is not None:
+            return tuple(
+                resumed(cls(**stored[key]), args, self.resumable, self.prog)
+                for key, cls in self.configs.items()
+            )
+        steps = {"steps": args.steps} if getattr(args, "steps", None) else {}
+        out = []
+        for cls in self.configs.values():
+            fixed = self.smoke.get(cls, {}) if args.smoke else {}
+            if "steps" in {f.name for f in dataclasses.fields(cls)}:
+                fixed = {**fixed, **steps}
+            out.append(build(cls, args, self.defaults, **fixed))
+        return tuple(out)
+
+    def main(self, argv: list[str] | None, train, export, exported) -> int:
+        """Parse `argv`, then export (`--export-only`) or train and maybe export.
+
+        `train(run, *configs, resume, command)` returns the final loop state, `export(run,
+        dest, which)` the manifest, which `exported(manifest)` describes in a few words."""
+        args = self.parser().parse_args(argv)
+        torch.set_num_threads(args.threads)
+        torch.set_flush_denormal(True)
+        run = Path(args.out)
+        if args.export_only:
+            dest = Path(args.export_to or self.export_to)
+            print(f"exported {dest} ({exported(export(run, dest, args.export_which))})")
+            return 0
+        stored = RunFolder(run).stored_state() if args.resume else None
+        configs = self.settings(args, stored)
+        command = [*self.prog.split(), *(sys.argv[1:] if argv is None else argv)]
+        state = train(run, *configs, args.resume, command)
+        if args.export_to:
+            export(run, Path(args.export_to), args.export_which)
+        print(f"done: {state['step']} agent steps, best eval {state['best_return']:.1f}")
+        return 0

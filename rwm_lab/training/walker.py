@@ -3,17 +3,15 @@
 No planning: the agent acts with the policy prior (a sample while training, the mean when
 evaluating), one update per agent step after random seed steps. The thresholded action cost
 `lambda * sum_i max(0, |a_i| - c)^2` (paper appendix B) is subtracted from the training reward
-only; evaluations report the true task return. Run folder (git-ignored, default `runs/walker/`):
-`ckpt/step_N/` (learner, replay, loop state; written to a temp folder then renamed),
-`latest.json`, `best.safetensors`, `metrics.jsonl`. `--export-only` ships weights + manifest.
+only; evaluations report the true task return. The run folder (default `runs/walker/`) is
+`training.runfolder`'s, the replay in each checkpoint's `replay.npz`; `--export-only` ships
+weights + manifest.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +25,7 @@ from rwm_lab.agents.checkpoint import read_safetensors
 from rwm_lab.agents.tdmpc2 import TDMPC2, TDMPC2Config
 from rwm_lab.core.replay import Replay, action_cost
 from rwm_lab.envs.dmc import DMCEnv
-from rwm_lab.training.options import add_options, add_run_options, build, resumed
+from rwm_lab.training.options import TrainerCommand
 from rwm_lab.training.runfolder import (
     Loop,
     RunFolder,
@@ -179,69 +177,39 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
     return manifest
 
 
-PROG = "rwm-lab train walker"
-EXPORT_TO = "checkpoints/walker.safetensors"
-"""Where `--export-only` writes without `--export-to`."""
-CONFIGS = (TrainConfig, TDMPC2Config)
-"""The config dataclasses whose fields are this trainer's options."""
-DEFAULTS = {"dtype": "bf16"}
-"""The trainer's defaults where they differ from the dataclasses'."""
-RESUMABLE = ("steps", "target_return", "target_count", "dtype")
-"""The settings that `--resume` may change; the others are the run's."""
-SMOKE = {
-    TrainConfig: {"steps": 500, "seed_steps": 200, "batch_size": 16, "eval_every": 500,
-                  "eval_episodes": 1, "checkpoint_every": 500},
-    TDMPC2Config: {"latent_dim": 16, "hidden_dim": 32, "enc_dim": 32},
-}  # fmt: skip
-"""`--smoke`: a tiny model and one episode (a test); `--steps` still applies."""
-
-
-def parser() -> argparse.ArgumentParser:
-    """Every option of `rwm-lab train walker`: the run's, then one per config field."""
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n")[0])
-    add_run_options(p, "runs/walker", EXPORT_TO, RESUMABLE)
-    p.add_argument("--smoke", action="store_true", help="tiny model and 1 episode (a test)")
-    for cls in CONFIGS:
-        add_options(p, cls, DEFAULTS)
-    return p
-
-
-def configs(args: argparse.Namespace) -> tuple[TrainConfig, TDMPC2Config]:
-    """The run's settings: the stored ones with `RESUMABLE` options applied on `--resume`,
-    else the options given (`--smoke`'s first), else the defaults."""
-    if args.resume:
-        saved = RunFolder(args.out).stored_state()
-        cfg = resumed(TrainConfig(**saved["train_config"]), args, RESUMABLE, PROG)
-        model_cfg = resumed(TDMPC2Config(**saved["model_config"]), args, RESUMABLE, PROG)
-    else:
-        smoke = SMOKE if args.smoke else {TrainConfig: {}, TDMPC2Config: {}}
-        steps = {"steps": args.steps} if args.steps else {}
-        cfg = build(TrainConfig, args, DEFAULTS, **{**smoke[TrainConfig], **steps})
-        model_cfg = build(TDMPC2Config, args, DEFAULTS, **smoke[TDMPC2Config])
-    return cfg, model_cfg
+COMMAND = TrainerCommand(
+    prog="rwm-lab train walker",
+    description=__doc__.split("\n")[0],
+    out="runs/walker",
+    export_to="checkpoints/walker.safetensors",
+    configs={"train_config": TrainConfig, "model_config": TDMPC2Config},
+    resumable=("steps", "target_return", "target_count", "dtype"),
+    smoke={
+        TrainConfig: {
+            "steps": 500,
+            "seed_steps": 200,
+            "batch_size": 16,
+            "eval_every": 500,
+            "eval_episodes": 1,
+            "checkpoint_every": 500,
+        },
+        TDMPC2Config: {"latent_dim": 16, "hidden_dim": 32, "enc_dim": 32},
+    },
+    smoke_help="tiny model and 1 episode (a test)",
+    defaults={"dtype": "bf16"},
+)
+"""`rwm-lab train walker`'s options and what they build."""
+parser = COMMAND.parser
 
 
 def cli(argv: list[str] | None = None) -> int:
     """Entry point of `rwm-lab train walker`."""
-    args = parser().parse_args(argv)
-    torch.set_num_threads(args.threads)
-    torch.set_flush_denormal(True)
-    run = Path(args.out)
-    if args.export_only:
-        dest = Path(args.export_to or EXPORT_TO)
-        man = export(run, dest, args.export_which)
-        print(
-            f"exported {dest} (agent steps {man['agent_steps']}, "
-            f"eval {man['evaluation'].get('mean_return')})"
-        )
-        return 0
-    cfg, model_cfg = configs(args)
-    command = ["rwm-lab", "train", "walker", *(sys.argv[1:] if argv is None else argv)]
-    state = train(run, cfg, model_cfg, args.resume, command)
-    if args.export_to:
-        export(run, Path(args.export_to), args.export_which)
-    print(f"done: {state['step']} agent steps, best eval {state['best_return']:.1f}")
-    return 0
+    return COMMAND.main(
+        argv,
+        train,
+        export,
+        lambda m: f"agent steps {m['agent_steps']}, eval {m['evaluation'].get('mean_return')}",
+    )
 
 
 if __name__ == "__main__":
