@@ -291,6 +291,69 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
     p = sub.add_parser(
+        "sweep",
+        help="conditions x seeds x grid points on Ray (local, or a cluster with --address)",
+        description="One Ray task per (condition, seed, grid point), each one Session through "
+        "the lab's loop; the experiment's tables per grid point with 95%% intervals over "
+        "seeds (a bootstrap that resamples seeds), written as <scene>-sweep.json and "
+        "<scene>-sweep.png. Each finished trace is stored in --out-dir/traces under a "
+        "fingerprint of its settings and the lab's code: it is never rerun, and a killed "
+        "sweep resumes. A task whose worker dies is retried once; a task that fails is "
+        "reported with its settings and the rest goes on (exit status 1).",
+    )
+    _add_scene_args(p, default=DEFAULT_SCENE)
+    p.add_argument(
+        "--controllers",
+        default=None,
+        help="comma-separated conditions (see `rwm-lab experiment --help`); default: "
+        "rwm,none,jacobian (point mass) or none,rwm (none is always added for dm_control)",
+    )
+    p.add_argument(
+        "--seeds",
+        default=None,
+        help="seeds: a list with ranges, e.g. 0-3,7 (default: --seed or the scene's)",
+    )
+    p.add_argument(
+        "--grid",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=V1,V2,...",
+        help="a grid axis, e.g. --grid controller.lr=1e-3,3e-4 (repeatable: the product of "
+        "all axes; values validated like --set; commas inside [...] belong to a value)",
+    )
+    p.add_argument(
+        "--steps",
+        type=_count(1),
+        default=None,
+        help="agent steps per task (default: the scene's run.steps)",
+    )
+    p.add_argument(
+        "--out-dir",
+        type=Path,
+        default=RECORDINGS_DIR / "sweep",
+        help="where traces, summary and figure go (default: recordings/sweep/)",
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        help="an existing Ray cluster, e.g. 10.0.0.5:6379 (default: a local Ray on "
+        "127.0.0.1 for this run)",
+    )
+    p.add_argument(
+        "--workers",
+        type=_count(1),
+        default=None,
+        help="local Ray only: worker processes (default: one per core)",
+    )
+    p.add_argument(
+        "--ray-temp-dir",
+        type=Path,
+        default=None,
+        help="local Ray only: its session folder (default: a fresh temporary one, removed)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    p = sub.add_parser(
         "bench",
         help="measure agent steps per second per controller",
         description="Agent steps/s for none vs rwm vs jacobian, side by side in "
@@ -605,6 +668,36 @@ def _density(args) -> int:
     return 0
 
 
+def _sweep(args) -> int:
+    from rwm_lab.sim.conditions import split_conditions
+    from rwm_lab.studies.sweep import parse_seeds, run_sweep
+
+    scene = _load(args)
+    default = "rwm,none,jacobian" if scene.env.kind == "pointmass" else "none,rwm"
+    try:
+        seeds = (
+            parse_seeds(args.seeds)
+            if args.seeds
+            else [args.seed if args.seed is not None else scene.run.seed]
+        )
+        return run_sweep(
+            args.scene,
+            args.overrides,
+            split_conditions(args.controllers or default),
+            seeds,
+            args.grid,
+            args.steps,
+            args.out_dir,
+            address=args.address,
+            workers=args.workers,
+            ray_temp_dir=args.ray_temp_dir,
+            progress=not args.no_progress,
+        )
+    except ValueError as exc:  # SceneError, an unknown condition, a bad --seeds or --grid
+        print(f"rwm-lab: error: {exc}", file=sys.stderr)
+        return 2
+
+
 def _bench(args) -> int:
     from rwm_lab.studies.bench import run_bench, update_times
 
@@ -641,6 +734,7 @@ COMMANDS = {
     "record": _record,
     "experiment": _experiment,
     "density": _density,
+    "sweep": _sweep,
     "bench": _bench,
 }
 
