@@ -27,7 +27,6 @@ from rwm_lab.config.scene import (
     available_scenes,
     load_scene,
 )
-from rwm_lab.sim.conditions import CONDITIONS
 
 DEFAULT_SCENE = "pointmass-aftereffect"
 
@@ -92,6 +91,25 @@ def _host(text: str) -> str:
 
 
 RECORDINGS_DIR = PROJECT_DIR / "recordings"
+
+
+def _conditions():
+    from rwm_lab.sim.conditions import CONDITIONS
+
+    return CONDITIONS
+
+
+class _LazyHelp(str):
+    """Help text computed only when help is shown (the condition registry imports torch, which
+    a command line that fails on its options need not pay for)."""
+
+    def __new__(cls, make):
+        self = super().__new__(cls, "(computed)")
+        self.make = make
+        return self
+
+    def __mod__(self, params):
+        return self.make() % params
 
 
 def _add_scene_args(p: argparse.ArgumentParser, default: str | None = None) -> None:
@@ -223,9 +241,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--controllers",
         default=None,
-        help="comma-separated conditions to compare: "
-        + "; ".join(f"{n} ({c.help})" for n, c in CONDITIONS.items())
-        + ". Default: rwm,none,jacobian (point mass) or none,rwm,rwm-paper,online",
+        help=_LazyHelp(
+            lambda: (
+                "comma-separated conditions to compare: "
+                + "; ".join(f"{n} ({c.help})" for n, c in _conditions().items())
+                + ". Default: rwm,none,jacobian (point mass) or none,rwm,rwm-paper,online"
+            )
+        ),
     )
     p.add_argument(
         "--steps",
@@ -424,12 +446,17 @@ def _os_message(exc: OSError) -> str:
     return f"{name}: {text}" if name else text
 
 
-# Anticipated input failures (exit 2); everything else is a runtime failure (exit 1).
 def _input_errors() -> tuple[type[BaseException], ...]:
-    from rwm_lab.agents.checkpoint import CheckpointError
-    from rwm_lab.sim.preflight import SessionBuildError
-
-    return (SceneError, CheckpointError, SessionBuildError, UsageError)
+    """Anticipated input failures (exit 2); everything else is a runtime failure (exit 1).
+    Only the modules already imported can have raised theirs."""
+    kinds: list[type[BaseException]] = [SceneError, UsageError]
+    for module, name in (
+        ("rwm_lab.agents.checkpoint", "CheckpointError"),
+        ("rwm_lab.sim.preflight", "SessionBuildError"),
+    ):
+        if module in sys.modules:
+            kinds.append(getattr(sys.modules[module], name))
+    return tuple(kinds)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -441,12 +468,13 @@ def main(argv: list[str] | None = None) -> int:
     _signal_seen.clear()
     previous = _install_stop_signals()
     try:
-        configure_process()
         if len(argv) >= 2 and argv[0] == "train" and argv[1] in TRAINERS:  # own options
+            configure_process()
             code = _train(argv[1], argv[2:])
         else:
             args = build_parser().parse_args(argv)
-            code = COMMANDS[args.command](args)
+            code = COMMANDS[args.command](args)  # each calls configure_process() when it
+            # has checked its input (_load): a bad option or scene costs no torch import
         sys.stdout.flush()
         return code
     except KeyboardInterrupt:
@@ -485,7 +513,17 @@ def main(argv: list[str] | None = None) -> int:
 
 def _serve(args) -> int:
     from rwm_lab.panel import serve
+    from rwm_lab.panel.app import check_bind
 
+    try:  # a bad host or port fails at once, before the scene is built
+        check_bind(args.host, args.port)
+    except OSError:
+        raise
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    from rwm_lab.config.process import configure_process
+
+    configure_process()
     serve(args.scene, host=args.host, port=args.port, overrides=args.overrides, seed=args.seed)
     return 128 + _signal_seen[0] if _signal_seen else 0
 
@@ -501,22 +539,29 @@ def _scenes(args) -> int:
 
 
 def _load(args):
-    return load_scene(args.scene, args.overrides)
+    from rwm_lab.config.process import configure_process
+
+    scene = load_scene(args.scene, args.overrides)
+    configure_process()
+    return scene
 
 
 def _record(args) -> int:
+    scene = _load(args)  # first: a bad scene costs no heavy import
     from rwm_lab.sim.preflight import build_session
     from rwm_lab.sim.run import run
     from rwm_lab.sinks.progress import ProgressBar
     from rwm_lab.sinks.record import RerunRecorder, check_destination, default_recording_path
 
-    scene = _load(args)
-    if args.out is not None:  # refuse an unusable place before any work
-        out = check_destination(args.out, overwrite=args.overwrite)
-        if scene.env.kind == "pointmass":
-            check_destination(out.with_suffix(".reaches.png"), overwrite=args.overwrite)
-    else:
-        out = check_destination(default_recording_path(RECORDINGS_DIR, scene.name))
+    try:  # refuse an unusable place before any work
+        if args.out is not None:
+            out = check_destination(args.out, overwrite=args.overwrite)
+            if scene.env.kind == "pointmass":
+                check_destination(out.with_suffix(".reaches.png"), overwrite=args.overwrite)
+        else:
+            out = check_destination(default_recording_path(RECORDINGS_DIR, scene.name))
+    except OSError as exc:
+        raise UsageError(_os_message(exc)) from None
     session = build_session(
         scene, controller=args.controller, perturbation=args.perturbation, seed=args.seed
     )
@@ -588,11 +633,12 @@ def _check_out_dir(path: Path) -> None:
     """OSError unless `path` is (or can be made) a folder we can write in."""
     from rwm_lab.sinks.record import check_destination
 
-    if path.exists() and not path.is_dir():
-        raise NotADirectoryError(
-            20, "is not a folder; accepted: a folder for the results", str(path)
-        )
-    check_destination(path / "probe.tmp", overwrite=True)
+    try:
+        if path.exists() and not path.is_dir():
+            raise NotADirectoryError(20, "is not a folder; accepted: a results folder", str(path))
+        check_destination(path / "probe.tmp", overwrite=True)
+    except OSError as exc:
+        raise UsageError(_os_message(exc)) from None
 
 
 def _preflight(scene, seeds: list[int]) -> None:
@@ -609,9 +655,9 @@ def _preflight(scene, seeds: list[int]) -> None:
 
 
 def _experiment(args) -> int:
+    scene = _load(args)
     from rwm_lab.studies.aftereffect import plot_learning_curves, run_aftereffect, summarise
 
-    scene = _load(args)
     _check_out_dir(args.out_dir)
     _preflight(scene, args.seeds or [args.seed if args.seed is not None else scene.run.seed])
     if scene.env.kind != "pointmass":
@@ -648,9 +694,9 @@ def _experiment(args) -> int:
 
 
 def _density(args) -> int:
+    scene = _load(args)
     from rwm_lab.studies.density import run_density
 
-    scene = _load(args)
     seed = args.seed if args.seed is not None else scene.run.seed
     _check_out_dir(args.out_dir)
     _preflight(scene, [seed])
@@ -699,6 +745,9 @@ def _sweep(args) -> int:
 
 
 def _bench(args) -> int:
+    from rwm_lab.config.process import configure_process
+
+    configure_process()
     from rwm_lab.studies.bench import run_bench, update_times
 
     if args.update_times:

@@ -10,12 +10,18 @@ scene that fails to build leaves the old one running.
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
+import errno
+import ipaddress
 import math
+import socket
 import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import numpy as np
 import viser
@@ -100,6 +106,7 @@ def speed_from_slider(value: float) -> float:
 class _Recording:
     recorder: object
     path: Path
+    sink: object = None
 
 
 def _series(label: str, stroke: str) -> uplot.Series:
@@ -541,23 +548,33 @@ class LabApp:
         if self.recording is not None:
             self.runner.note(f"already recording to {self.recording.path.name}")
             return
+        from rwm_lab.sinks.record import check_destination, default_recording_path
+
         s = self.session
-        stamp = time.strftime("%Y%m%d-%H%M%S")
-        path = self.recordings_dir / f"{s.scene.name}-{stamp}.rrd"
-        k = 1
-        while path.exists():
-            k += 1
-            path = self.recordings_dir / f"{s.scene.name}-{stamp}-{k}.rrd"
-        recorder = RerunRecorder(path, s.scene, s.env.actuator_names)
+        try:  # a sanitised scene name, always inside the recordings folder
+            path = check_destination(default_recording_path(self.recordings_dir, s.scene.name))
+            recorder = RerunRecorder(path, s.scene, s.env.actuator_names)
+        except (OSError, ValueError) as exc:
+            self.runner.note(f"recording refused: {exc}")
+            return
         self.recording = _Recording(recorder, path)
-        self.runner.sinks.append(recorder)
+
+        def sink(record: StepRecord) -> None:  # a failed write closes the file at once
+            try:
+                recorder(record)
+            except Exception as exc:  # noqa: BLE001 - reported; the loop goes on
+                self._stop_recording(f"write failed: {exc}")
+
+        self.recording.sink = sink
+        self.runner.sinks.append(sink)
 
     def _stop_recording(self, reason: str) -> None:
         rec = self.recording
         if rec is None:
             return
-        if rec.recorder in self.runner.sinks:
-            self.runner.sinks.remove(rec.recorder)
+        for sink in (rec.recorder, rec.sink):
+            if sink in self.runner.sinks:
+                self.runner.sinks.remove(sink)
         try:
             rec.recorder.close()
         except Exception as exc:  # noqa: BLE001 - report it; the panel goes on
@@ -582,6 +599,30 @@ class LabApp:
 
     # ---- frames (loop thread) ----------------------------------------------------------------------
     def _on_frame(self, runner: LabRunner, records: list[StepRecord]) -> None:
+        """Draw a frame on viser's own event loop (viser's asyncio objects are touched from
+        one thread only), the loop thread waiting for it; directly if that loop is not up."""
+        loop = getattr(
+            getattr(self.server, "_websock_server", None), "_background_event_loop", None
+        )
+        if loop is None or not loop.is_running():
+            self._draw_frame(runner, records)
+            return
+        done: concurrent.futures.Future = concurrent.futures.Future()
+
+        def draw() -> None:
+            try:
+                self._draw_frame(runner, records)
+                done.set_result(None)
+            except BaseException as exc:  # noqa: BLE001 - handed back to the loop thread
+                done.set_exception(exc)
+
+        try:
+            loop.call_soon_threadsafe(draw)
+        except RuntimeError:  # the event loop closed meanwhile (server stopping)
+            return
+        done.result(timeout=10.0)
+
+    def _draw_frame(self, runner: LabRunner, records: list[StepRecord]) -> None:
         t0 = time.perf_counter()
         s = runner.session
         with self.server.atomic():
@@ -742,7 +783,7 @@ class LabApp:
         )
 
     def _messages_text(self, runner: LabRunner) -> str:
-        msgs = list(runner.messages)[-3:]
+        msgs = runner.messages_for(runner.session.scene.name)[-3:]
         return "\n\n".join(f"⚠ {m}" for m in msgs)
 
 
@@ -768,6 +809,107 @@ def _polyline(xy: np.ndarray, z: float) -> np.ndarray:
     return np.stack([p[:-1], p[1:]], axis=1)
 
 
+ANY_HOSTS = ("0.0.0.0", "::")
+_SERVE_LOCK = threading.Lock()
+
+
+def check_bind(host: str, port: int) -> None:
+    """ValueError for an empty or unknown host or a port outside 0..65535; OSError (EADDRINUSE
+    and friends) if (host, port) cannot be bound right now. Never moves to another port."""
+    if not isinstance(host, str) or not host.strip():
+        raise ValueError(
+            "host is empty (that would bind every interface); accepted: an address or name, "
+            "e.g. 127.0.0.1, or 0.0.0.0 to expose the panel on purpose"
+        )
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise ValueError(f"port={port!r}; accepted: 0..65535 (0 picks a free port)")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise ValueError(
+            f"host {host!r} cannot be resolved ({exc}); accepted: an address of this machine "
+            "or a name resolving to one, e.g. 127.0.0.1"
+        ) from None
+    if port == 0:
+        infos = infos[:1]
+    for family, kind, proto, _, addr in infos:
+        with socket.socket(family, kind, proto) as sock:
+            if hasattr(socket, "SO_REUSEADDR"):  # as the server itself binds
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                sock.bind(addr)
+            except OSError as exc:
+                if exc.errno == errno.EADDRINUSE:
+                    raise OSError(
+                        errno.EADDRINUSE,
+                        f"port {port} on {host} is in use; choose another --port, or --port 0 "
+                        "for a free one",
+                    ) from None
+                raise OSError(
+                    exc.errno, f"cannot listen on {host}:{port}: {exc.strerror}"
+                ) from None
+
+
+def _origin_allowed(origin: str | None, request_host: str | None, bound_host: str) -> bool:
+    """A WebSocket handshake's Origin must be the panel's own page: same host and port as the
+    request's Host header, and (unless the panel is bound to every interface or to a name) a
+    host that is this panel's address, so a page of another site - or one that rebinds its
+    name to 127.0.0.1 - cannot drive the lab. No Origin (not a browser) is allowed."""
+    if origin is None:
+        return True
+    try:
+        o = urlsplit(origin)
+    except ValueError:
+        return False
+    if o.scheme not in ("http", "https") or not o.hostname or not request_host:
+        return False
+    own = f"{o.hostname}:{o.port or (443 if o.scheme == 'https' else 80)}"
+    req = urlsplit(f"//{request_host}")
+    if not req.hostname or own.lower() != f"{req.hostname}:{req.port or 80}".lower():
+        return False
+    if bound_host in ANY_HOSTS:
+        return True
+    allowed = {bound_host.strip("[]").lower(), "localhost", "127.0.0.1", "::1"}
+    return o.hostname.lower() in allowed or _is_this_machine(o.hostname, bound_host)
+
+
+def _is_this_machine(hostname: str, bound_host: str) -> bool:
+    try:
+        ipaddress.ip_address(hostname)
+    except ValueError:
+        return hostname.lower() in (socket.gethostname().lower(), socket.getfqdn().lower())
+    return hostname == bound_host
+
+
+@contextlib.contextmanager
+def _origin_checked_websockets(host: str):
+    """While a ViserServer starts, its websockets server gets a handshake check that refuses
+    (403) a WebSocket upgrade whose Origin is not the panel's own page."""
+    import websockets.asyncio.server as ws_server
+    from websockets.datastructures import Headers
+    from websockets.http11 import Response
+
+    original = ws_server.serve
+
+    def serve_checked(*args, process_request=None, **kwargs):
+        def check(connection, request):
+            headers = request.headers
+            if headers.get("Upgrade", "").lower() == "websocket" and not _origin_allowed(
+                headers.get("Origin"), headers.get("Host"), host
+            ):
+                return Response(403, "Forbidden", Headers(), b"cross-origin WebSocket refused\n")
+            return process_request(connection, request) if process_request else None
+
+        return original(*args, process_request=check, **kwargs)
+
+    with _SERVE_LOCK:
+        ws_server.serve = serve_checked
+        try:
+            yield
+        finally:
+            ws_server.serve = original
+
+
 def serve(
     scene: str | Path = "pointmass-aftereffect",
     host: str = "127.0.0.1",
@@ -781,22 +923,34 @@ def serve(
 ) -> LabApp:
     """Start the live lab on `scene` and print its URL.
 
-    Binds 127.0.0.1 unless `host` says otherwise (then a warning is printed). With
-    `block=True` it runs until Ctrl-C, then stops the loop, closes any open recording and
-    stops the server; otherwise it returns the running LabApp (call `.stop()`). Raises
-    SceneError for a scene that does not load.
+    Binds 127.0.0.1 unless `host` says otherwise (then a warning is printed). The port must be
+    free (ValueError for a bad host or port, OSError for a port in use; `port=0` picks a free
+    one); WebSocket handshakes from another page's Origin are refused. With `block=True` it
+    runs until Ctrl-C (or SIGTERM/SIGHUP, which the command line turns into the same), then
+    stops the loop, closes any open recording and stops the server; otherwise it returns the
+    running LabApp (call `.stop()`). Raises SceneError for a scene that does not load,
+    CheckpointError for a checkpoint that does not fit.
     """
+    from rwm_lab.sim.preflight import check_agent, check_env
+
     loaded = load_scene(scene, overrides)
+    check_bind(host, port)
+    check_env(loaded, seed)
     if host not in LOCAL_HOSTS:
         print(
             f"rwm-lab: WARNING: serving on {host}: anyone who can reach this machine on port "
             f"{port} can watch and control the lab (there is no authentication)"
         )
-    server = viser.ViserServer(host=host, port=port, verbose=False)
+    with _origin_checked_websockets(host):
+        server = viser.ViserServer(host=host, port=port, verbose=False)
+    if port != 0 and server.get_port() != port:  # taken between the check and the bind
+        server.stop()
+        raise OSError(errno.EADDRINUSE, f"port {port} on {host} is in use; choose another --port")
     if not environment_map:
         server.scene.configure_environment_map(hdri=None)
     try:
         app = LabApp(server, loaded, seed=seed, recordings_dir=recordings_dir, playing=playing)
+        check_agent(app.session)
     except BaseException:
         server.stop()
         raise
@@ -815,7 +969,9 @@ def serve(
     except KeyboardInterrupt:
         print("rwm-lab: stopping", flush=True)
     finally:
+        app.runner.stop()  # the loop is still: what is open now is what stop() closes
+        open_recording = app.recording.path if app.recording is not None else None
         app.stop()
-        if app.last_recording is not None:
-            print(f"rwm-lab: recording saved to {app.last_recording}")
+        if open_recording is not None:
+            print(f"rwm-lab: recording saved to {open_recording}", flush=True)
     return app

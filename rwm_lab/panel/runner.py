@@ -45,7 +45,9 @@ class LabRunner:
         self.sinks: list[Callable[[StepRecord], None]] = []
         """Called with each record in the loop thread (e.g. an open recording)."""
         self.messages: deque[str] = deque(maxlen=50)
-        """What went wrong or was clamped, newest last (panel actions, session messages)."""
+        """What went wrong or was clamped, newest last (panel actions, session messages), each
+        `HH:MM:SS [scene] text`, tagged with the scene that produced it."""
+        self._scoped: deque[tuple[str, str]] = deque(maxlen=50)
         self.frames = 0
         self.sim_speed = 0.0
         """Measured simulated seconds per wall second over the last second."""
@@ -94,9 +96,17 @@ class LabRunner:
         speed = max(float(speed), MIN_SPEED)
         self.call(lambda r: r.set_speed_now(speed))
 
-    def note(self, message: str) -> None:
-        """Show a message in the panel, time-stamped (thread-safe: deque appends are atomic)."""
-        self.messages.append(f"{time.strftime('%H:%M:%S')} {message}")
+    def note(self, message: str, scene: str | None = None) -> None:
+        """Show a message in the panel, time-stamped and tagged with `scene` (default: the
+        running one) (thread-safe: deque appends are atomic)."""
+        scene = self.session.scene.name if scene is None else scene
+        text = f"{time.strftime('%H:%M:%S')} [{scene}] {message}"
+        self._scoped.append((scene, text))
+        self.messages.append(text)
+
+    def messages_for(self, scene: str) -> list[str]:
+        """The messages `scene` produced, oldest first (the panel shows the running scene's)."""
+        return [text for s, text in list(self._scoped) if s == scene]
 
     # ---- lifecycle ---------------------------------------------------------------------------
     def start(self) -> LabRunner:
@@ -196,12 +206,20 @@ class LabRunner:
             self.fps = (self.frames - f0) / (now - t0)
         records, self._records = self._records, []
         if self.on_frame is not None:
-            self._guard(lambda: self.on_frame(self, records))
+            self._display_guard(lambda: self.on_frame(self, records))
+
+    def _display_guard(self, fn: Callable[[], None]) -> None:
+        """A failed frame (drawing only) is reported; the loop goes on playing. A race inside
+        the display must never pause the simulation."""
+        try:
+            fn()
+        except Exception as exc:  # noqa: BLE001 - the frame is redrawn next time
+            self.note(f"frame not drawn: {type(exc).__name__}: {exc}")
 
     def _collect_session_messages(self) -> None:
         msgs = self.session.messages
         for m in msgs[self._seen_session_messages :]:
-            self.note(m)
+            self.note(m, self.session.scene.name)
         self._seen_session_messages = len(msgs)
 
     def _guard(self, fn: Callable[[], None]) -> None:
