@@ -1,22 +1,49 @@
 #!/usr/bin/env bash
 # Set up rwm-lab on a fresh machine: a virtual environment in .venv with the package, its test
 # tools, the CPU build of torch, and Debian's chromium for the real-browser test of the panel.
+#
+# The browser is needed by one test only (tests/test_browser.py): if it cannot be installed
+# (no root, no network, apt busy beyond the wait below) the set-up still finishes, with a note.
+# apt waits for another process's dpkg lock for at most $RWM_APT_WAIT seconds (default 300).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-if ! command -v chromium >/dev/null 2>&1; then
-  if [ "$(id -u)" = 0 ]; then
-    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium fonts-liberation >/dev/null
-  elif command -v sudo >/dev/null 2>&1; then
-    sudo apt-get update -qq && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium fonts-liberation >/dev/null
-  else
-    echo "note: chromium is not installed and cannot be installed without root: the browser test will fail" >&2
-  fi
-fi
+APT_WAIT="${RWM_APT_WAIT:-300}"
+browser_note=""
 
+apt_get() { # apt-get with a bounded wait for the dpkg lock, its output shown as it runs
+  local sudo=()
+  [ "$(id -u)" = 0 ] || sudo=(sudo)
+  "${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get -o DPkg::Lock::Timeout="$APT_WAIT" "$@"
+}
+
+install_browser() {
+  if command -v chromium >/dev/null 2>&1; then
+    return 0
+  fi
+  if [ "$(id -u)" != 0 ] && ! command -v sudo >/dev/null 2>&1; then
+    browser_note="chromium is not installed and cannot be installed without root"
+    return 0
+  fi
+  echo "installing chromium for the browser test (apt; waits up to ${APT_WAIT} s for the dpkg lock)..."
+  if apt_get update && apt_get install -y chromium fonts-liberation; then
+    echo "chromium installed"
+  else
+    browser_note="installing chromium failed (apt exit $?): another process may hold the dpkg lock, or there is no network; re-run ./scripts/setup.sh later, or: apt-get install chromium fonts-liberation"
+  fi
+}
+
+install_browser
+
+echo "creating the virtual environment in .venv..."
 python3 -m venv .venv
-.venv/bin/pip install -q --upgrade pip
+.venv/bin/pip install --upgrade pip
 # torch first, pinned: the CPU build lies on disk; a looser requirement pulls a multi-GB CUDA build.
-.venv/bin/pip install -q torch==2.13.0
-.venv/bin/pip install -q -e '.[test]'
+echo "installing torch 2.13.0 (CPU build)..."
+.venv/bin/pip install torch==2.13.0
+echo "installing rwm-lab and its test tools..."
+.venv/bin/pip install -e '.[test]'
 echo "rwm-lab is set up in .venv"
+if [ -n "$browser_note" ]; then
+  echo "note: $browser_note; everything else works, tests/test_browser.py is skipped" >&2
+fi
