@@ -11,12 +11,10 @@ footer, `serve` stops and closes an open recording, other commands stop; the exi
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
 import sys
 import threading
-import time
 import traceback
 from pathlib import Path
 
@@ -656,7 +654,7 @@ def _preflight(scene, seeds: list[int]) -> None:
 
 def _experiment(args) -> int:
     scene = _load(args)
-    from rwm_lab.studies.aftereffect import plot_learning_curves, run_aftereffect, summarise
+    from rwm_lab.studies.aftereffect import run_experiment
 
     _check_out_dir(args.out_dir)
     _preflight(scene, args.seeds or [args.seed if args.seed is not None else scene.run.seed])
@@ -674,22 +672,8 @@ def _experiment(args) -> int:
             args.reuse,
             args.unperturbed_steps,
         )
-    t0 = time.perf_counter()
-    series = [
-        run_aftereffect(scene, c.strip(), seed=args.seed)
-        for c in (args.controllers or "rwm,none,jacobian").split(",")
-    ]
-    summary = {s.controller: summarise(s) for s in series}
-    args.out_dir.mkdir(parents=True, exist_ok=True)
-    png = args.out_dir / f"{scene.name}-learning-curve.png"
-    plot_learning_curves(series, png, f"{scene.name}: baseline -> perturbation -> washout")
-    summary_path = args.out_dir / f"{scene.name}-summary.json"
-    summary_path.write_text(json.dumps(summary, indent=2))
-    keys = list(next(iter(summary.values())))
-    print(f"{'metric':20s}" + "".join(f"{c:>12s}" for c in summary))
-    for k in keys:
-        print(f"{k:20s}" + "".join(f"{summary[c][k]:12.2f}" for c in summary))
-    print(f"figure: {png}\nsummary: {summary_path}\n({time.perf_counter() - t0:.1f} s)")
+    conditions = [c.strip() for c in (args.controllers or "rwm,none,jacobian").split(",")]
+    run_experiment(scene, conditions, args.seed, args.out_dir)
     return 0
 
 

@@ -221,10 +221,11 @@ class ControllerConfig:
 
 @dataclass(frozen=True)
 class PerturbationConfig:
-    mode: Literal["off", "step", "drift", "rotation"] = "off"
+    mode: Literal["off", "step", "drift", "rotation", "curl"] = "off"
     """off; step: per-actuator gains 1+p, p ~ U[gain_low, gain_high] drawn per ON period;
     drift: low-pass filtered noise plus a sinusoid on the gains; rotation: the 2-D action
-    rotated by rotation_deg while ON (point mass)."""
+    rotated by rotation_deg while ON (point mass); curl: a force field perpendicular to the
+    velocity, strength `curl`, while ON (point mass)."""
     gain_low: float = -0.5
     """Step: lower end of p (the gain factor is 1 + p)."""
     gain_high: float = 0.5
@@ -248,6 +249,12 @@ class PerturbationConfig:
     """Number of ON periods; 0 = repeat forever."""
     rotation_deg: float = 45.0
     """Rotation: angle applied while ON, degrees (counter-clockwise)."""
+    curl: float = 10.0
+    """Curl: strength b of the force field f = b (-v_y, v_x), N s/m (positive: counter-clockwise
+    of the velocity), while ON (point mass)."""
+    clamp_steps: int = 0
+    """Error clamp: agent steps at the start of each OFF period after an ON period in which the
+    adaptation update sees zero error (error-clamp trials: retention of what was learned)."""
     drift_mean: float = 0.0
     """Drift: mean of p (e.g. -0.4: actuators weaker on average while they drift)."""
     drift_sigma: float = 0.3
@@ -280,6 +287,8 @@ class PerturbationConfig:
         _in_range(self, "off_steps", 0, MAX_STEPS)
         _in_range(self, "cycles", 0, 1_000_000)
         _in_range(self, "rotation_deg", -180.0, 180.0)
+        _in_range(self, "curl", -100.0, 100.0)
+        _in_range(self, "clamp_steps", 0, MAX_STEPS)
         _in_range(self, "drift_mean", -1.0, 1.0)
         _in_range(self, "drift_sigma", 0.0, 10.0)
         _positive(self, "drift_tau_steps", 1e9)
@@ -298,6 +307,9 @@ class RunConfig:
     """Seed of the environment, the perturbation schedule and the controller's init."""
     density_pair: tuple[int, int] = (0, 1)
     """Observation indices of the trajectory-density heatmap's axes."""
+    density_labels: tuple[str, ...] = ()
+    """Names of the two density axes with units (e.g. ["x position (m)", "y position (m)"]);
+    empty: `obs[i]` (or the latent's principal components)."""
     density_bins: int = 48
     """Bins per axis of the trajectory-density heatmap."""
     density_extent: tuple[float, float, float, float] = (-1.0, 1.0, -1.0, 1.0)
@@ -326,6 +338,11 @@ class RunConfig:
                 "is built)"
             )
         _in_range(self, "density_bins", 4, 1024)
+        if len(self.density_labels) not in (0, 2) or any(len(x) > 80 for x in self.density_labels):
+            raise ValueError(
+                f"density_labels={list(self.density_labels)}: accepted: [] or two names of at "
+                "most 80 characters"
+            )
         _in_range(self, "density_every", 1, MAX_STEPS)
         _in_range(self, "density_pca_steps", 3, 1_000_000)
         x0, x1, y0, y1 = self.density_extent

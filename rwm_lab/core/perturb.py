@@ -1,7 +1,10 @@
 """Actuator perturbations, applied on the environment side (never seen by a controller).
 
 `a_eff = G (a0 + ac)`: per-actuator gains `G = diag(1 + p)` (paper section 5.3) and, for planar
-bodies, a rotation of the action by an angle. The schedule is a function of the seed and the
+bodies, a rotation of the action by an angle or a curl force field (a force perpendicular to the
+velocity, which the environment applies: `PerturbationState.curl`). Error-clamp trials
+(`PerturbationState.clamp`) follow an ON period: the perturbation is off and the adaptation
+update sees zero error, so what was learned can only decay (retention). The schedule is a function of the seed and the
 step count alone, so runs with different controllers and the same seed meet the same
 perturbation; a manual set/clear (the live panel) overrides the schedule while it is set.
 """
@@ -27,6 +30,10 @@ class PerturbationState:
     """Index of the ON/OFF cycle (-1 before the first ON period)."""
     permutation: np.ndarray | None = None
     """(A,) actuator j receives command permutation[j] (a swap), or None."""
+    curl: float = 0.0
+    """Strength b of a curl force field f = b (-v_y, v_x), N s/m (0 when unused)."""
+    clamp: bool = False
+    """An error-clamp step: the adaptation update sees zero error."""
 
 
 def apply_perturbation(action: np.ndarray, state: PerturbationState) -> np.ndarray:
@@ -151,18 +158,32 @@ class Perturbation:
             return PerturbationState(np.ones(n), 0.0, False, -1)
         k, on = self.cycle_at(step)
         if not on:
-            return PerturbationState(np.ones(n), 0.0, False, k)
+            return PerturbationState(np.ones(n), 0.0, False, k, clamp=self.clamped(step, k))
         if mode == "rotation":
             return PerturbationState(np.ones(n), self.config.rotation_deg, True, k)
+        if mode == "curl":
+            return PerturbationState(np.ones(n), 0.0, True, k, curl=self.config.curl)
         return PerturbationState(self.cycle_gains(k), 0.0, True, k, self.permutation)
 
+    def clamped(self, step: int, k: int) -> bool:
+        """Whether `step` (OFF, in cycle k) is an error-clamp trial: within `clamp_steps` of the
+        end of a real ON period."""
+        cfg = self.config
+        if not cfg.clamp_steps or k < 0 or (cfg.cycles and k >= cfg.cycles):
+            return False
+        on_end = self._cycle_bounds(k)[1]
+        return on_end <= step < on_end + cfg.clamp_steps
+
     # ---- manual override (live panel) ------------------------------------------------------
-    def set_manual(self, gains: np.ndarray | None = None, angle_deg: float = 0.0) -> None:
-        """Hold `gains` (factors 1+p, (A,)) and/or a rotation until `clear_manual`."""
+    def set_manual(
+        self, gains: np.ndarray | None = None, angle_deg: float = 0.0, curl: float = 0.0
+    ) -> None:
+        """Hold `gains` (factors 1+p, (A,)), a rotation and/or a curl field until
+        `clear_manual`."""
         g = np.ones(len(self.mask)) if gains is None else np.asarray(gains, dtype=np.float64)
         if g.shape != (len(self.mask),) or not np.all(np.isfinite(g)):
             raise ValueError(f"gains must be {len(self.mask)} finite numbers, got {g!r}")
-        self._manual = PerturbationState(g, float(angle_deg), True, 0)
+        self._manual = PerturbationState(g, float(angle_deg), True, 0, curl=float(curl))
 
     def inject(self, magnitude: float, rng: np.random.Generator) -> np.ndarray:
         """Manual step perturbation: p ~ U[-magnitude, magnitude] per masked actuator."""

@@ -6,6 +6,10 @@ a fixed length: `trial_steps // 2` agent steps reaching to one of 8 targets on a
 the rest returning to the centre. Fixed trial timing keeps the perturbation schedule (counted
 in agent steps) independent of the controller. Observation: position (2), velocity (2) and the
 target relative to the position (2); the latent is the observation itself (z = s).
+
+A curl force field (the motor-learning literature's velocity-dependent perturbation) is applied
+here, at every physics step, when `curl` is set: f = curl * (-v_y, v_x) newtons, perpendicular
+to the puck's velocity (counter-clockwise for a positive strength).
 """
 
 from __future__ import annotations
@@ -78,6 +82,9 @@ class PointMassReach:
         self._order = self._target_order(0)
         self.reaches = ReachTracker()
         """Measures each outward reach; its index counts on across episodes."""
+        self.curl = 0.0
+        """Strength of the curl force field, N s/m (0: none); set per step by the session."""
+        self._curl_applied = False
 
     def _target_order(self, block: int) -> np.ndarray:
         """A seeded permutation of the 8 targets for each block of 8 trials."""
@@ -132,7 +139,12 @@ class PointMassReach:
         relative to the goal that was in force *before* the switch (what F could predict).
         """
         self.data.ctrl[:] = np.clip(action, -self.action_bound, self.action_bound)
+        curl = float(self.curl)
         for _ in range(self.n_substeps):
+            if curl or self._curl_applied:  # f = b (-v_y, v_x), from this physics step's velocity
+                vx, vy = self.data.qvel[0], self.data.qvel[1]
+                self.data.qfrc_applied[:2] = (-curl * vy, curl * vx)
+                self._curl_applied = bool(curl)
             mujoco.mj_step(self.model, self.data)
         goal_before = self.target
         self.t += 1

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 CONTROLLERS = ("none", "rwm", "jacobian")
-PERTURBATION_MODES = ("off", "step", "drift", "rotation")
+PERTURBATION_MODES = ("off", "step", "drift", "rotation", "curl")
 
 
 @dataclass(frozen=True)
@@ -60,8 +60,16 @@ def _inject(session, magnitude: float) -> None:
     mode = session.scene.perturbation.mode
     if mode == "rotation":
         session.perturbation.set_manual(angle_deg=magnitude)
+    elif mode == "curl":
+        session.perturbation.set_manual(curl=magnitude)
     else:
         session.perturbation.inject(magnitude, session.rng)
+
+
+def _check_mode(session, mode=None) -> None:
+    _check_choice("mode", PERTURBATION_MODES)(session, mode=mode)
+    if mode == "curl" and not hasattr(session.env, "curl"):
+        raise ValueError("mode='curl' needs a point-mass scene (a planar body with a velocity)")
 
 
 class CommandTable(dict):
@@ -88,7 +96,7 @@ COMMANDS = CommandTable(
             lambda s, factor: s.set_drift_speed(factor), _check_number("factor", 0.01, 100.0)
         ),
         "set_perturbation_mode": Command(
-            lambda s, mode: s.set_perturbation_mode(mode), _check_choice("mode", PERTURBATION_MODES)
+            lambda s, mode: s.set_perturbation_mode(mode), _check_mode
         ),
         "inject_perturbation": Command(_inject, _check_number("magnitude", -180.0, 180.0)),
         "remove_perturbation": Command(lambda s: s.perturbation.clear_manual(), _no_check),

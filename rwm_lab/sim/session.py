@@ -69,6 +69,8 @@ class StepRecord:
     task: dict = field(default_factory=dict)
     """Task-specific values (point mass: position, target; humanoid: head_height)."""
     events: tuple[str, ...] = ()
+    clamp: bool = False
+    """An error-clamp step: the adaptation update saw zero error."""
 
 
 def build_controller(name: str, cfg: ControllerConfig, agent, seed: int) -> Controller:
@@ -214,6 +216,8 @@ class Session:
         action = torch.clamp(a0 + ac, -bound, bound).numpy()
         pert = self.perturbation.state(self.step_count)
         effective = apply_perturbation(action, pert)
+        if hasattr(env, "curl"):  # a velocity-dependent force field, applied by the body
+            env.curl = pert.curl
         try:
             obs_next, reward, done, info = env.step(effective)
         except SimulationDiverged as exc:
@@ -233,7 +237,11 @@ class Session:
             events.append("controller_reset")
         elif "controller_reset" not in events:
             boundary = bool(done or info.get("boundary", False))
-            self.controller.update(Transition(z, a0, z_next, grad, jac, error, boundary))
+            seen = z_next
+            if pert.clamp:  # error-clamp trial: the update sees zero error
+                seen, error = zhat, torch.zeros_like(error)
+                grad = None if grad is None else torch.zeros_like(grad)
+            self.controller.update(Transition(z, a0, seen, grad, jac, error, boundary))
         record = self._record(
             obs, z, a0, ac, action, effective, pert, zhat, latent_error, reward, done, info, events
         )
@@ -276,6 +284,7 @@ class Session:
             angle_deg=pert.angle_deg,
             perturbation_on=pert.on,
             cycle=pert.cycle,
+            clamp=pert.clamp,
             zhat=zhat.numpy(),
             latent_error=latent_error,
             reward=float(reward),

@@ -1,27 +1,40 @@
-"""The classroom after-effect: baseline -> rotation -> washout, per-reach directional error.
+"""The classroom after-effect: baseline -> perturbation -> washout, per-reach directional error.
 
 `run_aftereffect` runs the scene's schedule with a controller and returns each reach's signed
 initial directional error and phase; `summarise` turns that into the numbers the README
-states; `plot_learning_curves` draws the classic learning-curve figure.
+states and `motor_summary` adds the motor-learning measures (two-state fit, savings,
+retention); `plot_learning_curves` draws the classic learning-curve figure;
+`run_experiment` is `rwm-lab experiment` on a point-mass scene.
 """
 
 from __future__ import annotations
 
+import json
+import time
 from pathlib import Path
 
 import numpy as np
 
-from rwm_lab.config.scene import Scene
+from rwm_lab.config.scene import PerturbationConfig, Scene
 from rwm_lab.sim.conditions import condition_session
 from rwm_lab.sim.run import run
-from rwm_lab.sinks.reaches import ReachCollector, ReachSeries, reach_phase, summarise
+from rwm_lab.sinks.reaches import (
+    ReachCollector,
+    ReachSeries,
+    motor_summary,
+    reach_phase,
+    summarise,
+)
 
 __all__ = [
     "ReachCollector",
     "ReachSeries",
+    "motor_summary",
+    "perturbation_label",
     "plot_learning_curves",
     "reach_phase",
     "run_aftereffect",
+    "run_experiment",
     "summarise",
 ]
 
@@ -36,28 +49,162 @@ def run_aftereffect(
     return collector.series(controller)
 
 
-def plot_learning_curves(series: list[ReachSeries], path: Path, title: str) -> None:
-    """Directional error per reach, phases shaded, one line per controller."""
+def perturbation_label(p: PerturbationConfig | None) -> str:
+    """What the shaded reaches of a learning curve had: '45-degree rotation ON', ..."""
+    if p is None:
+        return "perturbation ON"
+    if p.mode == "rotation":
+        return f"{p.rotation_deg:g}-degree rotation ON"
+    if p.mode == "curl":
+        return f"curl force field ON ({p.curl:g} N s/m)"
+    if p.mode == "step" and p.gains:
+        return "actuator gains ON (" + ", ".join(f"x{g:g}" for g in p.gains) + ")"
+    if p.mode == "step":
+        return f"random actuator gains ON (p in [{p.gain_low:g}, {p.gain_high:g}])"
+    return f"{p.mode} perturbation ON"
+
+
+def _spans(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Runs of True in `mask` as (first, last) indices."""
+    out, start = [], None
+    for i, m in enumerate(list(mask) + [False]):
+        if m and start is None:
+            start = i
+        elif not m and start is not None:
+            out.append((start, i - 1))
+            start = None
+    return out
+
+
+def plot_learning_curves(
+    series: list[ReachSeries],
+    path: Path,
+    title: str,
+    perturbation: PerturbationConfig | None = None,
+    fits: dict[str, dict] | None = None,
+) -> None:
+    """Directional error per reach, one line per controller; the perturbed reaches shaded (the
+    legend says with what), error-clamp reaches hatched, each controller's two-state fit
+    (`fits[controller]`, from `fit_two_state`) dashed over its points."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 4))
+    fig, ax = plt.subplots(figsize=(10, 5.6))
     first = series[0]
     idx = np.arange(len(first.errors))
-    for phase, colour in (("perturbed", "#f3d9c4"),):
-        where = np.flatnonzero(first.phases == phase)
-        if where.size:
-            ax.axvspan(where[0] - 0.5, where[-1] + 0.5, color=colour, label="rotation ON")
-    for s in series:
-        ax.plot(idx, s.errors, marker="o", ms=3, lw=1, label=f"controller: {s.controller}")
-    ax.axhline(0, color="k", lw=0.6)
+    label = perturbation_label(perturbation)
+    for a, b in _spans(first.phases == "perturbed"):
+        ax.axvspan(a - 0.5, b + 0.5, color="#f3d9c4", label=label)
+        label = None
+    label = "error clamp (update sees zero error)"
+    for a, b in _spans(first.phases == "clamp"):
+        ax.axvspan(a - 0.5, b + 0.5, facecolor="none", edgecolor="#888888", hatch="//", lw=0)
+        ax.axvspan(a - 0.5, b + 0.5, color="#dddddd", alpha=0.4, label=label)
+        label = None
+    ax.axhline(0, color="k", lw=0.6, zorder=1)
+    colours = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd")
+    for i, s in enumerate(series):
+        c = colours[i % len(colours)]
+        ax.plot(
+            idx[: len(s.errors)],
+            s.errors,
+            marker="o",
+            ms=3,
+            lw=1,
+            color=c,
+            label=f"controller: {s.controller}",
+            zorder=3,
+        )
+        fit = (fits or {}).get(s.controller)
+        if fit and "curve_deg" in fit:
+            ax.plot(
+                idx[: len(fit["curve_deg"])],
+                fit["curve_deg"],
+                ls="--",
+                lw=1.6,
+                color=c,
+                alpha=0.9,
+                zorder=4,
+                label=(
+                    f"two-state fit ({s.controller}): A_f {fit['Af']:.2f}, B_f {fit['Bf']:.3f}, "
+                    f"A_s {fit['As']:.3f}, B_s {fit['Bs']:.4f}, RMSE {fit['rmse_deg']:.1f} deg"
+                ),
+            )
     ax.set_xlabel("reach")
     ax.set_ylabel("initial directional error (deg)")
     ax.set_title(title)
-    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.25)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, fontsize=8, frameon=False)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return f"{'never':>12s}"
+    if isinstance(v, bool):
+        return f"{v!s:>12s}"
+    return f"{v:12.3f}" if abs(v) < 0.1 and v != 0 else f"{v:12.2f}"
+
+
+def format_table(summary: dict[str, dict]) -> str:
+    """The experiment's printed table: the after-effect numbers, the two-state fit beside the
+    human values, savings and retention where the schedule has them."""
+    conds = list(summary)
+    lines = [f"{'metric':22s}" + "".join(f"{c:>12s}" for c in conds)]
+    flat = [k for k, v in summary[conds[0]].items() if not isinstance(v, dict | type(None))]
+    flat += [k for k in ("reaches_to_half",) if k not in flat]
+    for k in flat:
+        lines.append(f"{k:22s}" + "".join(_fmt(summary[c].get(k)) for c in conds))
+    lines.append(f"{'two-state fit':22s}" + "".join(f"{c:>12s}" for c in conds) + "       human")
+    for k in ("Af", "Bf", "As", "Bs", "F", "rmse_deg"):
+        row = [summary[c]["two_state"].get(k) for c in conds]
+        human = summary[conds[0]]["two_state"]["human"].get(k)
+        cells = "".join(f"{v:12.4f}" if v is not None else f"{'-':>12s}" for v in row)
+        lines.append(f"  {k:20s}" + cells + (f"{human:12.4f}" if human else ""))
+    for section in ("savings", "retention"):
+        if summary[conds[0]].get(section) is None:
+            continue
+        lines.append(section)
+        keys = [
+            k
+            for k, v in summary[conds[0]][section].items()
+            if isinstance(v, int | float | bool | type(None))
+        ]
+        for k in keys:
+            lines.append(f"  {k:20s}" + "".join(_fmt(summary[c][section].get(k)) for c in conds))
+        if section == "savings":
+            for i in range(len(summary[conds[0]]["savings"]["exposures"])):
+                row = [summary[c]["savings"]["exposures"][i]["reaches_to_half"] for c in conds]
+                lines.append(f"  {f'to_half exposure {i + 1}':20s}" + "".join(_fmt(v) for v in row))
+    return "\n".join(lines)
+
+
+def run_experiment(
+    scene: Scene, controllers: list[str], seed: int | None, out_dir: Path, n_boot: int = 100
+) -> dict[str, dict]:
+    """`rwm-lab experiment` on a point-mass scene: every condition's reaches, the summary JSON
+    (`<scene>-summary.json`: the after-effect numbers, `two_state`, `savings`, `retention`),
+    the learning-curve PNG with the fits, the table printed."""
+    t0 = time.perf_counter()
+    series = [run_aftereffect(scene, c, seed=seed) for c in controllers]
+    summary = {s.controller: motor_summary(s, n_boot=n_boot) for s in series}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    png = out_dir / f"{scene.name}-learning-curve.png"
+    fits = {c: m["two_state"] for c, m in summary.items()}
+    plot_learning_curves(
+        series,
+        png,
+        f"{scene.name}: baseline -> perturbation -> washout",
+        scene.perturbation,
+        fits,
+    )
+    summary_path = out_dir / f"{scene.name}-summary.json"
+    summary_path.write_text(json.dumps(summary, indent=2))
+    print(format_table(summary))
+    print(f"figure: {png}\nsummary: {summary_path}\n({time.perf_counter() - t0:.1f} s)")
+    return summary
