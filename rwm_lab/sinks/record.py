@@ -40,18 +40,81 @@ from rwm_lab.core.metrics import TrajectoryDensity
 from rwm_lab.sim.session import StepRecord
 
 
-def blueprint(planar: bool) -> rrb.Blueprint:
-    """Time series on the left; trajectory and density on the right."""
+def density_conditions(scene: Scene) -> tuple[str, ...]:
+    """The density conditions a recording of `scene` fills: the unperturbed steps and the
+    perturbed ones of the scene's controller (and of No Adaptation, which a twin or a switch
+    in the panel adds)."""
+    conds = ["unperturbed", f"perturbed-{scene.controller.name}"]
+    if scene.controller.name != "none":
+        conds.append("perturbed-none")
+    return tuple(conds)
+
+
+def blueprint(
+    planar: bool,
+    conditions: tuple[str, ...] = ("unperturbed", "perturbed-rwm", "perturbed-none"),
+    extent: tuple[float, float, float, float] | None = None,
+    twin: bool = False,
+) -> rrb.Blueprint:
+    """Time series on the left; trajectory, reaches and density on the right.
+
+    Each series has its own plot, so the latent error (~1e-5 on the point mass) is not flattened
+    by the reward's 0..1 scale; a twin's (`twin/...`) series share the plot of the same
+    quantity. One tensor view per density condition (`/density/<condition>`: a view shows one
+    tensor). The point mass's 2-D trajectory view is framed on the workspace (`extent`, the
+    density's: x_min, x_max, y_min, y_max)."""
+
+    def both(path: str) -> list[str]:
+        return [path, f"/twin{path}"] if twin else [path]
+
     series = rrb.Vertical(
-        rrb.TimeSeriesView(origin="/metrics", name="latent error and reward"),
-        rrb.TimeSeriesView(origin="/controller", name="controller |a_c|"),
+        rrb.TimeSeriesView(
+            origin="/metrics/latent_error",
+            contents=both("/metrics/latent_error"),
+            name="latent error (mean squared, latent units)",
+        ),
+        rrb.TimeSeriesView(
+            origin="/metrics/reward", contents=both("/metrics/reward"), name="reward per step"
+        ),
+        rrb.TimeSeriesView(
+            origin="/controller",
+            contents=both("/controller/ac_norm"),
+            name="controller |a_c| (action units)",
+        ),
         rrb.TimeSeriesView(origin="/perturbation", name="perturbation"),
         rrb.TimeSeriesView(origin="/episode", name="episodes"),
     )
-    right = [rrb.TensorView(origin="/density", name="trajectory density")]
+    density = rrb.Tabs(
+        *(
+            rrb.TensorView(
+                origin=f"/density/{cond}", contents=f"/density/{cond}", name=f"density: {cond}"
+            )
+            for cond in conditions
+        ),
+        name="trajectory density",
+    )
+    right: list = [density]
     if planar:
-        right.insert(0, rrb.Spatial2DView(origin="/task", name="trajectory"))
-        right.append(rrb.TimeSeriesView(origin="/reach", name="reach directional error"))
+        bounds = None
+        if extent is not None:
+            x0, x1, y0, y1 = extent
+            bounds = rrb.VisualBounds2D(x_range=[x0, x1], y_range=[y0, y1])
+        right.insert(
+            0,
+            rrb.Spatial2DView(
+                origin="/",
+                contents=["/task/**", *(["/twin/task/**"] if twin else [])],
+                name="trajectory (m)",
+                visual_bounds=bounds,
+            ),
+        )
+        right.append(
+            rrb.TimeSeriesView(
+                origin="/reach",
+                contents=both("/reach/directional_error_deg"),
+                name="reach directional error (deg)",
+            )
+        )
     else:
         right.append(rrb.TimeSeriesView(origin="/task", name="task"))
     return rrb.Blueprint(
@@ -144,7 +207,12 @@ class RerunRecorder:
         self.actuator_names = actuator_names
         self.planar = scene.env.kind == "pointmass"
         self.rec = rr.RecordingStream("rwm_lab", recording_id=str(uuid.uuid4()))
-        self.rec.save(str(self.path), default_blueprint=blueprint(self.planar))
+        self.rec.save(
+            str(self.path),
+            default_blueprint=blueprint(
+                self.planar, density_conditions(scene), scene.run.density_extent
+            ),
+        )
         self.flush_every = flush_every
         self._buf: dict[str, list] = defaultdict(list)
         run = scene.run

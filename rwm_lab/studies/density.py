@@ -21,6 +21,7 @@ from rwm_lab.config.scene import Scene
 from rwm_lab.core.metrics import TrajectoryDensity
 from rwm_lab.sim.conditions import condition_session, parse_condition
 from rwm_lab.sim.run import run
+from rwm_lab.sinks.labels import density_axis_labels
 from rwm_lab.sinks.progress import ProgressBar
 
 
@@ -72,35 +73,55 @@ def summarise(density: TrajectoryDensity, runs: dict[str, dict]) -> dict:
     return out
 
 
-def plot(density: TrajectoryDensity, summary: dict, path: Path, title: str) -> None:
+def plot(
+    density: TrajectoryDensity,
+    summary: dict,
+    path: Path,
+    title: str,
+    labels: tuple[str, str] | None = None,
+) -> None:
+    """One heatmap per condition, the reference first: the share of the condition's steps in
+    each bin on a log colour scale (one scale for all, with its colour bar); bins never
+    visited are left light grey (image rows run top to bottom, as binned). `labels`: the axes' names (default: `summary["axes"]`)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
 
     conds = sorted(density.counts, key=lambda c: c != "unperturbed")  # the reference first
-    fig, axes = plt.subplots(1, len(conds), figsize=(4.2 * len(conds), 4.0), squeeze=False)
+    fig, axes = plt.subplots(
+        1, len(conds), figsize=(4.4 * len(conds) + 1.2, 4.6), squeeze=False, layout="constrained"
+    )
     x0, x1, y0, y1 = density.extent
-    xlabel, ylabel = density.axis_labels()
-    vmax = max(float(density.normalised(c).max()) for c in conds)
+    xlabel, ylabel = labels or tuple(summary["axes"])
+    maps = {c: density.normalised(c) for c in conds}
+    vmax = max(float(m.max()) for m in maps.values())
+    positive = [float(m[m > 0].min()) for m in maps.values() if (m > 0).any()]
+    vmin = max(min(positive) if positive else 1e-6, vmax * 1e-4)
+    cmap = matplotlib.colormaps["viridis"].copy()
+    cmap.set_bad("#eeeeee")
+    image = None
     for ax, cond in zip(axes[0], conds, strict=True):
         s = summary["conditions"][cond]
-        ax.imshow(
-            np.sqrt(density.normalised(cond)),
+        grid = np.ma.masked_less_equal(maps[cond], 0.0)
+        image = ax.imshow(
+            grid,
             extent=(x0, x1, y0, y1),
             aspect="auto",
-            cmap="magma",
-            vmin=0.0,
-            vmax=np.sqrt(vmax),
+            cmap=cmap,
+            norm=LogNorm(vmin=vmin, vmax=vmax),
+            interpolation="nearest",
         )
         label = f"{cond}\n{s['steps']} steps"
         if cond != "unperturbed":
             label += f", overlap {s['bhattacharyya_vs_unperturbed']:.2f}"
-        ax.set_title(label, fontsize=10)
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel(ylabel)
-    fig.suptitle(f"{title} (colour: sqrt of occupancy)")
-    fig.tight_layout()
+        ax.set_title(label, fontsize=11)
+        ax.set_xlabel(xlabel, fontsize=10)
+        ax.set_ylabel(ylabel, fontsize=10)
+    bar = fig.colorbar(image, ax=list(axes[0]), shrink=0.9)
+    bar.set_label("share of the condition's steps per bin (log scale; grey: never visited)")
+    fig.suptitle(title)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -115,9 +136,11 @@ def run_density(scene: Scene, controllers: list[str], steps: int, seed: int, out
     summary = {"scene": scene.name, "seed": seed, **summarise(density, runs)}
     out_dir.mkdir(parents=True, exist_ok=True)
     png = out_dir / f"{scene.name}-density.png"
-    plot(density, summary, png, f"{scene.name}, seed {seed}")
+    labels = density_axis_labels(scene.run, density)
+    summary["axis_labels"] = list(labels)  # what `axes` (the observation indices) are
+    plot(density, summary, png, f"{scene.name}, seed {seed}: trajectory density", labels)
     (out_dir / f"{scene.name}-density.json").write_text(json.dumps(summary, indent=2))
-    print(f"\n{scene.name}: trajectory density, axes {summary['axes'][0]} x {summary['axes'][1]}")
+    print(f"\n{scene.name}: trajectory density, axes {labels[0]} x {labels[1]}")
     for cond, s in summary["conditions"].items():
         print(
             f"  {cond:24s} {s['steps']:7d} steps   overlap with unperturbed "
