@@ -58,10 +58,26 @@ def _seed(text: str) -> int:
 
 
 def _seed_list(text: str) -> list[int]:
-    """argparse type: comma-separated integer seeds, each in 0..2^32-1."""
-    seeds = [_seed(x.strip()) for x in text.split(",") if x.strip()]
+    """argparse type: comma-separated seeds or ranges (`0,1,2`, `100-107`, `0-3,9`), each in
+    0..2^32-1."""
+    seeds: list[int] = []
+    for part in (x.strip() for x in text.split(",")):
+        if not part:
+            continue
+        low, dash, high = part.partition("-")
+        if dash and low.strip() and high.strip():
+            a, b = _seed(low.strip()), _seed(high.strip())
+            if b < a or b - a >= 10_000:
+                raise argparse.ArgumentTypeError(
+                    f"{part!r}: accepted: a range low-high with low <= high, at most 10,000 seeds"
+                )
+            seeds += range(a, b + 1)
+        else:
+            seeds.append(_seed(part))
     if not seeds:
-        raise argparse.ArgumentTypeError(f"{text!r}: accepted: comma-separated seeds, e.g. 0,1,2")
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: accepted: comma-separated seeds or ranges, e.g. 0,1,2 or 100-107"
+        )
     return seeds
 
 
