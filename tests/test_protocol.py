@@ -13,7 +13,13 @@ def test_protocol_table_and_trace_reuse(tmp_path, capsys):
     assert run_step_protocol(scene, ["rwm"], [0], 300, tmp_path) == 0
     table = json.loads((tmp_path / "walker-step-protocol.json").read_text())["conditions"]
     assert set(table) == {"none", "rwm"}
-    assert len(table["none"]["cycles"]) == 2  # ON 60-119 and 180-239, each followed by OFF
+    # ON 60-119 and 180-239, each followed by OFF; a cycle whose No Adaptation drop is below
+    # the threshold fixed beforehand is listed and left out
+    excluded = table["none"]["excluded_cycles"]
+    assert len(table["none"]["cycles"]) + len(excluded) == 2
+    assert all(x["none_drop"] < table["none"]["min_drop"] for x in excluded)
+    assert all(r["none_drop"] >= table["none"]["min_drop"] for r in table["none"]["cycles"])
+    assert set(table["rwm"]["per_seed_reward_median"]) <= {"0"}  # per-seed medians (JSON keys)
     # none defines the scale: 0 while ON (its own ON mean), so its median is 0 exactly
     assert abs(table["none"]["reward"][0]) < 1e-9
     saved = {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.npz")}
@@ -30,3 +36,17 @@ def test_protocol_table_and_trace_reuse(tmp_path, capsys):
     now = {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.npz")}
     assert now["walker-step-seed0-none.npz"] == saved["walker-step-seed0-none.npz"]  # still valid
     assert now["walker-step-seed0-rwm.npz"] != saved["walker-step-seed0-rwm.npz"]  # rerun
+
+
+def test_seed_bootstrap_resamples_seeds():
+    """One seed of three disagrees: cycles treated as independent hide it, the seed-level
+    interval (seeds resampled, then cycles) does not."""
+    import numpy as np
+
+    from rwm_lab.core.metrics import median_ci, seed_bootstrap_ci
+
+    rng = np.random.default_rng(0)
+    groups = [c + 0.02 * rng.normal(size=10) for c in (0.5, 0.9, 0.9)]
+    point, lo, hi = seed_bootstrap_ci(groups, n_resamples=2000)
+    _, clo, _ = median_ci(np.concatenate(groups), n_resamples=2000)
+    assert lo < 0.55 and clo > lo + 0.1 and lo <= point <= hi

@@ -184,9 +184,11 @@ class ControllerConfig:
     accumulated Gauss-Newton steps a_c <- (1 - leak) a_c - eta (J^T J + damping ||J||^2 I)^-1 J^T e."""
     jacobian_leak: float = 0.01
     """Jacobian (integral): fraction of a_c forgotten per step, keeps it bounded."""
-    windup_gain: float = 0.1
-    """RWM: anti-windup back-calculation gain: a raw output beyond the usable correction (the
-    executed action saturates) is pulled back by the gradient of `gain / 2 |raw - clip(raw)|^2`."""
+    windup_gain: float = 0.0
+    """RWM: optional back-calculation on top of the anti-windup (which always stops a saturated
+    component integrating outwards): a raw output beyond the usable correction is pulled back
+    by the gradient of `gain / 2 |raw - clip(raw)|^2`. 0 = off (a network's output beyond the
+    range in one state may be right in others: the pull fights the adaptation)."""
     guard: float = 5.0
     """Divergence guard (every controller): a raw |a_c| component beyond `guard` x the action
     bound, or a non-finite one, restores the last good controller state (counted as a reset)."""

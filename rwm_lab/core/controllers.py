@@ -6,10 +6,17 @@ frozen world model `F`; neither knows the true perturbation. With `L = ||F(z_t, 
 and `g = dL/da0` (through the frozen F, z_{t+1} fixed), RWM updates its parameters by
 back-propagating `-g` from `a_c` (the sign inversion: actions move so that observations match
 predictions): `theta <- theta - lr * (-g) * d a_c / d theta`.
+
+`BoundedController` wraps every controller the session uses, so each of them is bounded by
+construction: its output is projected onto the corrections the executed action
+`clip(a0 + a_c, -b, b)` can use (never beyond `2 b` in any component), a component whose
+projection is active stops integrating outwards (anti-windup, in the controller's own update),
+and a divergence guard restores the last good controller state and counts the event.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from collections import deque
@@ -40,6 +47,36 @@ class Transition:
     """(D,) e_t = z_{t+1} - zhat_{t+1}."""
     boundary: bool
     """The episode ended or the goal switched: the next transition does not follow this one."""
+    low: np.ndarray | None = None
+    """(A,) lowest usable a_c at this step (`usable_range`); None: unbounded."""
+    high: np.ndarray | None = None
+    """(A,) highest usable a_c at this step; None: unbounded."""
+
+
+def usable_range(a0: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
+    """The corrections the executed action `clip(a0, -bound, bound) + a_c` can use: those that
+    keep it within the bound. Each component's range lies within [-2 bound, 2 bound], and every
+    a_c in it gives a different executed action (no dead zone where a_c moves but nothing
+    does)."""
+    a0c = np.clip(a0, -bound, bound)
+    return -bound - a0c, bound - a0c
+
+
+def anti_windup(
+    v: np.ndarray, raw: np.ndarray, low: np.ndarray | None, high: np.ndarray | None, gain: float
+) -> np.ndarray:
+    """The gradient `v` back-propagated from a_c (a_c moves along -v), made windup-free: where
+    the raw output is at or beyond the usable range (the executed action saturates, or a_c is at
+    its cap) the component does not integrate further outwards (the saturated action cannot
+    correct that error), and a raw output beyond the range is pulled back to it
+    (back-calculation: the gradient of `gain / 2 * |raw - clip(raw)|^2`). v, raw: (A,) or (N, A)."""
+    if low is None or high is None:
+        return v
+    outward = ((raw >= high) & (v < 0)) | ((raw <= low) & (v > 0))
+    v = np.where(outward, np.zeros_like(v), v)
+    if gain:
+        v = v + gain * (raw - np.clip(raw, low, high)).astype(v.dtype, copy=False)
+    return v
 
 
 class Controller(Protocol):
@@ -78,6 +115,12 @@ class NoController:
         pass
 
     def reset(self) -> None:
+        pass
+
+    def state(self) -> None:
+        return None
+
+    def load_state(self, state) -> None:
         pass
 
 
@@ -135,6 +178,7 @@ class RWMController:
         seed: int = 0,
         precondition: str = "none",
         damping: float = 0.1,
+        windup_gain: float = 0.0,
     ):
         gen = torch.Generator().manual_seed(seed)
         self.net = controller_mlp(latent_dim, hidden, action_dim, init_gain, gen)
@@ -150,6 +194,7 @@ class RWMController:
         if precondition not in ("none", "gauss-newton"):
             raise ValueError(f"precondition={precondition!r}; accepted: 'none', 'gauss-newton'")
         self.precondition, self.damping = precondition, damping
+        self.windup_gain = windup_gain
         self.needs_jacobian = precondition == "gauss-newton"
         self._window: deque[Transition] = deque(maxlen=max(horizon, update_every))
         self._last: tuple[torch.Tensor, list[np.ndarray]] | None = None  # (z, activations)
@@ -224,6 +269,7 @@ class RWMController:
         if self.precondition == "gauss-newton":
             g = gauss_newton(tr.jacobian.numpy(), g, self.damping)
         v = -g + (2.0 * self.leak) * acts[-1] if self.leak else -g
+        v = anti_windup(v, acts[-1], tr.low, tr.high, self.windup_gain)
         if self.optimizer_name == "sgd":  # plain SGD: no optimiser object in the hot path
             self._manual_grads(acts, v, sgd_lr=self.lr)
             return
@@ -231,15 +277,22 @@ class RWMController:
         with torch.no_grad():
             self.opt.step()
 
-    def _ac_gradient(self, g: torch.Tensor, ac: torch.Tensor) -> torch.Tensor:
-        return -g + 2.0 * self.leak * ac if self.leak else -g
+    def _ac_gradient(
+        self, g: torch.Tensor, ac: torch.Tensor, trs: list[Transition]
+    ) -> torch.Tensor:
+        v = -g + 2.0 * self.leak * ac if self.leak else -g
+        if any(t.low is None for t in trs):
+            return v
+        low, high = np.stack([t.low for t in trs]), np.stack([t.high for t in trs])
+        out = anti_windup(v.numpy(), ac.numpy(), low, high, self.windup_gain)
+        return torch.from_numpy(np.ascontiguousarray(out, dtype=np.float32))
 
     def _step_batch(self, trs: list[Transition]) -> None:
         z = torch.stack([t.z for t in trs])
         g = torch.stack([t.grad for t in trs])
         ac = self.net(z)
         self.opt.zero_grad(set_to_none=True)
-        ac.backward(gradient=self._ac_gradient(g, ac.detach()) / len(trs))
+        ac.backward(gradient=self._ac_gradient(g, ac.detach(), trs) / len(trs))
         self.opt.step()
 
     def _step_window(self) -> None:
@@ -255,11 +308,20 @@ class RWMController:
         z = torch.stack([t.z for t in trs])
         ac = self.net(z)
         self.opt.zero_grad(set_to_none=True)
-        ac.backward(gradient=self._ac_gradient(g, ac.detach()))
+        ac.backward(gradient=self._ac_gradient(g, ac.detach(), trs))
         self.opt.step()
 
     def reset(self) -> None:
-        self.net.load_state_dict(self._initial)
+        self.load_state(self._initial)
+
+    def state(self) -> dict[str, torch.Tensor]:
+        """A copy of the weights (what `load_state` restores)."""
+        return {k: v.detach().clone() for k, v in self.net.state_dict().items()}
+
+    def load_state(self, state: dict[str, torch.Tensor]) -> None:
+        """Weights back to `state` (in place: the NumPy views stay valid); the optimiser's
+        moments and the transient state (window, pending batch) start afresh."""
+        self.net.load_state_dict(state)
         self.opt = self._make_optimizer()
         self._window.clear()
         self._last = None
@@ -315,8 +377,16 @@ class JacobianController:
         else:
             norm2 = float(torch.linalg.matrix_norm(J, ord=2)) ** 2
             step = -(self.eta_frac / max(norm2, 1e-12)) * (J.T @ tr.error)
+        if tr.low is not None:  # anti-windup: the state is the usable a_c, and it does not
+            # integrate outwards where that is at the range's end (the action saturates)
+            low, high = torch.from_numpy(tr.low), torch.from_numpy(tr.high)
+            ac = torch.minimum(torch.maximum(self.ac, low), high)
+            outward = ((ac >= high) & (step > 0)) | ((ac <= low) & (step < 0))
+            step = torch.where(outward, torch.zeros_like(step), step)
+        else:
+            ac = self.ac
         if self.mode in ("integral", "gauss-newton"):
-            self.ac = (1.0 - self.leak) * self.ac + step
+            self.ac = (1.0 - self.leak) * ac + step
         else:
             self.ac = step
         if tr.boundary and self.mode == "proportional":
@@ -324,3 +394,95 @@ class JacobianController:
 
     def reset(self) -> None:
         self.ac = torch.zeros_like(self.ac)
+
+    def state(self) -> torch.Tensor:
+        return self.ac.clone()
+
+    def load_state(self, state: torch.Tensor) -> None:
+        self.ac = state.clone()
+
+
+class BoundedController:
+    """Any controller, bounded by construction: the one form in which the session uses them.
+
+    - `act(z, a0)` projects the inner controller's raw output onto `usable_range(a0, bound)`:
+      every component of a_c stays within `2 bound`, and none leaves what the executed action
+      `clip(a0, -bound, bound) + a_c` can use.
+    - `update` hands the inner controller that range (`Transition.low/high`), which its own
+      update uses against windup (`anti_windup`; the Jacobian law clips its state to it).
+    - The divergence guard: a raw output that is non-finite or beyond `guard * bound` restores
+      the last good state (one that ran `good_after` updates without an event since it was
+      taken; the initial state at first), never zeros, and counts the event in `resets`.
+
+    What an episode end does is the session's rule (see `rwm_lab.sim.session`): nothing here
+    but the inner controller's transient state, through `Transition.boundary`.
+    """
+
+    def __init__(self, inner: Controller, bound: float, guard: float = 5.0, good_after: int = 200):
+        self.inner, self.bound = inner, float(bound)
+        self.limit = guard * self.bound
+        self.good_after = good_after
+        self.resets = 0
+        """Divergence-guard events so far."""
+        self.event: str | None = None
+        """Why the guard acted in the last `act` or `restore`, else None."""
+        self._good = self._candidate = inner.state()
+        self._clean = 0
+        self._low = self._high = None
+
+    def __getattr__(self, name: str):  # the inner controller's own attributes (net, set_lr, ...)
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    @property
+    def name(self) -> str:
+        return self.inner.name
+
+    @property
+    def needs_grad(self) -> bool:
+        return self.inner.needs_grad
+
+    @property
+    def needs_jacobian(self) -> bool:
+        return self.inner.needs_jacobian
+
+    def _healthy(self, raw: np.ndarray) -> bool:
+        return bool(np.isfinite(raw).all()) and float(np.abs(raw).max(initial=0.0)) <= self.limit
+
+    def act(self, z: torch.Tensor, a0: torch.Tensor | None = None) -> torch.Tensor:
+        self.event = None
+        raw = self.inner.act(z).numpy()
+        if not self._healthy(raw):
+            what = "non-finite" if not np.isfinite(raw).all() else "runaway"
+            self.restore(f"{what} correction a_c (max |a_c| {np.abs(raw).max():.3g})")
+            raw = self.inner.act(z).numpy()
+            if not self._healthy(raw):  # the saved state fails too: back to the initial one
+                self.inner.reset()
+                self._good = self._candidate = self.inner.state()
+                raw = self.inner.act(z).numpy()
+        a0n = np.zeros_like(raw) if a0 is None else a0.numpy()
+        self._low, self._high = usable_range(a0n, self.bound)
+        ac = np.clip(raw, self._low, self._high).astype(raw.dtype, copy=False)
+        return torch.from_numpy(ac)
+
+    def update(self, tr: Transition) -> None:
+        if self._low is not None:
+            tr = dataclasses.replace(tr, low=self._low, high=self._high)
+        self.inner.update(tr)
+        self._clean += 1
+        if self._clean >= self.good_after:  # the candidate ran clean: it is the last good one
+            self._good, self._candidate, self._clean = self._candidate, self.inner.state(), 0
+
+    def restore(self, reason: str) -> None:
+        """The divergence guard: the last good state back, the event counted."""
+        self.inner.load_state(self._good)
+        self._candidate, self._clean = self._good, 0
+        self.resets += 1
+        self.event = reason
+
+    def reset(self) -> None:
+        """Back to the initial state (a user's reset: not a guard event)."""
+        self.inner.reset()
+        self._good = self._candidate = self.inner.state()
+        self._clean = 0

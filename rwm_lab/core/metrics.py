@@ -93,6 +93,36 @@ def median_ci(
     )
 
 
+def seed_bootstrap_ci(
+    groups: list[np.ndarray] | dict,
+    confidence: float = 0.95,
+    seed: int = 0,
+    n_resamples: int = 10000,
+) -> tuple[float, float, float]:
+    """Seeds as the unit: the median of all values (cycles) pooled, and a two-stage bootstrap
+    interval that resamples the seeds with replacement, then each drawn seed's values with
+    replacement, and takes the pooled median of every resample (percentile interval). Seeds
+    with no values are left out. `groups`: one array of values per seed (or seed -> array)."""
+    if isinstance(groups, dict):
+        groups = list(groups.values())
+    groups = [np.asarray(g, dtype=np.float64).ravel() for g in groups]
+    groups = [g for g in groups if g.size]
+    if not groups:
+        return float("nan"), float("nan"), float("nan")
+    point = float(np.median(np.concatenate(groups)))
+    if len(groups) < 2 and groups[0].size < 2:
+        return point, point, point
+    rng = np.random.default_rng(seed)
+    stats_ = np.empty(n_resamples)
+    n = len(groups)
+    for b in range(n_resamples):
+        drawn = [groups[i] for i in rng.integers(n, size=n)]
+        stats_[b] = np.median(np.concatenate([g[rng.integers(g.size, size=g.size)] for g in drawn]))
+    alpha = (1.0 - confidence) / 2.0
+    lo, hi = np.quantile(stats_, [alpha, 1.0 - alpha])
+    return point, float(lo), float(hi)
+
+
 def binomial_ci(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
     """Clopper-Pearson interval of a proportion k/n."""
     ci = stats.binomtest(k, n).proportion_ci(confidence_level=confidence, method="exact")

@@ -4,11 +4,17 @@ A step reads in order: observe -> encode -> base action -> controller -> perturb
 physics -> latent error -> adaptation update -> StepRecord. `rwm_lab.sim.run.run` is the only
 loop that steps a Session; sinks (recorder, panel, statistics) consume the records.
 
-What an episode end does is decided here, once, for every caller: the environment is reset and
-the episode counters restart; the controllers keep what they learned (under a persistent
-perturbation that is the point), and only their transient state (the update window, a pending
-batch) is cleared, through the transition's `boundary` flag. A non-finite correction or a
-diverged simulation is the exception: the controllers are reset and the event is counted.
+The episode-end rule, decided here once for every caller (record, panel, studies all step
+through `rwm_lab.sim.run.run`): the environment is reset and the episode counters restart; the
+controllers keep what they learned (the adapted weights, the Jacobian law's a_c: under a
+persistent perturbation that is the point), and only their transient state (the update window,
+a pending batch, the proportional law's last a_c) is cleared, through the transition's
+`boundary` flag. Nothing else happens at an episode end.
+
+Every controller is used through `BoundedController` (bounded by construction: a_c within what
+the executed action can use, anti-windup, a divergence guard). A guard event (a non-finite or
+runaway correction, a non-finite latent error, a diverged simulation) restores the controller's
+last good state, never zeros; `Session.resets` and `StepRecord.resets` count them.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import torch
 from rwm_lab.agents.registry import build_agent
 from rwm_lab.config.scene import ControllerConfig, Scene
 from rwm_lab.core.controllers import (
+    BoundedController,
     Controller,
     JacobianController,
     NoController,
@@ -50,7 +57,7 @@ class StepRecord:
     a0: np.ndarray
     ac: np.ndarray
     action: np.ndarray
-    """Executed action a0 + a_c, clipped to the hard bound."""
+    """Executed action clip(a0, -b, b) + a_c (a_c keeps it within the hard bound b)."""
     effective_action: np.ndarray
     """What the actuators received after the perturbation."""
     gains: np.ndarray
@@ -69,11 +76,20 @@ class StepRecord:
     task: dict = field(default_factory=dict)
     """Task-specific values (point mass: position, target; humanoid: head_height)."""
     events: tuple[str, ...] = ()
+    resets: int = 0
+    """Divergence-guard events of the session's controllers so far (a running count)."""
     clamp: bool = False
     """An error-clamp step: the adaptation update saw zero error."""
 
 
-def build_controller(name: str, cfg: ControllerConfig, agent, seed: int) -> Controller:
+def build_controller(
+    name: str, cfg: ControllerConfig, agent, seed: int, bound: float
+) -> BoundedController:
+    """The named controller, bounded by construction for the action bound `bound`."""
+    return BoundedController(_inner_controller(name, cfg, agent, seed), bound, cfg.guard)
+
+
+def _inner_controller(name: str, cfg: ControllerConfig, agent, seed: int) -> Controller:
     if name == "none":
         return NoController(agent.action_dim)
     if name == "jacobian":
@@ -96,6 +112,7 @@ def build_controller(name: str, cfg: ControllerConfig, agent, seed: int) -> Cont
             seed=seed,
             precondition=cfg.precondition,
             damping=cfg.damping,
+            windup_gain=cfg.windup_gain,
         )
     raise ValueError(f"unknown controller {name!r}; accepted: {', '.join(CONTROLLERS)}")
 
@@ -128,7 +145,7 @@ class Session:
             scene.perturbation.drift_tau_steps,
             scene.perturbation.drift_sin_period_steps,
         )
-        self._controllers: dict[str, Controller] = {}
+        self._controllers: dict[str, BoundedController] = {}
         self.controller = self._get_controller(controller or scene.controller.name)
         self.rng = np.random.default_rng([self.seed, 99])
         """Draws of the panel's injected perturbations."""
@@ -148,12 +165,17 @@ class Session:
         COMMANDS[command].apply(self, **kwargs)
 
     # ---- state changes (loop thread only) --------------------------------------------------
-    def _get_controller(self, name: str) -> Controller:
+    def _get_controller(self, name: str) -> BoundedController:
         if name not in self._controllers:
             self._controllers[name] = build_controller(
-                name, self.scene.controller, self.agent, self.seed
+                name, self.scene.controller, self.agent, self.seed, self.env.action_bound
             )
         return self._controllers[name]
+
+    @property
+    def resets(self) -> int:
+        """Divergence-guard events of all this session's controllers so far."""
+        return sum(c.resets for c in self._controllers.values())
 
     def set_controller(self, name: str) -> None:
         """Switch controller; an adaptive controller keeps what it learned until reset."""
@@ -202,18 +224,14 @@ class Session:
             obs_t = torch.from_numpy(obs)
             z = agent.encode(obs_t)
             a0 = agent.base_action(obs_t, z)
-        ac = self.controller.act(z)
+        ac = self.controller.act(z, a0)  # within the usable range, guarded
         events: list[str] = []
-        if not np.isfinite(ac.numpy()).all():  # never hand a NaN to the physics
-            self.messages.append(
-                f"{self.controller.name}: non-finite correction a_c; "
-                "controller reset, a_c = 0 for this step"
-            )
-            self.controller.reset()
-            ac = torch.zeros_like(a0)
-            events.append("controller_reset")
+        if self.controller.event is not None:
+            self._guard_event(self.controller.event, events, restore=False)
         bound = env.action_bound
-        action = torch.clamp(a0 + ac, -bound, bound).numpy()
+        # a_c corrects the base action as executed (a0 clipped to the bound); the outer clamp
+        # only guards rounding, since a_c lies in usable_range(a0, bound)
+        action = torch.clamp(torch.clamp(a0, -bound, bound) + ac, -bound, bound).numpy()
         pert = self.perturbation.state(self.step_count)
         effective = apply_perturbation(action, pert)
         if hasattr(env, "curl"):  # a velocity-dependent force field, applied by the body
@@ -232,9 +250,7 @@ class Session:
         e = error.numpy()
         latent_error = float(np.dot(e, e)) / e.size
         if not np.isfinite(latent_error):
-            self.messages.append("non-finite latent error: controller reset")
-            self.controller.reset()
-            events.append("controller_reset")
+            self._guard_event("non-finite latent error", events)
         elif "controller_reset" not in events:
             boundary = bool(done or info.get("boundary", False))
             seen = z_next
@@ -294,7 +310,19 @@ class Session:
             reach=info.get("reach"),
             task=task,
             events=tuple(events),
+            resets=self.resets,
         )
+
+    def _guard_event(self, reason: str, events: list[str], restore: bool = True) -> None:
+        """A divergence-guard event: said, marked on the step, the last good state restored
+        (`restore=False`: the controller's own guard did that already)."""
+        if restore:
+            self.controller.restore(reason)
+        self.messages.append(
+            f"{self.controller.name}: {reason}; divergence guard restored the last good "
+            f"controller state (event {self.resets})"
+        )
+        events.append("controller_reset")
 
     def _after_step(self, record: StepRecord, info: dict) -> None:
         self.step_count += 1
@@ -304,9 +332,10 @@ class Session:
             self.reset_episode()
 
     def _diverged(self, exc, obs, z, a0, ac, action, effective, pert) -> StepRecord:
-        """A NaN from the simulation: report it, reset the episode and the controllers."""
+        """A NaN from the simulation: report it, reset the episode, restore the controller's
+        last good state (a guard event)."""
         self.messages.append(str(exc))
-        self.reset_controller()
+        self.controller.restore("the simulation diverged")
         nan = np.full_like(z.numpy(), np.nan)
         record = StepRecord(
             step=self.step_count,
@@ -330,6 +359,7 @@ class Session:
             done=True,
             episode_return=self.episode_return,
             events=("diverged",),
+            resets=self.resets,
         )
         self.step_count += 1
         self.reset_episode()

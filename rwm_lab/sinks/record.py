@@ -2,7 +2,8 @@
 
 Layout (a public interface, documented in the README):
 - timelines `step` (agent steps), `sim_time` (seconds) and `reach` (reach index)
-- `metrics/latent_error`, `metrics/reward`, `controller/ac_norm`, `controller/ac/<actuator>`,
+- `metrics/latent_error`, `metrics/reward`, `controller/ac_norm`, `controller/resets` (running
+  count of divergence-guard events), `controller/ac/<actuator>`,
   `action/executed/<actuator>` (every step); `episode/return` (when an episode ends)
 - `perturbation/gain/<actuator>` (the factor 1 + p_j), `perturbation/rotation_deg` (planar
   bodies), `perturbation/on` (0/1)
@@ -231,6 +232,7 @@ class RerunRecorder:
         )
         rec.log("metrics/reward", rr.SeriesLines(names="reward", colors=[40, 140, 60]), static=True)
         rec.log("controller/ac_norm", rr.SeriesLines(names="|a_c|"), static=True)
+        rec.log("controller/resets", rr.SeriesLines(names="divergence-guard events"), static=True)
         rec.log(
             "episode/return", rr.SeriesPoints(names="episode return", marker_sizes=4), static=True
         )
@@ -255,6 +257,7 @@ class RerunRecorder:
         b["metrics/latent_error"].append(r.latent_error)
         b["metrics/reward"].append(r.reward)
         b["controller/ac_norm"].append(float(np.linalg.norm(r.ac)))
+        b["controller/resets"].append(float(r.resets))
         b["perturbation/on"].append(float(r.perturbation_on))
         for i, name in enumerate(self.actuator_names):
             b[f"perturbation/gain/{name}"].append(float(r.gains[i]))

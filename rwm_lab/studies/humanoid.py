@@ -182,9 +182,9 @@ def run_long(scene: Scene, condition: str, seed: int, steps: int) -> dict:
     """One Session over `steps` agent steps of the scene's ON/OFF schedule, many episodes, through
     `run` (the episode-end rule of every run: the controller keeps what it learned)."""
     session = condition_session(scene, condition, seed)
-    stats = {p: {"steps": 0, "reward": 0.0, "falls": 0} for p in ("on", "off")}
+    stats = {p: {"steps": 0, "reward": 0.0, "falls": 0, "episodes": 0} for p in ("on", "off")}
     ac_off_end: list[float] = []
-    last = {"period": None, "ac": 0.0}
+    last = {"period": None, "ac": 0.0, "ac_max": 0.0}
 
     def count(r) -> None:
         period = "on" if r.perturbation_on else "off"
@@ -194,15 +194,43 @@ def run_long(scene: Scene, condition: str, seed: int, steps: int) -> dict:
         st["steps"] += 1
         st["reward"] += r.reward
         st["falls"] += int(r.done and (r.task.get("fell", False) or "diverged" in r.events))
+        st["episodes"] += int(r.done)
         last["period"], last["ac"] = period, float(np.linalg.norm(r.ac))
+        last["ac_max"] = max(last["ac_max"], float(np.abs(r.ac).max()))
 
+    t0 = time.perf_counter()
     run(session, steps, [count])
-    out = {"seed": seed}
+    out = {"seed": seed, "wall_s": time.perf_counter() - t0}
     for p, st in stats.items():
         out[f"falls_{p}"] = st["falls"]
+        out[f"episodes_{p}"] = st["episodes"]
         out[f"reward_per_step_{p}"] = st["reward"] / max(st["steps"], 1)
+    # an episode still running at the end counts as one (not fallen)
+    out["falls"] = stats["on"]["falls"] + stats["off"]["falls"]
+    out["episodes"] = stats["on"]["episodes"] + stats["off"]["episodes"] + 1
+    out["ac_abs_max"] = last["ac_max"]
+    out["resets"] = session.resets
     out["ac_norm_at_off_ends"] = ac_off_end
     return out
+
+
+def fall_share_ratio(
+    first: list[dict], second: list[dict], n_resamples: int = 10000, seed: int = 0
+) -> dict:
+    """Seeds as the unit: the second's summed fall share (falls / episodes over all seeds)
+    over the first's, and a bootstrap interval that resamples seeds (the pair of runs)."""
+    f = np.array([[r["falls"], r["episodes"]] for r in first], dtype=float)
+    g = np.array([[r["falls"], r["episodes"]] for r in second], dtype=float)
+
+    def ratio(i):
+        a, b = f[i].sum(0), g[i].sum(0)
+        return (b[0] / b[1]) / (a[0] / a[1]) if a[0] else float("nan")
+
+    rng = np.random.default_rng(seed)
+    n = len(f)
+    boot = np.array([ratio(rng.integers(n, size=n)) for _ in range(n_resamples)])
+    lo, hi = np.nanquantile(boot, [0.025, 0.975])
+    return {"ratio": float(ratio(np.arange(n))), "ci95": [float(lo), float(hi)]}
 
 
 def cmd_long(args) -> int:
@@ -213,18 +241,36 @@ def cmd_long(args) -> int:
     for label in split_conditions(args.variants):
         runs = [run_long(base, label, s, args.steps) for s in parse_seeds(args.seeds)]
         results["variants"][label] = runs
-        tot = {k: sum(r[k] for r in runs) for k in ("falls_on", "falls_off")}
+        tot = {k: sum(r[k] for r in runs) for k in ("falls_on", "falls_off", "falls", "episodes")}
         rew = {
             k: float(np.mean([r[k] for r in runs]))
             for k in ("reward_per_step_on", "reward_per_step_off")
         }
         ac = [a for r in runs for a in r["ac_norm_at_off_ends"]]
         print(
-            f"{label:40s} falls ON {tot['falls_on']} OFF {tot['falls_off']}  reward/step ON "
-            f"{rew['reward_per_step_on']:.3f} OFF {rew['reward_per_step_off']:.3f}  |ac| at OFF "
-            f"ends {np.round(ac, 2).tolist()}",
+            f"{label:40s} falls {tot['falls']}/{tot['episodes']} episodes (ON {tot['falls_on']} "
+            f"OFF {tot['falls_off']})  reward/step ON {rew['reward_per_step_on']:.3f} OFF "
+            f"{rew['reward_per_step_off']:.3f}  max|ac_i| "
+            f"{max(r['ac_abs_max'] for r in runs):.2f}  guard events "
+            f"{sum(r['resets'] for r in runs)}  |ac| at OFF ends {np.round(ac, 2).tolist()}",
             flush=True,
         )
+        for r in runs:
+            print(
+                f"  seed {r['seed']}: falls {r['falls']}/{r['episodes']}  max|ac_i| "
+                f"{r['ac_abs_max']:.2f}  resets {r['resets']}  ({r['wall_s']:.0f} s)",
+                flush=True,
+            )
+    labels = list(results["variants"])
+    if labels and labels[0] == "none":
+        for label in labels[1:]:
+            res = fall_share_ratio(results["variants"]["none"], results["variants"][label])
+            results[f"fall_share_ratio_{label}_vs_none"] = res
+            print(
+                f"{label} vs none: fall share ratio {res['ratio']:.3f} "
+                f"[{res['ci95'][0]:.3f}, {res['ci95'][1]:.3f}] (seed bootstrap)",
+                flush=True,
+            )
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1) + "\n")

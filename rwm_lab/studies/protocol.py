@@ -72,28 +72,57 @@ def _load_trace(path: Path, digest: str) -> Trace | None:
     return trace
 
 
-def pooled_table(per_seed: dict[int, dict[str, Trace]]) -> dict[str, dict]:
-    """Normalise per cycle within each seed, then pool the cycles of all seeds."""
-    from rwm_lab.core.metrics import median_ci
+MIN_DROP = 0.2
+"""A cycle counts only if No Adaptation's mean reward per agent step drops by at least this
+much from OFF to ON (about 10% of the walker's OFF reward, ~1.9): below it the normalisation
+divides by noise. Fixed before the evaluation runs; excluded cycles are reported."""
+
+
+def pooled_table(per_seed: dict[int, dict[str, Trace]], min_drop: float = MIN_DROP) -> dict:
+    """Normalise per cycle within each seed; leave out (and list) the cycles whose No
+    Adaptation drop is below `min_drop`; then, seeds as the unit: per-seed medians and a
+    two-stage bootstrap (seeds, then cycles within them) of the pooled median. The cycle-level
+    interval (cycles treated as independent) is kept as `reward_cycles_ci` for comparison."""
+    from rwm_lab.core.metrics import median_ci, seed_bootstrap_ci
 
     pooled: dict[str, dict] = {}
+    excluded: list[dict] = []
     for seed, traces in per_seed.items():
         if "none" not in traces:
             continue
         table = normalised_table(traces)
+        drops = {r["cycle"]: r["reward_off"] - r["reward_on"] for r in table["none"]["cycles"]}
+        low = {k for k, d in drops.items() if d < min_drop}
+        excluded += [{"seed": seed, "cycle": k, "none_drop": drops[k]} for k in sorted(low)]
         for name, res in table.items():
             p = pooled.setdefault(name, {"cycles": [], "off_ratio": [], "recovery": []})
-            p["cycles"] += [{"seed": seed, **row} for row in res["cycles"]]
+            rows = [r for r in res["cycles"] if r["cycle"] not in low]
+            p["cycles"] += [{"seed": seed, "none_drop": drops[r["cycle"]], **r} for r in rows]
             p["off_ratio"].append(res["off_reward_vs_none"])
             if name != "none":
                 p["recovery"] += half_recovery_steps(
-                    traces[name], traces["none"], [r["cycle"] for r in res["cycles"]]
+                    traces[name], traces["none"], [r["cycle"] for r in rows]
                 )
     for name, p in pooled.items():
         rew = np.array([r["norm_reward_on"] for r in p["cycles"]])
         err = np.array([r["norm_error_on"] for r in p["cycles"]])
-        p["reward"] = median_ci(rew)
-        p["control_error"] = median_ci(err)
+        seeds = sorted({r["seed"] for r in p["cycles"]})
+        by_seed = {
+            key: {s: np.array([r[key] for r in p["cycles"] if r["seed"] == s]) for s in seeds}
+            for key in ("norm_reward_on", "norm_error_on")
+        }
+        p["per_seed_reward_median"] = {
+            s: float(np.median(v)) for s, v in by_seed["norm_reward_on"].items()
+        }
+        p["per_seed_error_median"] = {
+            s: float(np.median(v)) for s, v in by_seed["norm_error_on"].items()
+        }
+        p["reward"] = seed_bootstrap_ci(by_seed["norm_reward_on"])
+        p["control_error"] = seed_bootstrap_ci(by_seed["norm_error_on"])
+        p["reward_cycles_ci"] = median_ci(rew)
+        p["control_error_cycles_ci"] = median_ci(err)
+        p["min_drop"] = min_drop
+        p["excluded_cycles"] = excluded
         p["off_reward_vs_none"] = float(np.mean(p.pop("off_ratio")))
         rec = np.array(p.pop("recovery"), dtype=float)
         p["half_recovery_steps_median"] = (
@@ -150,8 +179,13 @@ def run_step_protocol(
     )
     print(
         f"\n{scene.name}: {len(table['none']['cycles'])} cycles over seeds {seeds}; "
-        "normalised ON medians [95% CI] (n = cycles per condition)"
+        "normalised ON medians [95% CI: seeds resampled, then cycles] (n = cycles)"
     )
+    for x in table["none"]["excluded_cycles"]:
+        print(
+            f"excluded: seed {x['seed']} cycle {x['cycle']}: No Adaptation drop "
+            f"{x['none_drop']:.3f} < {table['none']['min_drop']} reward per step"
+        )
     print(
         f"{'condition (n)':14s} {'reward':>24s} {'control error':>24s} {'OFF/none':>9s} "
         f"{'half-rec.':>9s} {'s/1k steps':>10s}"
@@ -170,6 +204,12 @@ def run_step_protocol(
             f"{e[2]:6.3f}] {p['off_reward_vs_none']:9.3f} "
             f"{'-' if rec is None else f'{rec:.0f}':>9s} {wall:10.1f}"
         )
+    for name, p in table.items():
+        if name == "none":
+            continue
+        meds = " ".join(f"{s}:{v:.2f}" for s, v in p["per_seed_reward_median"].items())
+        errs = " ".join(f"{s}:{v:.2f}" for s, v in p["per_seed_error_median"].items())
+        print(f"{name} per-seed medians: reward {meds}\n{'':{len(name)}s}   control error {errs}")
     plot_protocol(table, per_seed[seeds[0]], out_dir / f"{scene.name}-protocol.png", scene.name)
     print(f"summary: {path}")
     return 0
@@ -223,23 +263,32 @@ def _report_drift(
 ) -> int:
     """Slow (drifting) perturbations have no OFF periods: report per-episode returns (500
     agent steps) and control error, medians over episodes of all seeds with 95% intervals."""
-    from rwm_lab.core.metrics import median_ci
+    from rwm_lab.core.metrics import seed_bootstrap_ci
 
     block = 500
     table: dict[str, dict] = {}
+    all_rets: dict[str, dict] = {}
     for name in per_seed[seeds[0]]:
-        rets, errs = [], []
+        rets, errs = {}, {}
         for seed in seeds:
             t = per_seed[seed][name]
             n = len(t.reward) // block
-            rets += list(t.reward[: n * block].reshape(n, block).sum(1))
-            errs += list(np.nanmean(t.latent_error[: n * block].reshape(n, block), axis=1))
+            rets[seed] = t.reward[: n * block].reshape(n, block).sum(1)
+            errs[seed] = np.nanmean(t.latent_error[: n * block].reshape(n, block), axis=1)
         table[name] = {
-            "episode_return": median_ci(np.array(rets)),
-            "control_error": median_ci(np.array(errs)),
-            "episodes": len(rets),
-            "returns": rets,
+            "episode_return": seed_bootstrap_ci(rets),
+            "control_error": seed_bootstrap_ci(errs),
+            "per_seed_return_median": {s: float(np.median(v)) for s, v in rets.items()},
+            "episodes": int(sum(len(v) for v in rets.values())),
+            "returns": [float(x) for v in rets.values() for x in v],
         }
+        all_rets[name] = rets
+    for name, row in table.items():  # paired by seed: the median return gain over none
+        if name != "none" and "none" in all_rets:
+            row["per_seed_return_gain_vs_none"] = {
+                s: float(np.median(all_rets[name][s]) - np.median(all_rets["none"][s]))
+                for s in seeds
+            }
     path = out_dir / f"{scene.name}-protocol.json"
     path.write_text(
         json.dumps(
@@ -248,7 +297,7 @@ def _report_drift(
     )
     print(
         f"\n{scene.name}: drifting gains; medians over {table['none']['episodes']} episodes "
-        "[95% CI]"
+        "[95% CI: seeds resampled, then episodes]"
     )
     print(f"{'condition':14s} {'episode return':>28s} {'control error':>28s}")
     for name, p in table.items():
@@ -257,5 +306,8 @@ def _report_drift(
             f"{name:14s} {r[0]:10.1f} [{r[1]:7.1f},{r[2]:7.1f}] {e[0]:10.4f} [{e[1]:7.4f},"
             f"{e[2]:7.4f}]"
         )
+        if "per_seed_return_gain_vs_none" in p:
+            gains = " ".join(f"{s}:{v:+.1f}" for s, v in p["per_seed_return_gain_vs_none"].items())
+            print(f"  per-seed median return gain vs none: {gains}")
     print(f"summary: {path}")
     return 0
