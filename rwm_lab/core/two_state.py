@@ -131,13 +131,17 @@ def fit_two_state(
         yb = curve + rng.choice(resid, size=len(resid), replace=True)
         p, f, _ = _fit_once(yb, on, clamp, start)
         boots.append([*p, f])
-    b = np.array(boots)
+    b = np.array(boots).reshape(-1, 5)
     lo, hi = (1 - confidence) / 2 * 100, (1 + confidence) / 2 * 100
     out: dict = {}
     for i, name in enumerate((*PARAMS, "F")):
         value = params[i] if i < 4 else force
         out[name] = float(value)
-        out[f"{name}_ci"] = [float(np.percentile(b[:, i], lo)), float(np.percentile(b[:, i], hi))]
+        out[f"{name}_ci"] = (
+            [float(np.percentile(b[:, i], lo)), float(np.percentile(b[:, i], hi))]
+            if len(b)
+            else None  # n_boot=0: no interval (the live panel's quick fit)
+        )
     out.update(
         {
             "rmse_deg": rmse,

@@ -29,6 +29,7 @@ from viser import uplot
 
 from rwm_lab.config.scene import PROJECT_DIR, Scene, available_scenes, load_scene
 from rwm_lab.core.metrics import TrajectoryDensity
+from rwm_lab.core.two_state import fit_two_state
 from rwm_lab.panel.geometry import BodyNodes, follow_body, geom_specs
 from rwm_lab.panel.runner import MIN_SPEED, LabRunner
 from rwm_lab.sim.session import CONTROLLERS, PERTURBATION_MODES, Session, StepRecord
@@ -41,8 +42,9 @@ LR_RANGE = (1e-6, 1.0)
 """The learning-rate field's range (SGD controllers use ~0.3); the core may accept less."""
 GAIN_RANGE = (0.0, 2.0)
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
-ROTATION_MAGNITUDE, GAIN_MAGNITUDE = 45.0, 0.5
-"""Defaults of the magnitude field: degrees for a rotation, the spread p of the gains."""
+ROTATION_MAGNITUDE, GAIN_MAGNITUDE, CURL_MAGNITUDE = 45.0, 0.5, 10.0
+"""Defaults of the magnitude field: degrees for a rotation, the spread p of the gains, the curl
+field's strength (N s/m)."""
 DEMO_SCHEDULE = {
     "mode": "rotation",
     "rotation_deg": 45.0,
@@ -113,11 +115,26 @@ def _series(label: str, stroke: str) -> uplot.Series:
     return uplot.Series(label=label, stroke=stroke, width=1.5)
 
 
+PLOT_ASPECT, LARGE_PLOT_ASPECT = 2.2, 1.3
+"""Width / height of the live plots; the larger one for a projector ("Large plots")."""
+LOG_FLOOR = 1e-12
+"""Values drawn on a log axis (or as log10) are kept at or above this."""
+
+
 def _add_plot(
-    gui, title: str, labels: Sequence[str], colours: Sequence[str], order=None, points: bool = False
+    gui,
+    title: str,
+    labels: Sequence[str],
+    colours: Sequence[str],
+    order=None,
+    points: bool = False,
+    x_label: str = "step",
+    y_label: str = "",
+    log_y: bool = False,
 ):
+    """A live uPlot: axis titles, room above the top tick label, optionally a log y axis."""
     n = len(labels) + 1
-    series = [uplot.Series(label="step")]
+    series = [uplot.Series(label=x_label)]
     for label, colour in zip(labels, colours):
         s = _series(label, colour)
         if points:
@@ -128,12 +145,20 @@ def _add_plot(
                 points=uplot.Series_Points(show=True, size=5, fill=colour),
             )
         series.append(s)
+    scales = {"x": uplot.Scale(time=False, auto=True)}
+    if log_y:
+        scales["y"] = uplot.Scale(distr=3, log=10)
     return gui.add_uplot(
-        data=tuple(np.zeros(1) for _ in range(n)),
+        data=tuple(np.full(1, LOG_FLOOR if log_y else 0.0) for _ in range(n)),
         series=tuple(series),
         title=title,
-        scales={"x": uplot.Scale(time=False, auto=True)},
-        aspect=2.2,
+        scales=scales,
+        axes=(
+            uplot.Axis(label=x_label, size=44, labelSize=18),
+            uplot.Axis(label=y_label, size=64, labelSize=18),
+        ),
+        padding=(18, 28, 0, 0),
+        aspect=PLOT_ASPECT,
         order=order,
     )
 
@@ -200,6 +225,8 @@ class LabApp:
     def _build_gui(self, session: Session) -> None:
         gui = self.server.gui
         self.status = gui.add_markdown("starting...")
+        self.result_md = gui.add_markdown("")
+        """The last demo's result, at the top where the eye is when it ends."""
         self.message_md = gui.add_markdown("")
         with gui.add_folder("Simulation"):
             self.scene_dd = gui.add_dropdown(
@@ -217,7 +244,8 @@ class LabApp:
                 marks=((MIN_SPEED, "0.1x"), (1.0, "1x"), (5.0, "5x"), (MAX_SPEED_MARK, "max")),
             )
             self.reset_episode_btn = gui.add_button("Reset episode")
-        with gui.add_folder("View", expand_by_default=False):
+        with gui.add_folder("View", expand_by_default=True):
+            self.large_plots = gui.add_checkbox("Large plots (projector)", False)
             self.follow = gui.add_checkbox("Follow agent", True)
             self.pred_gain = gui.add_slider("Prediction error scale", 1.0, 1000.0, 1.0, 100.0)
             self.legend_md = gui.add_markdown(
@@ -248,13 +276,21 @@ class LabApp:
             )
             self.inject_btn = gui.add_button("Inject perturbation")
             self.remove_btn = gui.add_button("Remove perturbation")
+            self.resume_btn = gui.add_button("Resume schedule", visible=False)
+            """Shown after `Remove perturbation`, which stops the schedule too."""
             self.drift_speed = gui.add_slider("Drift speed", 0.1, 10.0, 0.1, 1.0)
             self.gains_folder = gui.add_folder("Actuator gains", expand_by_default=False)
         with gui.add_folder("After-effect demo") as self.demo_folder:
             self.demo_btn = gui.add_button("Run after-effect demo")
             self.demo_md = gui.add_markdown("baseline -> rotation -> washout, RWM on")
             self.reach_plot = _add_plot(
-                gui, "reach error (deg)", ("error", "rotation"), ("#d62728", "#999999"), points=True
+                gui,
+                "reach error (deg)",
+                ("error", "rotation"),
+                ("#d62728", "rgba(120, 120, 120, 0.45)"),
+                points=True,
+                x_label="reach",
+                y_label="directional error (deg)",
             )
         with gui.add_folder("Recording"):
             self.rec_start_btn = gui.add_button("Start recording")
@@ -265,9 +301,17 @@ class LabApp:
             self.density_img = gui.add_image(np.zeros((8, 8, 3), np.uint8), label="density")
         with gui.add_folder("Live plots") as self.plots_folder:
             self.plots = {
-                "reward": _add_plot(gui, "reward", ("reward",), ("#2ca02c",)),
-                "latent_error": _add_plot(gui, "latent error", ("latent error",), ("#d62728",)),
-                "ac": _add_plot(gui, "|a_c|", ("|a_c|",), ("#1f77b4",)),
+                "reward": _add_plot(
+                    gui, "reward", ("reward",), ("#2ca02c",), y_label="reward per step"
+                ),
+                "latent_error": _add_plot(
+                    gui,
+                    "latent error",
+                    ("latent error",),
+                    ("#d62728",),
+                    y_label="log10 mean sq. error",
+                ),
+                "ac": _add_plot(gui, "|a_c|", ("|a_c|",), ("#1f77b4",), y_label="action units"),
             }
         self._wire_callbacks()
 
@@ -295,7 +339,9 @@ class LabApp:
         self.reset_ctrl_btn.on_click(lambda _: self._submit("reset_controller"))
         self.mode_dd.on_update(user(lambda _: self._set_mode(self.mode_dd.value)))
         self.inject_btn.on_click(lambda _: self._inject())
-        self.remove_btn.on_click(lambda _: self._submit("remove_perturbation"))
+        self.remove_btn.on_click(lambda _: self._remove_perturbation())
+        self.resume_btn.on_click(lambda _: self._resume_schedule())
+        self.large_plots.on_update(lambda _: self._set_plot_size())
         self.drift_speed.on_update(user(lambda _: self._set_drift_speed()))
         self.demo_btn.on_click(lambda _: self.run_aftereffect_demo())
         self.rec_start_btn.on_click(lambda _: r.call(lambda _: self._start_recording()))
@@ -323,18 +369,49 @@ class LabApp:
 
     @staticmethod
     def _default_magnitude(mode: str) -> float:
+        if mode == "curl":
+            return CURL_MAGNITUDE
         return ROTATION_MAGNITUDE if mode == "rotation" else GAIN_MAGNITUDE
+
+    def _remove_perturbation(self) -> None:
+        """All of it: the manual override and the scene's schedule (mode off), until `Resume
+        schedule`."""
+        mode = self.session.scene.perturbation.mode
+        if self._submit("remove_perturbation") and mode != "off":
+            self._removed_mode = mode
+            if self._submit("set_perturbation_mode", mode="off"):
+                self.mode_dd.value = "off"
+                self.resume_btn.visible = True
+                self.runner.note(f"perturbation removed, schedule ({mode}) stopped")
+
+    def _resume_schedule(self) -> None:
+        mode = getattr(self, "_removed_mode", None) or self._base_perturbation.mode
+        if self._submit("set_perturbation_mode", mode=mode):
+            self.mode_dd.value = mode
+            self.resume_btn.visible = False
+
+    def _set_plot_size(self) -> None:
+        large = bool(self.large_plots.value)
+        aspect = LARGE_PLOT_ASPECT if large else PLOT_ASPECT
+        self.server.gui.configure_theme(control_width="large" if large else "medium")
+        for plot in (*self.plots.values(), self.reach_plot, self._gains_plot):
+            plot.aspect = aspect
+        if self._rotation_plot is not None:
+            self._rotation_plot.aspect = aspect
 
     def _set_mode(self, mode: str) -> None:
         # Degrees for a rotation, a spread p in [0, 1] for gains: reset the field when it changes.
-        unit_changed = (mode == "rotation") != (abs(self.magnitude.value) > 1.0)
+        unit_changed = (mode in ("rotation", "curl")) != (abs(self.magnitude.value) > 1.0)
         if self._submit("set_perturbation_mode", mode=mode) and unit_changed:
             self.magnitude.value = self._default_magnitude(mode)
 
     def _inject(self) -> None:
-        rotation = self.mode_dd.value == "rotation"
+        mode = self.mode_dd.value
+        rotation = mode == "rotation"
         low, high = (-180.0, 180.0) if rotation else (0.0, 1.0)
         what = "rotation magnitude (deg)" if rotation else "gain magnitude p"
+        if mode == "curl":
+            low, high, what = -100.0, 100.0, "curl strength (N s/m)"
         value, msg = clamp(self.magnitude.value, low, high, what)
         if msg:
             self.runner.note(msg)
@@ -539,6 +616,7 @@ class LabApp:
         self.mode_dd.value = session.scene.perturbation.mode
         self.magnitude.value = self._default_magnitude(session.scene.perturbation.mode)
         self.drift_speed.value = 1.0
+        self.resume_btn.visible = False
 
     # ---- recording -----------------------------------------------------------------------------
     def _start_recording(self) -> None:
@@ -713,7 +791,8 @@ class LabApp:
         finite = np.nan_to_num(m, nan=0.0, posinf=0.0, neginf=0.0)
         step = finite[:, 0]
         self.plots["reward"].data = (step, finite[:, 1])
-        self.plots["latent_error"].data = (step, finite[:, 2])
+        # log10 on a linear axis: uPlot's own log axis labels 1e-5 as "0"
+        self.plots["latent_error"].data = (step, np.log10(np.maximum(finite[:, 2], LOG_FLOOR)))
         self.plots["ac"].data = (step, finite[:, 3])
         n = len(s.env.actuator_names)
         gains = finite[:, 5 : 5 + n]
@@ -758,6 +837,21 @@ class LabApp:
                 f"first washout reach {m['first_washout']:+.1f} deg (the after-effect), "
                 f"last 8 washout {m['last8_washout']:+.1f} deg."
             )
+            half = m["reaches_to_half"]
+            fit = fit_two_state(series.errors, series.phases, n_boot=0)
+            rates = (
+                f" Two-state fit: A_f {fit['Af']:.2f}, B_f {fit['Bf']:.3f}, A_s {fit['As']:.3f}, "
+                f"B_s {fit['Bs']:.4f} (humans 0.92, 0.03, 0.996, 0.004), RMSE "
+                f"{fit['rmse_deg']:.1f} deg."
+                if "Af" in fit
+                else ""
+            )
+            self.result_md.content = (
+                f"**Demo result** ({s.controller.name}): first rotated reach "
+                f"**{m['first_perturbed']:+.1f} deg**, last 8 **{m['last8_perturbed']:+.1f} deg**, "
+                f"after-effect **{m['first_washout']:+.1f} deg**; half adapted after "
+                f"{'never' if half is None else f'{half:.0f} reaches'}.{rates}"
+            )
         except (IndexError, ValueError, ZeroDivisionError) as exc:
             self.demo_md.content = f"demo done; no summary ({exc})"
 
@@ -778,13 +872,14 @@ class LabApp:
             f"**{s.scene.name}** ({state}) | step {s.step_count} | episode {s.episode} | "
             f"return {s.episode_return:.1f} | controller {s.controller.name} | "
             f"perturbation {pert}{' (manual)' if s.perturbation.manual else ''} | "
-            f"sim speed {runner.sim_speed:.2f}x real time (set {speed}) | "
+            f"sim speed {max(runner.sim_speed, 0.0):.2f}x real time (set {speed}) | "
             f"{runner.fps:.0f} fps"
         )
 
     def _messages_text(self, runner: LabRunner) -> str:
         msgs = runner.messages_for(runner.session.scene.name)[-3:]
-        return "\n\n".join(f"⚠ {m}" for m in msgs)
+        name = runner.session.scene.name
+        return "\n\n".join(f"⚠ [{name}] {m}" for m in msgs)
 
 
 DENSITY_ORDER = ("unperturbed", "perturbed-none", "perturbed-rwm", "perturbed-jacobian")
