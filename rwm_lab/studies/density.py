@@ -120,7 +120,7 @@ def plot(
         ax.set_xlabel(xlabel, fontsize=10)
         ax.set_ylabel(ylabel, fontsize=10)
     bar = fig.colorbar(image, ax=list(axes[0]), shrink=0.9)
-    bar.set_label("share of the condition's steps per bin (log scale; grey: never visited)")
+    bar.set_label("share of steps per bin (log; grey: none)")
     fig.suptitle(title)
     fig.savefig(path, dpi=110)
     plt.close(fig)
