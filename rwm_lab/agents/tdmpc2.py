@@ -22,6 +22,7 @@ from torch import nn
 
 from rwm_lab.agents.base import FrozenAgent, freeze, mirror
 from rwm_lab.agents.checkpoint import read_safetensors
+from rwm_lab.core.fastmlp import MLPMirror
 from rwm_lab.core.world_model import WorldModel, soft_ce
 
 Precision = Literal["fp32", "bf16"]
@@ -264,10 +265,19 @@ class TDMPC2:
 class TDMPC2Agent(FrozenAgent):
     """The frozen encoder, policy prior mean and latent dynamics of a shipped checkpoint."""
 
+    _encoder_np: MLPMirror | None = None
+    _pi_np: MLPMirror | None = None
+
     def __init__(self, model: WorldModel, cfg: TDMPC2Config):
         self.model, self.cfg = model, cfg
         self.latent_dim, self.action_dim = model.latent_dim, model.action_dim
         freeze(self.model)
+        # One sample per step through the frozen encoder and policy prior: their NumPy mirrors
+        # (the same weights, no copy) skip torch's per-operator dispatch, as F's does.
+        try:
+            self._encoder_np, self._pi_np = MLPMirror(model._encoder), MLPMirror(model._pi)
+        except ValueError:  # not CPU float32: torch only
+            pass
 
     @classmethod
     def load(cls, path: str | Path, device="cpu") -> TDMPC2Agent:
@@ -277,10 +287,15 @@ class TDMPC2Agent(FrozenAgent):
 
     def encode(self, obs: torch.Tensor) -> torch.Tensor:
         """Observation -> latent z = e(s)."""
+        if self._encoder_np is not None and obs.ndim == 1 and not obs.requires_grad:
+            return torch.from_numpy(self._encoder_np.forward(obs.numpy()))
         return self.model.encode(obs)
 
     def base_action(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """a0 = pi0(z): tanh of the policy prior's mean."""
+        if self._pi_np is not None and z.ndim == 1 and not z.requires_grad:
+            mu = self._pi_np.forward(z.numpy())[: self.action_dim]
+            return torch.from_numpy(np.tanh(mu))
         return self.model.pi_mean(z)
 
     def next(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:

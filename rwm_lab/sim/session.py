@@ -156,6 +156,8 @@ class Session:
         self.episode_step = 0
         self.episode_return = 0.0
         self.obs = self.env.reset(seed=self.seed)
+        self._encoded: tuple[np.ndarray, torch.Tensor] | None = None
+        """(observation, its latent) of the last step's z_{t+1}: encoded once, used twice."""
 
     # ---- commands ------------------------------------------------------------------------------
     def apply(self, command: str, /, **kwargs) -> None:
@@ -222,7 +224,8 @@ class Session:
         obs = self.obs
         with torch.no_grad():
             obs_t = torch.from_numpy(obs)
-            z = agent.encode(obs_t)
+            cached = self._encoded
+            z = cached[1] if cached is not None and cached[0] is obs else agent.encode(obs_t)
             a0 = agent.base_action(obs_t, z)
         ac = self.controller.act(z, a0)  # within the usable range, guarded
         events: list[str] = []
@@ -244,6 +247,9 @@ class Session:
         model_obs = info.get("model_obs", obs_next)
         with torch.no_grad():
             z_next = agent.encode(torch.from_numpy(model_obs))
+        # The next step starts from obs_next: its latent is this one, unless F was asked to
+        # predict another observation (the point mass's old goal).
+        self._encoded = (obs_next, z_next) if model_obs is obs_next else None
         c = self.controller
         zhat, grad, jac = self.dynamics.evaluate(z, a0, z_next, c.needs_grad, c.needs_jacobian)
         error = z_next - zhat
