@@ -187,7 +187,11 @@ class Perturbation:
 
     def inject(self, magnitude: float, rng: np.random.Generator) -> np.ndarray:
         """Manual step perturbation: p ~ U[-magnitude, magnitude] per masked actuator."""
-        p = rng.uniform(-magnitude, magnitude, size=len(self.mask))
+        return self.inject_range(-magnitude, magnitude, rng)
+
+    def inject_range(self, low: float, high: float, rng: np.random.Generator) -> np.ndarray:
+        """Manual step perturbation: p ~ U[low, high] per masked actuator; the gains."""
+        p = rng.uniform(low, high, size=len(self.mask))
         gains = self._gains_from(p)
         self.set_manual(gains)
         return gains

@@ -56,14 +56,31 @@ def _check_gains(session, gains=None) -> None:
         raise ValueError(f"gains={gains!r}; accepted: {n} gain factors in [0, 5]")
 
 
+def inject_range(config, magnitude: float) -> tuple[float, float]:
+    """The range of p an `inject_perturbation(magnitude)` draws from in a gain mode: the
+    scene's own damaging range [gain_low, gain_high] scaled so that its larger end (in absolute
+    value) is `magnitude`; `magnitude = gain_span(config)` is the scene's range itself (the
+    paper's default U[-0.5, 0.5] at 0.5; humanoid-stand's U[-0.8, -0.3] at 0.8)."""
+    span = gain_span(config)
+    if span <= 0.0:
+        return -magnitude, magnitude
+    k = magnitude / span
+    return config.gain_low * k, config.gain_high * k
+
+
+def gain_span(config) -> float:
+    """max(|gain_low|, |gain_high|): the default magnitude of an injected gain step."""
+    return max(abs(config.gain_low), abs(config.gain_high))
+
+
 def _inject(session, magnitude: float) -> None:
-    mode = session.scene.perturbation.mode
-    if mode == "rotation":
+    cfg = session.scene.perturbation
+    if cfg.mode == "rotation":
         session.perturbation.set_manual(angle_deg=magnitude)
-    elif mode == "curl":
+    elif cfg.mode == "curl":
         session.perturbation.set_manual(curl=magnitude)
     else:
-        session.perturbation.inject(magnitude, session.rng)
+        session.perturbation.inject_range(*inject_range(cfg, magnitude), session.rng)
 
 
 def _check_mode(session, mode=None) -> None:
@@ -110,13 +127,55 @@ COMMANDS = CommandTable(
 )
 
 
+TWIN_COMMANDS = frozenset(
+    {
+        "set_perturbation_mode",
+        "set_drift_speed",
+        "inject_perturbation",
+        "remove_perturbation",
+        "set_gains",
+        "set_rotation",
+        "reset_episode",
+    }
+)
+"""Commands a No-Adaptation twin receives too: all but the controller's (it keeps `none`)."""
+
+_MANUAL_COMMANDS = frozenset(
+    {"inject_perturbation", "remove_perturbation", "set_gains", "set_rotation"}
+)
+
+
+def mirror(session, twin, command: str, kwargs: dict) -> None:
+    """After `command(**kwargs)` was applied to `session`, give its twin the same (commands
+    outside TWIN_COMMANDS are not mirrored). A manual perturbation is copied from the session,
+    not drawn again, so an injected random step meets both bodies with the same gains."""
+    if command not in TWIN_COMMANDS:
+        return
+    if command in _MANUAL_COMMANDS:
+        pert = session.perturbation
+        if pert.manual:
+            m = pert.state(session.step_count)
+            twin.perturbation.set_manual(gains=m.gains, angle_deg=m.angle_deg, curl=m.curl)
+        else:
+            twin.perturbation.clear_manual()
+        return
+    COMMANDS[command].apply(twin, **kwargs)
+
+
 class CommandQueue:
     """Thread-safe: `submit` (a session command, validated now against `target()`) and `call`
     (any function of the loop's owner) from any thread; `drain` in the loop's thread applies
-    them in order. A command that fails when applied is reported to `report`, never raised."""
+    them in order. A command that fails when applied is reported to `report`, never raised.
+    With `twin` (a function returning the twin session or None) every applied command of
+    TWIN_COMMANDS is mirrored on the twin (`mirror`)."""
 
-    def __init__(self, target: Callable[[], object], report: Callable[[str], None]):
-        self._target, self._report = target, report
+    def __init__(
+        self,
+        target: Callable[[], object],
+        report: Callable[[str], None],
+        twin: Callable[[], object | None] | None = None,
+    ):
+        self._target, self._report, self._twin = target, report, twin
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
 
     def submit(self, command: str, /, **kwargs) -> None:
@@ -143,6 +202,10 @@ class CommandQueue:
 
     def _apply(self, command: str, kwargs: dict) -> None:
         try:
-            COMMANDS[command].apply(self._target(), **kwargs)
+            session = self._target()
+            COMMANDS[command].apply(session, **kwargs)
+            twin = self._twin() if self._twin is not None else None
+            if twin is not None:
+                mirror(session, twin, command, kwargs)
         except (ValueError, RuntimeError) as exc:
             self._report(f"{command}: {exc}")

@@ -1,5 +1,9 @@
 """`run`: the only loop that steps a Session. Recordings, studies, benchmarks and the panel all
-step through it, so they measure exactly the same thing."""
+step through it, so they measure exactly the same thing.
+
+`run_lockstep` steps a second session (the No-Adaptation twin: same scene, same seed, same
+perturbation schedule, controller `none`) one step after each step of the main one, both
+through `run`, so the twin meets exactly what the adapted body meets, step for step."""
 
 from __future__ import annotations
 
@@ -41,6 +45,28 @@ def run(
         for sink in sinks:
             sink(record)
     return steps
+
+
+def run_lockstep(
+    session: Session,
+    twin: Session,
+    steps: int,
+    sinks: Iterable[Sink] = (),
+    twin_sinks: Iterable[Sink] = (),
+    stop: Callable[[], bool] | None = None,
+    commands: CommandQueue | None = None,
+    guard: Callable[[Callable[[], None]], None] | None = None,
+) -> int:
+    """`run(session, ...)`, and after each of its steps one step of `twin` (`run(twin, 1,
+    twin_sinks)`): `sinks` get the main session's records, `twin_sinks` the twin's, in step
+    order (main step k, twin step k, main step k + 1, ...). Stops like `run`; a twin sink that
+    raises stops both. Returns the number of main steps made (the twin made as many)."""
+    twin_sinks = tuple(twin_sinks)
+
+    def step_twin(record: StepRecord) -> None:
+        run(twin, 1, twin_sinks)
+
+    return run(session, steps, (*sinks, step_twin), stop, commands, guard)
 
 
 def run_episode(session: Session, max_steps: int, sinks: Iterable[Sink] = ()) -> list[StepRecord]:
