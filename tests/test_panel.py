@@ -396,6 +396,59 @@ def test_aftereffect_demo_runs_the_schedule_and_shows_reach_errors(lab):
     _wait(lambda: lab.session.scene.name == "pointmass-aftereffect", timeout=30)
 
 
+def test_the_twin_runs_in_lockstep_on_the_same_plots_and_can_be_dropped(lab):
+    if lab.session.scene.name != "pointmass-small":
+        before = lab.session
+        lab.switch_scene("pointmass-small")
+        _wait(lambda: lab.session is not before, timeout=30)
+    old = lab.session
+    lab.twin_cb.value = True
+    lab._set_twin(True)
+    _wait(lambda: lab.session is not old and lab.runner.twin is not None, timeout=30)
+    twin = lab.runner.twin
+    assert twin.controller.name == "none" and twin.seed == lab.session.seed
+    assert lab.runner.sim_speed >= 0.0  # never a speed measured across the swap
+    _wait(lambda: lab._twin_shown and len(lab.plots["reward"].data) == 3, timeout=20)
+    assert [x["label"] for x in lab.reach_plot.series][-1] == "No-Adaptation twin"
+    assert lab._ghost is not None and lab._ghost_trail is not None
+    lab.mode_dd.value = "rotation"
+    lab._inject()  # a manual perturbation meets the twin too
+    _wait(lambda: twin.perturbation.manual and lab.session.perturbation.manual)
+    assert twin.perturbation.state(0).angle_deg == lab.session.perturbation.state(0).angle_deg
+    lab._set_controller("jacobian")  # controller changes stay on the adapted body
+    _wait(lambda: lab.session.controller.name == "jacobian")
+    assert twin.controller.name == "none"
+    assert abs(lab.session.step_count - twin.step_count) <= 1
+    lab._submit("remove_perturbation")
+    _wait(lambda: not twin.perturbation.manual)
+    lab.twin_cb.value = False
+    lab._set_twin(False)
+    _wait(lambda: lab.runner.twin is None and lab._ghost is None)
+    _wait(lambda: not lab._twin_shown and len(lab.plots["reward"].data) == 2, timeout=20)
+    lab._set_controller("rwm")
+
+
+def test_speed_marks_do_not_overlap_and_sim_speed_restarts_on_a_swap(session_factory):
+    from rwm_lab.panel.app import SPEED_MARKS
+
+    positions = sorted(v for v, _ in SPEED_MARKS)
+    span = 10.0 - 0.1
+    assert all((b - a) / span > 0.15 for a, b in zip(positions, positions[1:]))
+    runner = LabRunner(session_factory(), playing=True, speed=math.inf).start()
+    try:
+        _wait(lambda: runner.session.sim_time > 5.0, timeout=30)
+        speeds = []
+        fresh = session_factory()
+        runner.call(lambda r: r.replace_session(fresh))
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < 1.5:
+            speeds.append(runner.sim_speed)
+            time.sleep(0.01)
+        assert runner.session is fresh and min(speeds) >= 0.0
+    finally:
+        runner.stop()
+
+
 # ---- serve ----------------------------------------------------------------------------------------
 SERVE_SCRIPT = """
 import sys

@@ -20,6 +20,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from dataclasses import replace as dc_replace
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -30,8 +31,9 @@ from viser import uplot
 from rwm_lab.config.scene import PROJECT_DIR, Scene, available_scenes, load_scene
 from rwm_lab.core.metrics import TrajectoryDensity
 from rwm_lab.core.two_state import fit_two_state
-from rwm_lab.panel.geometry import BodyNodes, follow_body, geom_specs
+from rwm_lab.panel.geometry import BodyNodes, GeomSpec, follow_body, geom_specs
 from rwm_lab.panel.runner import MIN_SPEED, LabRunner
+from rwm_lab.sim.commands import gain_span
 from rwm_lab.sim.session import CONTROLLERS, PERTURBATION_MODES, Session, StepRecord
 from rwm_lab.sinks.reaches import ReachSeries, reach_phase, summarise
 
@@ -54,6 +56,13 @@ DEMO_SCHEDULE = {
     "cycles": 1,
 }
 """After-effect demo schedule for point-mass scenes whose own schedule is not a rotation."""
+TWIN_LABEL = "No-Adaptation twin"
+"""The checkbox that runs a second body (same seed and perturbation, controller none)."""
+TWIN_OPACITY = 0.3
+TWIN_OFFSET = np.array([0.0, 1.2, 0.0])
+"""Where a dm_control body's ghost walks: beside the adapted one (behind it, seen from the
+side camera); the point mass's ghost shares the workspace (its path is what differs)."""
+TWIN_COLOUR = "rgba(110, 110, 110, 0.75)"
 
 
 class Rolling:
@@ -97,6 +106,10 @@ def clamp(value, low: float, high: float, what: str) -> tuple[float, str | None]
         c = min(max(v, low), high)
         return c, f"{what}={v:g} is out of range; clamped to {c:g} (accepted: [{low:g}, {high:g}])"
     return v, None
+
+
+SPEED_MARKS = ((1.0, "1x"), (5.0, "5x"), (MAX_SPEED_MARK, "max"))
+"""The speed slider's labelled marks (none at 0.1x: it would overlap 1x)."""
 
 
 def speed_from_slider(value: float) -> float:
@@ -198,8 +211,11 @@ class LabApp:
         server.scene.set_up_direction("+z")
         session = Session(scene, seed=seed)
         self.runner = LabRunner(session, self._on_frame, frame_hz=frame_hz, playing=playing)
+        self._twin_shown = False
+        self._demo_controller = "rwm"
         self._build_gui(session)
         self._install_scene(session, geom_specs(session.env.model))
+        self.magnitude.value = self._default_magnitude(session.scene.perturbation.mode)
 
     # ---- public ------------------------------------------------------------------------------
     @property
@@ -241,7 +257,10 @@ class LabApp:
                 MAX_SPEED_MARK,
                 0.1,
                 1.0,
-                marks=((MIN_SPEED, "0.1x"), (1.0, "1x"), (5.0, "5x"), (MAX_SPEED_MARK, "max")),
+                # 0.1x and 1x lie 9% of the track apart: labelled, they overlap. The left end
+                # is 0.1x (the hint says so).
+                marks=SPEED_MARKS,
+                hint="x real time: 0.1x at the left end, 1x, 5x, max = as fast as possible",
             )
             self.reset_episode_btn = gui.add_button("Reset episode")
         with gui.add_folder("View", expand_by_default=True):
@@ -250,13 +269,20 @@ class LabApp:
             self.pred_gain = gui.add_slider("Prediction error scale", 1.0, 1000.0, 1.0, 100.0)
             self.legend_md = gui.add_markdown(
                 "Point mass: blue = actual path; orange = the positions F predicted one step "
-                "ahead, their error to the actual path magnified by the scale above."
+                "ahead, their error to the actual path magnified by the scale above; grey = "
+                "the No-Adaptation twin's path (when ticked)."
             )
         with gui.add_folder("Controller"):
             self.controller_dd = gui.add_dropdown(
                 "Controller", CONTROLLERS, initial_value=session.controller.name
             )
             self.rwm_cb = gui.add_checkbox("RWM", session.controller.name == "rwm")
+            self.twin_cb = gui.add_checkbox(
+                TWIN_LABEL,
+                False,
+                hint="Run a second body with the same seed and perturbation and no controller, "
+                "drawn as a grey ghost; ticking it restarts the scene with its twin.",
+            )
             self.lr = gui.add_number(
                 "RWM learning rate",
                 _in_lr_range(session.scene.controller.lr),
@@ -341,6 +367,7 @@ class LabApp:
         self.inject_btn.on_click(lambda _: self._inject())
         self.remove_btn.on_click(lambda _: self._remove_perturbation())
         self.resume_btn.on_click(lambda _: self._resume_schedule())
+        self.twin_cb.on_update(user(lambda _: self._set_twin(bool(self.twin_cb.value))))
         self.large_plots.on_update(lambda _: self._set_plot_size())
         self.drift_speed.on_update(user(lambda _: self._set_drift_speed()))
         self.demo_btn.on_click(lambda _: self.run_aftereffect_demo())
@@ -367,11 +394,16 @@ class LabApp:
             self.lr.value = lr
         self._submit("set_lr", lr=lr)
 
-    @staticmethod
-    def _default_magnitude(mode: str) -> float:
+    def _default_magnitude(self, mode: str) -> float:
+        """Degrees for a rotation, N s/m for a curl; for gains the scene's own damaging range
+        (max |gain_low|, |gain_high|: `Inject` then draws p ~ U[gain_low, gain_high])."""
         if mode == "curl":
             return CURL_MAGNITUDE
-        return ROTATION_MAGNITUDE if mode == "rotation" else GAIN_MAGNITUDE
+        if mode == "rotation":
+            return ROTATION_MAGNITUDE
+        base = getattr(self, "_base_perturbation", None)
+        span = gain_span(base) if base is not None else GAIN_MAGNITUDE
+        return round(span, 3) if span > 0 else GAIN_MAGNITUDE
 
     def _remove_perturbation(self) -> None:
         """All of it: the manual override and the scene's schedule (mode off), until `Resume
@@ -389,6 +421,20 @@ class LabApp:
         if self._submit("set_perturbation_mode", mode=mode):
             self.mode_dd.value = mode
             self.resume_btn.visible = False
+
+    def _set_twin(self, on: bool) -> None:
+        """Ticked: restart the scene with its twin (both from step 0, so they meet the same
+        schedule); unticked: drop the twin, the scene goes on."""
+        if on:
+            self.runner.note("restarting the scene with its No-Adaptation twin")
+            self.switch_scene(self.session.scene.name)
+        else:
+            self.runner.call(lambda r: self._drop_twin())
+
+    def _drop_twin(self) -> None:
+        """Loop thread."""
+        self.runner.set_twin_now(None)
+        self._remove_ghost()
 
     def _set_plot_size(self) -> None:
         large = bool(self.large_plots.value)
@@ -408,7 +454,7 @@ class LabApp:
     def _inject(self) -> None:
         mode = self.mode_dd.value
         rotation = mode == "rotation"
-        low, high = (-180.0, 180.0) if rotation else (0.0, 1.0)
+        low, high = (-180.0, 180.0) if rotation else (0.0, max(1.0, self._default_magnitude(mode)))
         what = "rotation magnitude (deg)" if rotation else "gain magnitude p"
         if mode == "curl":
             low, high, what = -100.0, 100.0, "curl strength (N s/m)"
@@ -451,11 +497,13 @@ class LabApp:
             target=self._build_scene, args=(name, demo), daemon=True, name=f"rwm-lab-build-{name}"
         ).start()
 
-    def run_aftereffect_demo(self) -> None:
-        """Restart the point-mass scene on its baseline -> rotation -> washout schedule."""
+    def run_aftereffect_demo(self, controller: str = "rwm") -> None:
+        """Restart the point-mass scene on its baseline -> rotation -> washout schedule, with
+        `controller` (the button: RWM; benchmarks also time No Adaptation)."""
         if self.session.scene.env.kind != "pointmass":
             self.runner.note("refused: the after-effect demo needs a point-mass scene")
             return
+        self._demo_controller = controller
         self.switch_scene(self.session.scene.name, demo=True)
 
     def _build_scene(self, name: str, demo: bool) -> None:
@@ -471,9 +519,12 @@ class LabApp:
                     p = scene.perturbation
                     if p.mode != "rotation" or p.cycles < 1:
                         scene = scene.replace("perturbation", **DEMO_SCHEDULE)
-                    controller = "rwm"
+                    controller = self._demo_controller
                 if demo:
                     self.demo_md.content = "building the demo..."
+                twin = None
+                if self.twin_cb.value:  # first: the session then starts from the same torch seed
+                    twin = Session(scene, controller="none", seed=self.seed)
                 session = Session(scene, controller=controller, seed=self.seed)
                 specs = geom_specs(session.env.model)
             except Exception as exc:  # noqa: BLE001 - any failure keeps the old scene running
@@ -484,12 +535,12 @@ class LabApp:
                 self.scene_dd.value = old
                 return
             done = threading.Event()
-            self.runner.call(lambda r: self._swap(session, specs, demo, done))
+            self.runner.call(lambda r: self._swap(session, specs, demo, done, twin))
             done.wait(30.0)
         finally:
             self._loading.release()
 
-    def _swap(self, session: Session, specs, demo: bool, done: threading.Event) -> None:
+    def _swap(self, session: Session, specs, demo: bool, done: threading.Event, twin=None) -> None:
         """Loop thread: put the built session in place, or keep the old one if it cannot be drawn."""
         old = self.runner.session
         try:
@@ -511,8 +562,10 @@ class LabApp:
                 self.speed.value = MAX_SPEED_MARK
                 self.runner.set_speed_now(math.inf)
                 self.runner.set_playing_now(True)
-            self.runner.replace_session(session)
-            self._sync_widgets(session)
+            self._sync_widgets(session)  # first: whoever sees the new session sees its widgets
+            if twin is not None:
+                self._add_ghost(session, specs)
+            self.runner.replace_session(session, twin)
         finally:
             done.set()
 
@@ -535,12 +588,43 @@ class LabApp:
         self._metrics = Rolling(self.window, 5 + len(session.env.actuator_names))
         self._reaches = Rolling(2000, 3)
         self._reach_phases: list[str] = []
+        self._remove_ghost()
+        self._twin_metrics = Rolling(self.window, 3)
+        self._twin_pos = Rolling(self.window, 2)
+        self._twin_reaches = Rolling(2000, 2)
+        self._twin_phases: list[str] = []
         self._demo_end = None
         self._base_perturbation = session.scene.perturbation
         run = session.scene.run
         self._density = TrajectoryDensity.from_config(run)
         self._last_gains = None
         self._place_camera(session)
+
+    def _add_ghost(self, session: Session, specs: list[GeomSpec]) -> None:
+        """The twin's body, translucent grey (moving bodies only), and its path (point mass)."""
+        self._remove_ghost()
+        ghost = [
+            dc_replace(g, rgba=np.array([0.55, 0.55, 0.55, TWIN_OPACITY], np.float32))
+            for g in specs
+            if g.body_id != 0
+        ]
+        root = f"{self.nodes.root_name}_twin"
+        with self.server.atomic():
+            self._ghost = BodyNodes(self.server.scene, session.env.model, root, ghost)
+            if "trail" in self._task_nodes:
+                self._ghost_trail = self.server.scene.add_line_segments(
+                    f"{root}/trail",
+                    np.zeros((1, 2, 3), np.float32),
+                    (150, 150, 150),
+                    thickness=3.0,
+                    thickness_units="screen",
+                )
+
+    def _remove_ghost(self) -> None:
+        ghost = getattr(self, "_ghost", None)
+        self._ghost = self._ghost_trail = None
+        if ghost is not None:
+            ghost.remove()  # its trail hangs under its root
 
     def _place_camera(self, session: Session) -> None:
         if session.scene.env.kind == "pointmass":  # from above and in front of the targets
@@ -707,7 +791,11 @@ class LabApp:
             if records:
                 for r in records:
                     self._add_record(r)
+                for r in runner.twin_records:
+                    self._add_twin_record(r)
                 self.nodes.update(s.env.data)
+                if self._ghost is not None and runner.twin is not None:
+                    self._ghost.update(runner.twin.env.data)
                 self._update_follow(s, records)
                 self._update_task_nodes(s, records[-1])
                 self._update_plots(s)
@@ -760,6 +848,15 @@ class LabApp:
             self._reaches.append([r.reach.index, r.reach.directional_error_deg, r.angle_deg])
             self._reach_phases.append(reach_phase(r))
 
+    def _add_twin_record(self, r: StepRecord) -> None:
+        self._twin_metrics.append([r.step, r.reward, r.latent_error])
+        if "position" in r.task:
+            self._twin_pos.append(np.asarray(r.task["position"], np.float64))
+        past_demo = self._demo_end is not None and r.step >= self._demo_end
+        if r.reach is not None and not past_demo:
+            self._twin_reaches.append([r.reach.index, r.reach.directional_error_deg])
+            self._twin_phases.append(reach_phase(r))
+
     def _update_follow(self, s: Session, records: list[StepRecord]) -> None:
         target = np.array(s.env.data.xpos[self._follow_body][:2], np.float64)
         if self._follow is None or not self.follow.value:
@@ -768,7 +865,11 @@ class LabApp:
             dt = len(records) * s.env.control_dt
             alpha = 1.0 - math.exp(-dt / 0.4)
             self._follow = self._follow + alpha * (target - self._follow)
-        self.nodes.set_offset(np.array([-self._follow[0], -self._follow[1], 0.0]))
+        offset = np.array([-self._follow[0], -self._follow[1], 0.0])
+        self.nodes.set_offset(offset)
+        if self._ghost is not None:
+            planar = s.scene.env.kind == "pointmass"
+            self._ghost.set_offset(offset if planar else offset + TWIN_OFFSET)
 
     def _update_task_nodes(self, s: Session, last: StepRecord) -> None:
         if "trail" not in self._task_nodes:
@@ -780,19 +881,57 @@ class LabApp:
             shown_pred = pos + k * (pred - pos)  # one-step prediction error, magnified
             self._task_nodes["trail"].points = _polyline(pos, z)
             self._task_nodes["predicted"].points = _polyline(shown_pred, z + 0.0005)
+        twin_pos = self._twin_pos.view()
+        if self._ghost_trail is not None and len(twin_pos) >= 2:
+            self._ghost_trail.points = _polyline(twin_pos, 0.0115)
         i = s.env.target_index if s.env.reaching_out else -1
         if i != self._target_shown:
             for j in range(len(s.env.targets)):
                 self._task_nodes[f"target{j}"].color = (230, 60, 60) if j == i else (200, 200, 200)
             self._target_shown = i
 
+    def _show_twin_series(self, on: bool) -> None:
+        """Add (or drop) the twin's series on the reward, latent-error and reach plots."""
+        for plot, label in (
+            (self.plots["reward"], "No-Adaptation twin"),
+            (self.plots["latent_error"], "No-Adaptation twin"),
+        ):
+            base = plot.series[:2]
+            plot.series = (*base, _series(label, TWIN_COLOUR)) if on else base
+        base = self.reach_plot.series[:3]
+        twin = uplot.Series(
+            label="No-Adaptation twin",
+            stroke=TWIN_COLOUR,
+            width=0,
+            points=uplot.Series_Points(show=True, size=5, fill=TWIN_COLOUR),
+        )
+        self.reach_plot.series = (*base, twin) if on else base
+        self._twin_shown = on
+
     def _update_plots(self, s: Session) -> None:
         m = self._metrics.view()
         finite = np.nan_to_num(m, nan=0.0, posinf=0.0, neginf=0.0)
+        twin_on = self.runner.twin is not None and self._twin_metrics.count > 0
+        if twin_on != self._twin_shown:
+            self._show_twin_series(twin_on)
         step = finite[:, 0]
-        self.plots["reward"].data = (step, finite[:, 1])
-        # log10 on a linear axis: uPlot's own log axis labels 1e-5 as "0"
-        self.plots["latent_error"].data = (step, np.log10(np.maximum(finite[:, 2], LOG_FLOOR)))
+        if twin_on:
+            t = np.nan_to_num(self._twin_metrics.view(), nan=0.0, posinf=0.0, neginf=0.0)
+            n = min(len(t), len(finite))
+            finite, t, step = finite[-n:], t[-n:], finite[-n:, 0]
+            self.plots["reward"].data = (step, finite[:, 1], t[:, 1])
+            self.plots["latent_error"].data = (
+                step,
+                np.log10(np.maximum(finite[:, 2], LOG_FLOOR)),
+                np.log10(np.maximum(t[:, 2], LOG_FLOOR)),
+            )
+        else:
+            self.plots["reward"].data = (step, finite[:, 1])
+            # log10 on a linear axis: uPlot's own log axis labels 1e-5 as "0"
+            self.plots["latent_error"].data = (
+                step,
+                np.log10(np.maximum(finite[:, 2], LOG_FLOOR)),
+            )
         self.plots["ac"].data = (step, finite[:, 3])
         n = len(s.env.actuator_names)
         gains = finite[:, 5 : 5 + n]
@@ -803,7 +942,15 @@ class LabApp:
         if self._rotation_plot is not None:
             self._rotation_plot.data = (step, finite[:, 4])
         reaches = self._reaches.view()
-        if len(reaches):
+        if twin_on:
+            twin = self._twin_reaches.view()
+            n = min(len(reaches), len(twin))
+            if n:
+                r = reaches[:n]
+                self.reach_plot.data = (r[:, 0], r[:, 1], r[:, 2], twin[:n, 1])
+            elif len(reaches) == 0:
+                self.reach_plot.data = (np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1))
+        elif len(reaches):
             self.reach_plot.data = (reaches[:, 0], reaches[:, 1], reaches[:, 2])
 
     def _sync_gain_sliders(self, gains: np.ndarray) -> None:
@@ -851,9 +998,25 @@ class LabApp:
                 f"**{m['first_perturbed']:+.1f} deg**, last 8 **{m['last8_perturbed']:+.1f} deg**, "
                 f"after-effect **{m['first_washout']:+.1f} deg**; half adapted after "
                 f"{'never' if half is None else f'{half:.0f} reaches'}.{rates}"
+                f"{self._twin_result()}"
             )
         except (IndexError, ValueError, ZeroDivisionError) as exc:
             self.demo_md.content = f"demo done; no summary ({exc})"
+
+    def _twin_result(self) -> str:
+        """The No-Adaptation twin's demo numbers (empty without a twin)."""
+        if not self._twin_phases:
+            return ""
+        twin = self._twin_reaches.view()
+        series = ReachSeries("none", twin[:, 1], np.array(self._twin_phases))
+        try:
+            t = summarise(series)
+        except (IndexError, ValueError, ZeroDivisionError):
+            return ""
+        return (
+            f" **No-Adaptation twin**: last 8 rotated **{t['last8_perturbed']:+.1f} deg**, "
+            f"after-effect **{t['first_washout']:+.1f} deg**."
+        )
 
     def _status_text(self, runner: LabRunner) -> str:
         s = runner.session
@@ -874,6 +1037,11 @@ class LabApp:
             f"perturbation {pert}{' (manual)' if s.perturbation.manual else ''} | "
             f"sim speed {max(runner.sim_speed, 0.0):.2f}x real time (set {speed}) | "
             f"{runner.fps:.0f} fps"
+            + (
+                f" | No-Adaptation twin: return {runner.twin.episode_return:.1f}"
+                if runner.twin is not None
+                else ""
+            )
         )
 
     def _messages_text(self, runner: LabRunner) -> str:

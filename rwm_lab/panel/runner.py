@@ -5,6 +5,11 @@ once) or `call` a function, and both travel in one `CommandQueue`, applied in or
 thread between steps. Steps are made by `rwm_lab.sim.run.run`, as in every other run of the lab.
 The runner knows nothing about viser: every `1 / frame_hz` seconds it hands the records stepped
 since the last frame to `on_frame`, which the panel turns into 3D poses, plots and status text.
+
+A No-Adaptation twin (`twin`: the same scene and seed with controller `none`) is stepped in
+lockstep with the session by `rwm_lab.sim.run.run_lockstep`, one twin step after each step;
+the session's perturbation commands are mirrored on it (`rwm_lab.sim.commands.TWIN_COMMANDS`),
+and its records since the last frame are `twin_records` while `on_frame` runs.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from collections import deque
 from collections.abc import Callable
 
 from rwm_lab.sim.commands import CommandQueue
-from rwm_lab.sim.run import run
+from rwm_lab.sim.run import run, run_lockstep
 from rwm_lab.sim.session import Session, StepRecord
 
 MIN_SPEED = 0.1
@@ -38,6 +43,10 @@ class LabRunner:
         playing: bool = True,
     ):
         self.session = session
+        self.twin: Session | None = None
+        """The No-Adaptation twin stepped in lockstep, or None."""
+        self.twin_records: list[StepRecord] = []
+        """The twin's records of the frame being drawn (read them in `on_frame`)."""
         self.on_frame = on_frame
         self.frame_dt = 1.0 / frame_hz
         self.speed = speed
@@ -53,11 +62,12 @@ class LabRunner:
         """Measured simulated seconds per wall second over the last second."""
         self.fps = 0.0
         """Frames handed to `on_frame` per wall second over the last second."""
-        self.commands = CommandQueue(lambda: self.session, self.note)
+        self.commands = CommandQueue(lambda: self.session, self.note, twin=lambda: self.twin)
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._pending_steps = 0
         self._records: list[StepRecord] = []
+        self._twin_pending: list[StepRecord] = []
         self._history: deque[tuple[float, float, int]] = deque()
         self._seen_session_messages = 0
         self._thread: threading.Thread | None = None
@@ -135,13 +145,29 @@ class LabRunner:
         self.speed = speed
         self._anchor()
 
-    def replace_session(self, session: Session) -> None:
-        """Swap in another session (loop thread only: call it from a `call` function)."""
+    def replace_session(self, session: Session, twin: Session | None = None) -> None:
+        """Swap in another session and its twin, if any (loop thread only: call it from a
+        `call` function). The measured speeds restart: the old session's clock is not the
+        new one's, so speeds measured across the swap would be meaningless (negative)."""
         self.session = session
+        self.twin = twin
         self._records.clear()
+        self._twin_pending.clear()
         self._seen_session_messages = 0
         self._pending_steps = 0
+        self._history.clear()
+        self.sim_speed = 0.0
         self._anchor()
+
+    def set_twin_now(self, twin: Session | None) -> None:
+        """Drop the twin (None) or attach one that is at the session's step (loop thread only)."""
+        if twin is not None and twin.step_count != self.session.step_count:
+            raise ValueError(
+                f"a twin at step {twin.step_count} cannot follow a session at step "
+                f"{self.session.step_count}; restart the scene with its twin"
+            )
+        self.twin = twin
+        self._twin_pending.clear()
 
     def _anchor(self) -> None:
         """Pace from here: the sim time due is anchor_sim + speed * (wall - anchor_wall)."""
@@ -185,7 +211,16 @@ class LabRunner:
     def _step_once(self) -> None:
         if self._pending_steps > 0:
             self._pending_steps -= 1
-        run(self.session, 1, [self._records.append, self._feed_sinks])
+        if self.twin is None:
+            run(self.session, 1, [self._records.append, self._feed_sinks])
+        else:
+            run_lockstep(
+                self.session,
+                self.twin,
+                1,
+                [self._records.append, self._feed_sinks],
+                [self._twin_pending.append],
+            )
 
     def _feed_sinks(self, record: StepRecord) -> None:
         for sink in list(self.sinks):
@@ -205,6 +240,7 @@ class LabRunner:
             self.sim_speed = (self.session.sim_time - s0) / (now - t0)
             self.fps = (self.frames - f0) / (now - t0)
         records, self._records = self._records, []
+        self.twin_records, self._twin_pending = self._twin_pending, []
         if self.on_frame is not None:
             self._display_guard(lambda: self.on_frame(self, records))
 
@@ -221,6 +257,10 @@ class LabRunner:
         for m in msgs[self._seen_session_messages :]:
             self.note(m, self.session.scene.name)
         self._seen_session_messages = len(msgs)
+        if self.twin is not None and self.twin.messages:
+            for m in self.twin.messages:
+                self.note(f"No-Adaptation twin: {m}", self.session.scene.name)
+            self.twin.messages.clear()
 
     def _guard(self, fn: Callable[[], None]) -> None:
         """Run fn; an exception is reported and pauses the loop instead of killing it."""

@@ -8,6 +8,10 @@ Per scene, with the RWM controller on and the real LabApp serving on 127.0.0.1:
 - the fastest simulation speed vs real time (speed slider at max, one client connected);
 - latency from a GUI update message (the `RWM` checkbox, as a browser sends it) to the loop
   applying it and to the first step that runs with it.
+`--demo` times the whole after-effect demo (the panel's `Run after-effect demo`: 112 reaches
+on pointmass-aftereffect) at maximum speed with one client connected, with the paper's RWM
+controller and with No Adaptation in the same run: wall seconds from the demo's session being
+swapped in to its result, and where that time goes (session steps vs drawing frames).
 A TD-MPC2 scene whose checkpoint is missing runs with an untrained network of the same sizes
 (the same cost per step); `walker-untrained` / `humanoid-untrained` stand in for domains no
 runnable scene file covers (the humanoid one with TD-MPC2's sizes, heavier than the LQR's).
@@ -229,6 +233,71 @@ def bench_scene(scene: Scene, seconds: float, repeats: int) -> dict:
     }
 
 
+def bench_demo(scene: Scene, controller: str, twin: bool = False) -> dict:
+    """Wall time of the after-effect demo at max speed (one raw client connected)."""
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    server.scene.configure_environment_map(hdri=None)
+    app = LabApp(server, scene, recordings_dir=Path(tempfile.mkdtemp()))
+    client = None
+    step_s: list[float] = []
+    runner_step = app.runner._step_once
+
+    def timed_step() -> None:
+        s0 = time.perf_counter()
+        runner_step()
+        step_s.append(time.perf_counter() - s0)
+
+    try:
+        app.twin_cb.value = twin
+        app.start()
+        client = RawClient(server.get_port())
+        time.sleep(1.0)
+        old = app.session
+        app.run_aftereffect_demo(controller)
+        while app.session is old:
+            time.sleep(0.001)
+        t0 = time.perf_counter()
+        app._frame_costs.clear()
+        frames0 = app.runner.frames
+        app.runner._step_once = timed_step
+        while not app.demo_md.content.startswith("demo done"):
+            if time.perf_counter() - t0 > 600:
+                raise RuntimeError("the demo did not finish within 600 s")
+            time.sleep(0.005)
+        wall = time.perf_counter() - t0
+        frames = app.runner.frames - frames0
+        costs = app.frame_cost_ms
+        result = app.result_md.content
+        steps = app.session.step_count
+    finally:
+        if client is not None:
+            client.close()
+        app.stop()
+    return {
+        "controller": controller,
+        "twin": twin,
+        "wall_s": wall,
+        "steps": steps,
+        "step_s": sum(step_s),
+        "step_ms_median": 1e3 * statistics.median(step_s),
+        "frames": frames,
+        "frame_ms_median": statistics.median(costs) if costs else 0.0,
+        "frame_s_total": sum(costs) / 1e3,
+        "result": result,
+    }
+
+
+def _report_demo(r: dict) -> str:
+    twin = " + No-Adaptation twin" if r["twin"] else ""
+    rest = r["wall_s"] - r["step_s"] - r["frame_s_total"]
+    return (
+        f"  demo, controller {r['controller']}{twin}: {r['wall_s']:.1f} s wall for "
+        f"{r['steps']} steps; stepping {r['step_s']:.1f} s ({r['step_ms_median']:.3f} ms per "
+        f"step, median), {r['frames']} frames drawn in {r['frame_s_total']:.1f} s "
+        f"({r['frame_ms_median']:.1f} ms median), rest {rest:.1f} s\n    {r['result']}"
+    )
+
+
 def _report(r: dict) -> str:
     one, three, fast = r["one"], r["three"], r["max"]
     lat, st = r["applied_ms"], r["stepped_ms"]
@@ -270,7 +339,22 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--seconds", type=float, default=4.0, help="seconds per measurement")
     p.add_argument("--repeats", type=int, default=10, help="RWM toggles for the latency")
+    p.add_argument(
+        "--demo",
+        action="store_true",
+        help="only time the after-effect demo (RWM, then No Adaptation) on pointmass-aftereffect",
+    )
+    p.add_argument(
+        "--twin", action="store_true", help="with --demo: also time RWM with its twin ticked"
+    )
     args = p.parse_args(argv)
+    if args.demo:
+        scene = load_scene(args.scenes or "pointmass-aftereffect")
+        print(f"{scene.name}: after-effect demo at max speed, 1 client", flush=True)
+        runs = [("rwm", False), ("none", False)] + ([("rwm", True)] if args.twin else [])
+        for controller, twin in runs:
+            print(_report_demo(bench_demo(scene, controller, twin)), flush=True)
+        return 0
     tmp = Path(tempfile.mkdtemp(prefix="rwm-panel-bench-"))
     names = [n.strip() for n in args.scenes.split(",")] if args.scenes else default_scenes()
     for label, scene in bench_scenes(names, tmp):
