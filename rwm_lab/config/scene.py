@@ -189,6 +189,10 @@ class ControllerConfig:
     component integrating outwards): a raw output beyond the usable correction is pulled back
     by the gradient of `gain / 2 |raw - clip(raw)|^2`. 0 = off (a network's output beyond the
     range in one state may be right in others: the pull fights the adaptation)."""
+    max_step: float = 0.0
+    """RWM: clip each component of the gradient at a_c (after preconditioning and leak; in
+    action units for Gauss-Newton) to [-max_step, max_step]: a trust region against the huge
+    errors of a falling body, which no correction can cancel. 0 = off."""
     guard: float = 5.0
     """Divergence guard (every controller): a raw |a_c| component beyond `guard` x the action
     bound, or a non-finite one, restores the last good controller state (counted as a reset)."""
@@ -213,6 +217,7 @@ class ControllerConfig:
         _in_range(self, "jacobian_leak", 0.0, 1.0)
         _at_least(self, "windup_gain", 0.0)
         _at_least(self, "guard", 1.0)
+        _at_least(self, "max_step", 0.0)
         _positive(self, "damping", 1000.0)
         if self.precondition != "none" and (self.horizon != 1 or self.update_every != 1):
             raise ValueError(
@@ -307,6 +312,9 @@ class RunConfig:
     """Default number of agent steps for `record` and `experiment`."""
     seed: int = 0
     """Seed of the environment, the perturbation schedule and the controller's init."""
+    theory: bool = False
+    """Measure Theorem 1's constants every step (`theory/*` in recordings, a panel plot):
+    one action Jacobian of F per step, off by default in the fast scenes."""
     density_pair: tuple[int, int] = (0, 1)
     """Observation indices of the trajectory-density heatmap's axes."""
     density_labels: tuple[str, ...] = ()

@@ -179,6 +179,7 @@ class RWMController:
         precondition: str = "none",
         damping: float = 0.1,
         windup_gain: float = 0.0,
+        max_step: float = 0.0,
     ):
         gen = torch.Generator().manual_seed(seed)
         self.net = controller_mlp(latent_dim, hidden, action_dim, init_gain, gen)
@@ -194,7 +195,7 @@ class RWMController:
         if precondition not in ("none", "gauss-newton"):
             raise ValueError(f"precondition={precondition!r}; accepted: 'none', 'gauss-newton'")
         self.precondition, self.damping = precondition, damping
-        self.windup_gain = windup_gain
+        self.windup_gain, self.max_step = windup_gain, max_step
         self.needs_jacobian = precondition == "gauss-newton"
         self._window: deque[Transition] = deque(maxlen=max(horizon, update_every))
         self._last: tuple[torch.Tensor, list[np.ndarray]] | None = None  # (z, activations)
@@ -270,6 +271,8 @@ class RWMController:
             g = gauss_newton(tr.jacobian.numpy(), g, self.damping)
         v = -g + (2.0 * self.leak) * acts[-1] if self.leak else -g
         v = anti_windup(v, acts[-1], tr.low, tr.high, self.windup_gain)
+        if self.max_step:  # a trust region on the gradient at a_c (action units for GN)
+            v = np.clip(v, -self.max_step, self.max_step)
         if self.optimizer_name == "sgd":  # plain SGD: no optimiser object in the hot path
             self._manual_grads(acts, v, sgd_lr=self.lr)
             return
@@ -281,6 +284,8 @@ class RWMController:
         self, g: torch.Tensor, ac: torch.Tensor, trs: list[Transition]
     ) -> torch.Tensor:
         v = -g + 2.0 * self.leak * ac if self.leak else -g
+        if self.max_step:
+            v = torch.clamp(v, -self.max_step, self.max_step)
         if any(t.low is None for t in trs):
             return v
         low, high = np.stack([t.low for t in trs]), np.stack([t.high for t in trs])

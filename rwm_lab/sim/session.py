@@ -113,6 +113,7 @@ def _inner_controller(name: str, cfg: ControllerConfig, agent, seed: int) -> Con
             precondition=cfg.precondition,
             damping=cfg.damping,
             windup_gain=cfg.windup_gain,
+            max_step=cfg.max_step,
         )
     raise ValueError(f"unknown controller {name!r}; accepted: {', '.join(CONTROLLERS)}")
 
