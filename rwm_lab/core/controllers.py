@@ -394,6 +394,8 @@ class JacobianController:
             self.ac = (1.0 - self.leak) * ac + step
         else:
             self.ac = step
+        if tr.low is not None:  # the state never leaves the usable range (a tiny dF/da makes
+            self.ac = torch.minimum(torch.maximum(self.ac, low), high)  # eta / |J|^2 huge)
         if tr.boundary and self.mode == "proportional":
             self.ac = torch.zeros_like(self.ac)
 
