@@ -78,6 +78,10 @@ class StepRecord:
     events: tuple[str, ...] = ()
     resets: int = 0
     """Divergence-guard events of the session's controllers so far (a running count)."""
+    z_next: np.ndarray | None = None
+    """The observed latent z_{t+1} that F's prediction `zhat` is compared with."""
+    theory: dict = field(default_factory=dict)
+    """Theorem 1's gauge at this step, when a `TheorySink` (`run.theory`) filled it in."""
     clamp: bool = False
     """An error-clamp step: the adaptation update saw zero error."""
 
@@ -268,6 +272,7 @@ class Session:
         record = self._record(
             obs, z, a0, ac, action, effective, pert, zhat, latent_error, reward, done, info, events
         )
+        record.z_next = z_next.numpy()
         self.obs = obs_next
         self._after_step(record, info)
         return record
