@@ -7,9 +7,11 @@ plot data change; a second tab shows the same state. Waits on conditions only; a
 
 from __future__ import annotations
 
+import re
 import shutil
 import time
 
+import numpy as np
 import pytest
 
 sync_api = pytest.importorskip("playwright.sync_api")
@@ -133,3 +135,112 @@ def test_toggle_rwm_and_inject_in_a_real_browser(lab, page):
     out.parent.mkdir(exist_ok=True)
     page.screenshot(path=str(out))
     assert out.stat().st_size > 0
+
+
+# ---- docs/lesson.md, click by click ---------------------------------------------------------------
+SHOTS = PROJECT_DIR / "recordings" / "lesson"
+
+
+def _close_alerts(page) -> None:
+    alerts = page.get_by_role("alert")
+    for i in range(alerts.count()):  # the software-WebGL notice hides part of the page
+        close = alerts.nth(i).get_by_role("button")
+        if close.count():
+            close.first.click()
+
+
+def _shot(page, name: str) -> None:
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    _close_alerts(page)
+    page.screenshot(path=str(SHOTS / f"{name}.png"))
+
+
+def _console_errors(page) -> list[str]:
+    errors: list[str] = []
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    return errors
+
+
+def _plot(page, handle) -> list[list[float]]:
+    return page.evaluate(
+        "(u) => (window.__viserTestpoints?.uplots?.[u]?.chart?.data ?? []).map(a => [...a])",
+        handle._impl.uuid,
+    )
+
+
+@pytest.mark.slow
+def test_the_lesson_in_a_real_browser(lab, page):
+    """Every step of docs/lesson.md: the clicks, and what the lesson says the class sees."""
+    errors = _console_errors(page)
+    page.set_viewport_size({"width": 1600, "height": 1000})
+    page.goto(f"http://127.0.0.1:{lab.server.get_port()}/")
+    page.get_by_text("Connected").wait_for()
+    _wait(lambda: len(lab.server.get_clients()) > 0, what="a server-side client")
+
+    # Step 1: large plots for the projector; the legend of the paths is visible.
+    page.get_by_role("checkbox", name="Large plots (projector)").click()
+    _wait(lambda: lab.large_plots.value, what="large plots")
+    page.locator("p", has_text="blue = actual path").wait_for()
+    page.locator("p", has_text="controller rwm").wait_for()
+    _shot(page, "1-start")
+
+    # Step 2: no adaptation, a 45-degree rotation by hand: the reach errs by about +22 deg.
+    page.get_by_role("checkbox", name="RWM", exact=True).click()
+    page.locator("p", has_text="controller none").wait_for()
+    page.get_by_role("button", name="Remove perturbation").click()  # the scene's schedule too
+    page.locator("p", has_text="perturbation off").wait_for()
+    page.get_by_role("button", name="Resume schedule").wait_for()
+    n = lab.session.step_count
+    _wait(lambda: lab.session.step_count > n + 400, timeout=60, what="calm steps")
+    calm = np.median(_plot(page, lab.plots["latent_error"])[1])  # log10, as plotted
+    page.get_by_role("button", name="Inject perturbation").click()
+    page.locator("p", has_text="rotation 45 deg (manual)").wait_for()
+    n = lab._reaches.count
+    _wait(lambda: lab._reaches.count >= n + 3, timeout=60, what="three rotated reaches")
+    rotated = lab._reaches.view()[-2:, 1]
+    assert np.all((rotated > 15) & (rotated < 30)), rotated
+    perturbed = np.median(_plot(page, lab.plots["latent_error"])[1])
+    assert perturbed > calm + 1.0, (calm, perturbed)  # orders of magnitude up
+    _shot(page, "2-rotated-no-adaptation")
+    page.get_by_role("button", name="Remove perturbation").click()
+    page.locator("p", has_text="perturbation off").wait_for()
+
+    # Step 3: the No-Adaptation twin, then the demo: both bodies, the same rotation.
+    before = lab.session
+    page.get_by_role("checkbox", name="No-Adaptation twin").click()
+    _wait(lambda: lab.session is not before and lab.runner.twin is not None, what="the twin")
+    page.locator("p", has_text="No-Adaptation twin: return").wait_for()
+    page.get_by_role("button", name="Run after-effect demo").click()
+    page.locator("p", has_text="demo running").wait_for()
+    _wait(lambda: lab.runner.twin is not None and lab.session.step_count > 2560 + 4000,
+          timeout=120, what="the demo half way through the rotation")  # fmt: skip
+    _shot(page, "3-demo-rotation")
+    page.locator("p", has_text="demo done").wait_for(timeout=240_000)
+    result = page.locator("p", has_text="Demo result")
+    result.wait_for()
+    text = result.inner_text()
+    # What the lesson tells the class to read: the first rotated reach about +22 deg, the
+    # last 8 a few degrees, the after-effect below -10 deg; the twin stays at about +22 deg
+    # and has no after-effect; the two-state rates beside the human ones.
+    nums = [float(x) for x in re.findall(r"([+-]\d+\.\d) deg", text)]
+    first, last8, after, twin_last8, twin_after = nums[0], nums[1], nums[2], nums[-2], nums[-1]
+    assert 19 < first < 25 and 0 < last8 < 8 and after < -10, text
+    assert "No-Adaptation twin" in text and twin_last8 > 20 and abs(twin_after) < 1, text
+    assert "A_f" in text and "humans 0.92" in text, text
+    reach = _plot(page, lab.reach_plot)
+    assert len(reach) == 4 and len(reach[0]) >= 112  # reach, RWM, rotation, twin (then 1x)
+    rwm, twin = np.array(reach[1][:112]), np.array(reach[3][:112])
+    assert np.median(twin[16 + 56 : 80]) > 15 and abs(np.median(rwm[16 + 56 : 80])) < 10
+    assert rwm[80] < -10 and abs(twin[80]) < 2  # the after-effect, RWM's only
+    assert "sim speed -" not in page.locator("p", has_text="sim speed").inner_text()
+    # The result is where the eye is: at the top of the panel, on screen.
+    box = result.bounding_box()
+    assert box is not None and box["y"] < 400
+    _shot(page, "4-demo-result")
+
+    # Step 4: scene switch and back: no console errors at any point.
+    page.get_by_role("checkbox", name="No-Adaptation twin").click()
+    _wait(lambda: lab.runner.twin is None, what="twin dropped")
+    assert not [e for e in errors if "non-existent component" in e], errors
+    assert not errors, errors

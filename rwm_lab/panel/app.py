@@ -62,7 +62,8 @@ TWIN_OPACITY = 0.3
 TWIN_OFFSET = np.array([0.0, 1.2, 0.0])
 """Where a dm_control body's ghost walks: beside the adapted one (behind it, seen from the
 side camera); the point mass's ghost shares the workspace (its path is what differs)."""
-TWIN_COLOUR = "rgba(110, 110, 110, 0.75)"
+TWIN_COLOUR = "rgba(90, 90, 90, 0.7)"
+"""The twin's series: grey, as its ghost (the reach plot's rotation is orange)."""
 
 
 class Rolling:
@@ -313,7 +314,7 @@ class LabApp:
                 gui,
                 "reach error (deg)",
                 ("error", "rotation"),
-                ("#d62728", "rgba(120, 120, 120, 0.45)"),
+                ("#d62728", "rgba(255, 127, 14, 0.45)"),
                 points=True,
                 x_label="reach",
                 y_label="directional error (deg)",
@@ -339,6 +340,12 @@ class LabApp:
                 ),
                 "ac": _add_plot(gui, "|a_c|", ("|a_c|",), ("#1f77b4",), y_label="action units"),
             }
+            # Kept across scene switches and re-configured (series, visibility): a removed
+            # plot whose last data update is still on its way is a console error in the page.
+            self._gains_plot = _add_plot(gui, "gains (1 + p)", ("gain",), COLOURS)
+            self._rotation_plot_handle = _add_plot(
+                gui, "rotation (deg)", ("rotation",), ("#ff7f0e",), y_label="degrees"
+            )
         self._wire_callbacks()
 
     def _wire_callbacks(self) -> None:
@@ -452,7 +459,20 @@ class LabApp:
             self.magnitude.value = self._default_magnitude(mode)
 
     def _inject(self) -> None:
+        """A manual perturbation of the current mode's kind, `Magnitude` strong. With the
+        schedule removed (mode off), the kind the scene's schedule used: a point mass's
+        rotation stays a rotation (`set_rotation`), gains are drawn from the scene's range."""
         mode = self.mode_dd.value
+        if mode == "off":
+            mode = getattr(self, "_removed_mode", None) or self._base_perturbation.mode
+            if mode == "rotation":
+                value, msg = clamp(self.magnitude.value, -180.0, 180.0, "rotation (deg)")
+                if msg:
+                    self.runner.note(msg)
+                    self.magnitude.value = value
+                self._submit("set_rotation", angle_deg=value)
+                return
+            mode = "off" if mode == "curl" else mode
         rotation = mode == "rotation"
         low, high = (-180.0, 180.0) if rotation else (0.0, max(1.0, self._default_magnitude(mode)))
         what = "rotation magnitude (deg)" if rotation else "gain magnitude p"
@@ -673,22 +693,25 @@ class LabApp:
             ]
         for s in self._gain_sliders:
             s.on_update(lambda e: self._set_gains() if e.client is not None else None)
-        with self.plots_folder:
-            labels = (
-                [f"gain {n}" for n in names]
-                if len(names) <= 6
-                else ["gain min", "gain mean", "gain max"]
-            )
-            self._gains_plot = _add_plot(gui, "gains (1 + p)", labels, COLOURS)
-            self._scene_gui = [*self._gain_sliders, self._gains_plot]
-            if session.scene.env.kind == "pointmass":
-                self._rotation_plot = _add_plot(gui, "rotation (deg)", ("rotation",), ("#ff7f0e",))
-                self._scene_gui.append(self._rotation_plot)
-            else:
-                self._rotation_plot = None
+        self._scene_gui = list(self._gain_sliders)
+        labels = (
+            [f"gain {n}" for n in names]
+            if len(names) <= 6
+            else ["gain min", "gain mean", "gain max"]
+        )
+        x_series = self._gains_plot.series[0]
+        self._gains_plot.series = (
+            x_series,
+            *(_series(label, c) for label, c in zip(labels, COLOURS * 3)),
+        )
+        self._gains_plot.data = tuple(np.ones(1) for _ in range(len(labels) + 1))
         planar = session.scene.env.kind == "pointmass"
+        self._rotation_plot_handle.visible = planar
+        self._rotation_plot = self._rotation_plot_handle if planar else None
         self.demo_folder.visible = planar
         self.pred_gain.visible = self.legend_md.visible = planar
+        if self._twin_shown:
+            self._show_twin_series(False)
         self.reach_plot.data = (np.zeros(1), np.zeros(1), np.zeros(1))
 
     def _sync_widgets(self, session: Session) -> None:
@@ -958,7 +981,9 @@ class LabApp:
             return
         self._last_gains = np.array(gains)
         for slider, g in zip(self._gain_sliders, gains):
-            slider.value = float(np.clip(round(float(g), 2), *GAIN_RANGE))
+            value = float(np.clip(round(float(g), 2), *GAIN_RANGE))
+            if slider.value != value:  # no message for an unchanged slider
+                slider.value = value
 
     def _update_demo(self, s: Session) -> None:
         if self._demo_end is None:

@@ -27,6 +27,9 @@ from rwm_lab.sim.session import Session, StepRecord
 
 MIN_SPEED = 0.1
 """Slowest pace, times real time."""
+MAX_SPEED_FRAME_HZ = 10.0
+"""Frames per second drawn while unpaced (max speed): a frame there holds hundreds of steps,
+and every frame drawn (here, and by each browser's WebGL) is time not spent stepping."""
 
 FrameCallback = Callable[["LabRunner", list[StepRecord]], None]
 
@@ -186,7 +189,10 @@ class LabRunner:
                 now = time.perf_counter()
             if now >= next_frame:
                 self._frame(now)
-                next_frame = max(next_frame + self.frame_dt, now)
+                dt = self.frame_dt
+                if self.playing and math.isinf(self.speed):
+                    dt = max(dt, 1.0 / MAX_SPEED_FRAME_HZ)
+                next_frame = max(next_frame + dt, now)
             wait = next_frame - time.perf_counter()
             if self.playing and math.isfinite(self.speed):  # until the next step is due
                 ahead = self.session.sim_time - self._anchor_sim
