@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from pathlib import Path
@@ -433,7 +434,7 @@ def test_speed_marks_do_not_overlap_and_sim_speed_restarts_on_a_swap(session_fac
 
     positions = sorted(v for v, _ in SPEED_MARKS)
     span = 10.0 - 0.1
-    assert all((b - a) / span > 0.15 for a, b in zip(positions, positions[1:]))
+    assert all((b - a) / span > 0.15 for a, b in itertools.pairwise(positions))
     runner = LabRunner(session_factory(), playing=True, speed=math.inf).start()
     try:
         _wait(lambda: runner.session.sim_time > 5.0, timeout=30)
