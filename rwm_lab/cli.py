@@ -241,6 +241,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="replace an existing --out file (and its .reaches.png)",
     )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument(
+        "--twin",
+        action="store_true",
+        help="also run a No-Adaptation twin (same scene, seed and perturbation, controller "
+        "none) in lockstep; its entities go under twin/ (twin/metrics/reward, ...)",
+    )
 
     p = sub.add_parser(
         "experiment",
@@ -563,7 +569,7 @@ def _load(args):
 def _record(args) -> int:
     scene = _load(args)  # first: a bad scene costs no heavy import
     from rwm_lab.sim.preflight import build_session
-    from rwm_lab.sim.run import run
+    from rwm_lab.sim.run import run, run_lockstep
     from rwm_lab.sinks.progress import ProgressBar
     from rwm_lab.sinks.record import RerunRecorder, check_destination, default_recording_path
 
@@ -576,14 +582,27 @@ def _record(args) -> int:
             out = check_destination(default_recording_path(RECORDINGS_DIR, scene.name))
     except OSError as exc:
         raise UsageError(_os_message(exc)) from None
+    twin = None
+    if args.twin:  # built first: the main session then starts from the same torch seed state
+        twin = build_session(
+            scene, controller="none", perturbation=args.perturbation, seed=args.seed
+        )
     session = build_session(
         scene, controller=args.controller, perturbation=args.perturbation, seed=args.seed
     )
     steps = args.steps or scene.run.steps
-    recorder = RerunRecorder(out, session.scene, session.env.actuator_names)
-    reaches = _ReachFigureSink() if scene.env.kind == "pointmass" else None
+    recorder = RerunRecorder(out, session.scene, session.env.actuator_names, twin=twin is not None)
+    planar = scene.env.kind == "pointmass"
+    reaches = _ReachFigureSink() if planar else None
+    twin_reaches = _ReachFigureSink() if planar and twin is not None else None
+    twin_sinks = [recorder.record_twin, *([twin_reaches] if twin_reaches else [])]
     bar = ProgressBar(steps, disable=args.no_progress)
-    sinks = [recorder, *([reaches] if reaches else []), bar]
+    theory = []
+    if session.scene.run.theory:  # Theorem 1's gauge fills in each record before it is written
+        from rwm_lab.sinks.theory import TheorySink
+
+        theory = [TheorySink(session)]
+    sinks = [*theory, recorder, *([reaches] if reaches else []), bar]
     stop: list[int] = []
 
     def on_signal(signum, frame):  # stop between steps, so every written step is whole
@@ -597,7 +616,10 @@ def _record(args) -> int:
     done = 0
     failure: OSError | None = None
     try:
-        done = run(session, steps, sinks, stop=lambda: bool(stop))
+        if twin is None:
+            done = run(session, steps, sinks, stop=lambda: bool(stop))
+        else:
+            done = run_lockstep(session, twin, steps, sinks, twin_sinks, stop=lambda: bool(stop))
     except KeyboardInterrupt:
         stop.append(stop[0] if stop else signal.SIGINT)
         done = recorder.steps_seen
@@ -616,7 +638,8 @@ def _record(args) -> int:
     interrupted = bool(stop)
     if reaches is not None and reaches.collector.errors:
         png = out.with_suffix(".reaches.png")
-        reaches.write(png, session.controller.name, scene.name)
+        extra = [(twin_reaches, "none (twin)")] if twin_reaches is not None else []
+        reaches.write(png, session.controller.name, scene.name, extra)
         print(f"reach learning curve: {png}")
     for message in session.messages:
         print(f"note: {message}", file=sys.stderr)
@@ -637,10 +660,13 @@ class _ReachFigureSink:
     def __call__(self, record) -> None:
         self.collector(record)
 
-    def write(self, path: Path, controller: str, title: str) -> None:
+    def write(self, path: Path, controller: str, title: str, extra=()) -> None:
+        """The learning curve of `controller`, and of each (sink, label) in `extra` beside it."""
         from rwm_lab.studies.aftereffect import plot_learning_curves
 
-        plot_learning_curves([self.collector.series(controller)], path, title)
+        series = [self.collector.series(controller)]
+        series += [s.collector.series(label) for s, label in extra if s.collector.errors]
+        plot_learning_curves(series, path, title)
 
 
 def _check_out_dir(path: Path) -> None:

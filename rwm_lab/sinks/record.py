@@ -8,10 +8,20 @@ Layout (a public interface, documented in the README):
 - `perturbation/gain/<actuator>` (the factor 1 + p_j), `perturbation/rotation_deg` (planar
   bodies), `perturbation/on` (0/1)
 - point mass: `task/position`, `task/target` (2-D points, every step) and
-  `reach/directional_error_deg` per reach; humanoid: `task/head_height`, `episode/fell`
+  `reach/directional_error_deg` per reach; dm_control: `task/head_height`,
+  `task/forward_speed` (the centre of mass's x velocity); humanoid: `episode/fell`
+- `theory/L`, `theory/alpha`, `theory/epsilon`, `theory/P`, `theory/bound`,
+  `theory/error_norm`, `theory/assumption_holds`: Theorem 1's gauge, every step while
+  `run.theory` is on (rwm_lab.core.theory)
 - `density/<condition>`: trajectory-density heatmaps, condition "unperturbed" or
   "perturbed-<controller>", refreshed every `run.density_every` steps
-Scalars are buffered and sent with `send_columns` (far cheaper than one call per value);
+- with a No-Adaptation twin (`RerunRecorder(..., twin=True)`, fed by `record_twin`): the twin's
+  entities under `twin/` with the same paths (`twin/metrics/reward`, `twin/metrics/latent_error`,
+  `twin/task/position`, `twin/reach/directional_error_deg`, ...), on the same timelines; its
+  perturbed steps fill `density/perturbed-none`
+Scalars and events are buffered and sent with `send_columns` every `flush_every` steps or
+`flush_seconds` of wall time, whichever comes first (far cheaper than one call per value, and
+one chunk per entity and flush keeps the memory rerun holds for the file's index small);
 `close()` flushes whatever is buffered, so an interrupted run keeps every step it made.
 
 Files: `check_destination` refuses a place that cannot be written before a run starts;
@@ -56,6 +66,7 @@ def blueprint(
     conditions: tuple[str, ...] = ("unperturbed", "perturbed-rwm", "perturbed-none"),
     extent: tuple[float, float, float, float] | None = None,
     twin: bool = False,
+    theory: bool = False,
 ) -> rrb.Blueprint:
     """Time series on the left; trajectory, reaches and density on the right.
 
@@ -84,6 +95,28 @@ def blueprint(
         ),
         rrb.TimeSeriesView(origin="/perturbation", name="perturbation"),
         rrb.TimeSeriesView(origin="/episode", name="episodes"),
+        *(
+            [
+                rrb.TimeSeriesView(
+                    origin="/theory",
+                    contents=["/theory/bound", "/theory/error_norm"],
+                    name="Theorem 1: bound vs measured ||e|| (latent units)",
+                ),
+                rrb.TimeSeriesView(
+                    origin="/theory",
+                    contents=[
+                        "/theory/L",
+                        "/theory/alpha",
+                        "/theory/P",
+                        "/theory/epsilon",
+                        "/theory/assumption_holds",
+                    ],
+                    name="Theorem 1: L, alpha, P, epsilon, alpha > L P",
+                ),
+            ]
+            if theory
+            else []
+        ),
     )
     density = rrb.Tabs(
         *(
@@ -188,6 +221,12 @@ def default_recording_path(
     return path
 
 
+SCALAR_TASK_VALUES = ("head_height", "forward_speed")
+"""Task values recorded as `task/<key>` scalars when the environment reports them."""
+POINT_ENTITIES = ("task/position", "task/target")
+"""The point mass's 2-D points (every other buffered entity is a scalar series)."""
+
+
 class RerunRecorder:
     """A sink writing one recording to `path`."""
 
@@ -196,7 +235,9 @@ class RerunRecorder:
         path: str | Path,
         scene: Scene,
         actuator_names: tuple[str, ...],
-        flush_every: int = 256,
+        flush_every: int = 2048,
+        flush_seconds: float = 2.0,
+        twin: bool = False,
     ):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -211,11 +252,19 @@ class RerunRecorder:
         self.rec.save(
             str(self.path),
             default_blueprint=blueprint(
-                self.planar, density_conditions(scene), scene.run.density_extent
+                self.planar,
+                density_conditions(scene),
+                scene.run.density_extent,
+                twin=twin,
+                theory=scene.run.theory,
             ),
         )
         self.flush_every = flush_every
-        self._buf: dict[str, list] = defaultdict(list)
+        self.flush_seconds = flush_seconds
+        self._last_flush = time.monotonic()
+        self._events: dict[str, list[tuple]] = defaultdict(list)
+        self.twin = twin
+        self._bufs: dict[str, dict[str, list]] = {p: defaultdict(list) for p in self._prefixes}
         run = scene.run
         self.density = TrajectoryDensity.from_config(run)
         self._density_axes = None
@@ -223,24 +272,49 @@ class RerunRecorder:
         self.steps_seen = 0
         self._log_static()
 
+    @property
+    def _prefixes(self) -> tuple[str, ...]:
+        return ("", "twin/") if self.twin else ("",)
+
+    @property
+    def _buf(self) -> dict[str, list]:
+        """The main session's buffer (the twin's is `_bufs["twin/"]`)."""
+        return self._bufs[""]
+
     def _log_static(self) -> None:
         rec = self.rec
-        rec.log(
-            "metrics/latent_error",
-            rr.SeriesLines(names="latent error", colors=[220, 60, 60]),
-            static=True,
-        )
-        rec.log("metrics/reward", rr.SeriesLines(names="reward", colors=[40, 140, 60]), static=True)
-        rec.log("controller/ac_norm", rr.SeriesLines(names="|a_c|"), static=True)
-        rec.log("controller/resets", rr.SeriesLines(names="divergence-guard events"), static=True)
-        rec.log(
-            "episode/return", rr.SeriesPoints(names="episode return", marker_sizes=4), static=True
-        )
-        rec.log(
-            "reach/directional_error_deg",
-            rr.SeriesPoints(names="directional error (deg)", marker_sizes=3),
-            static=True,
-        )
+        for p in self._prefixes:
+            twin = " (No-Adaptation twin)" if p else ""
+
+            def colour(rgb, p=p):  # the twin's series in a lighter, translucent tone
+                return [*rgb, 110] if p else rgb
+
+            rec.log(
+                f"{p}metrics/latent_error",
+                rr.SeriesLines(names=f"latent error{twin}", colors=[colour([220, 60, 60])]),
+                static=True,
+            )
+            rec.log(
+                f"{p}metrics/reward",
+                rr.SeriesLines(names=f"reward{twin}", colors=[colour([40, 140, 60])]),
+                static=True,
+            )
+            rec.log(f"{p}controller/ac_norm", rr.SeriesLines(names=f"|a_c|{twin}"), static=True)
+            rec.log(
+                f"{p}controller/resets",
+                rr.SeriesLines(names=f"divergence-guard events{twin}"),
+                static=True,
+            )
+            rec.log(
+                f"{p}episode/return",
+                rr.SeriesPoints(names=f"episode return{twin}", marker_sizes=4),
+                static=True,
+            )
+            rec.log(
+                f"{p}reach/directional_error_deg",
+                rr.SeriesPoints(names=f"directional error (deg){twin}", marker_sizes=3),
+                static=True,
+            )
         rec.log(
             "scene",
             rr.TextDocument(
@@ -251,7 +325,24 @@ class RerunRecorder:
 
     def __call__(self, r: StepRecord) -> None:
         self.steps_seen += 1
-        b = self._buf
+        self._add(r, "")
+        if (r.step + 1) % self.scene.run.density_every == 0:
+            self._log_density(r.step)
+        if (
+            len(self._buf["step"]) >= self.flush_every
+            or time.monotonic() - self._last_flush > self.flush_seconds
+        ):
+            self.flush()
+
+    def record_twin(self, r: StepRecord) -> None:
+        """The twin's record of the same step (a sink of the twin session, `twin=True` only):
+        buffered under `twin/`, written with the main session's next flush."""
+        if not self.twin:
+            raise ValueError("this recorder has no twin; build it with twin=True")
+        self._add(r, "twin/")
+
+    def _add(self, r: StepRecord, prefix: str) -> None:
+        b = self._bufs[prefix]
         b["step"].append(r.step)
         b["sim_time"].append(r.sim_time)
         b["metrics/latent_error"].append(r.latent_error)
@@ -267,28 +358,48 @@ class RerunRecorder:
             b["perturbation/rotation_deg"].append(r.angle_deg)
             b["task/position"].append(r.task["position"])
             b["task/target"].append(r.task["target"])
-        if "head_height" in r.task:
-            b["task/head_height"].append(float(r.task["head_height"]))
-        self.density.add(r.obs, TrajectoryDensity.condition(r.perturbation_on, r.controller), r.z)
+        for key in SCALAR_TASK_VALUES:
+            if key in r.task:
+                b[f"task/{key}"].append(float(r.task[key]))
+        for key, value in r.theory.items():
+            b[f"theory/{key}"].append(value)
+        if not prefix or r.perturbation_on:  # the twin adds its perturbed steps only
+            cond = TrajectoryDensity.condition(r.perturbation_on, r.controller)
+            self.density.add(r.obs, cond, r.z)
         if r.done or r.reach is not None:
-            self._log_event(r)
-        if (r.step + 1) % self.scene.run.density_every == 0:
-            self._log_density(r.step)
-        if len(b["step"]) >= self.flush_every:
-            self.flush()
+            self._log_event(r, prefix)
 
-    def _log_event(self, r: StepRecord) -> None:
-        rec = self.rec
-        rec.set_time("step", sequence=r.step)
-        rec.set_time("sim_time", duration=r.sim_time)
+    def _log_event(self, r: StepRecord, prefix: str = "") -> None:
+        """Buffer an episode end or a finished reach; sent as columns with the next flush (one
+        chunk per entity and flush: rerun keeps an index entry per chunk until the file's end,
+        so a per-event log would grow the process's memory with the run's length)."""
+        events = self._events
         if r.done and r.episode_return is not None:
-            rec.log("episode/return", rr.Scalars(r.episode_return))
+            events[f"{prefix}episode/return"].append((r.step, r.sim_time, r.episode_return, None))
             if "fell" in r.task:
-                rec.log("episode/fell", rr.Scalars(float(r.task["fell"])))
+                events[f"{prefix}episode/fell"].append(
+                    (r.step, r.sim_time, float(r.task["fell"]), None)
+                )
         if r.reach is not None:
-            rec.set_time("reach", sequence=r.reach.index)
-            rec.log("reach/directional_error_deg", rr.Scalars(r.reach.directional_error_deg))
-            rec.disable_timeline("reach")
+            events[f"{prefix}reach/directional_error_deg"].append(
+                (r.step, r.sim_time, r.reach.directional_error_deg, r.reach.index)
+            )
+
+    def _send_events(self) -> None:
+        for path, rows in self._events.items():
+            if not rows:
+                continue
+            step, sim_time, value, reach = zip(*rows, strict=True)
+            idx = [
+                rr.TimeColumn("step", sequence=np.asarray(step)),
+                rr.TimeColumn("sim_time", duration=np.asarray(sim_time)),
+            ]
+            if reach[0] is not None:
+                idx.append(rr.TimeColumn("reach", sequence=np.asarray(reach)))
+            self.rec.send_columns(
+                path, indexes=idx, columns=rr.Scalars.columns(scalars=np.asarray(value))
+            )
+        self._events = defaultdict(list)
 
     def _log_density(self, step: int) -> None:
         self.rec.set_time("step", sequence=step)
@@ -350,26 +461,38 @@ class RerunRecorder:
         self._size = size
 
     def _send(self) -> None:
-        b = self._buf
+        self.steps_written += len(self._buf["step"])
+        for prefix in self._prefixes:
+            self._send_buffer(prefix)
+        self._send_events()
+        self._last_flush = time.monotonic()
+
+    def _send_buffer(self, prefix: str) -> None:
+        b = self._bufs[prefix]
+        n = len(b["step"])
+        if n == 0:
+            return
         idx = [
             rr.TimeColumn("step", sequence=np.asarray(b["step"])),
             rr.TimeColumn("sim_time", duration=np.asarray(b["sim_time"])),
         ]
-        n = len(b["step"])
         for key, values in b.items():
             if key in ("step", "sim_time"):
                 continue
-            if key.startswith("task/") and key != "task/head_height":
+            path = f"{prefix}{key}"
+            if key in POINT_ENTITIES:
                 pts = np.asarray(values, dtype=np.float32).reshape(n, 2)
                 radius = 0.004 if key == "task/position" else 0.008
-                cols = rr.Points2D.columns(positions=pts, radii=np.full(n, radius, np.float32))
-                self.rec.send_columns(key, indexes=idx, columns=cols.partition([1] * n))
+                kw = {"colors": np.tile([150, 150, 150, 120], (n, 1))} if prefix else {}
+                cols = rr.Points2D.columns(
+                    positions=pts, radii=np.full(n, radius, np.float32), **kw
+                )
+                self.rec.send_columns(path, indexes=idx, columns=cols.partition([1] * n))
             else:
                 self.rec.send_columns(
-                    key, indexes=idx, columns=rr.Scalars.columns(scalars=np.asarray(values))
+                    path, indexes=idx, columns=rr.Scalars.columns(scalars=np.asarray(values))
                 )
-        self.steps_written += n
-        self._buf = defaultdict(list)
+        self._bufs[prefix] = defaultdict(list)
 
     def close(self) -> None:
         """Flush everything buffered and finish the file with its footer (safe to call twice).
@@ -381,7 +504,7 @@ class RerunRecorder:
         rec = self.rec
         try:
             if self.failed is None or self._low_space:
-                if self._buf["step"]:
+                if any(b["step"] for b in self._bufs.values()):
                     self._send()
                 if self.density.counts and self.failed is None:
                     self._log_density(self.steps_written - 1)
