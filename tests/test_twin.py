@@ -107,3 +107,19 @@ def test_a_twin_recording_holds_twin_entities(tmp_path):
     with pytest.raises(ValueError):
         plain.record_twin(one[0])
     plain.close()
+
+
+def test_record_twin_on_the_command_line(tmp_path, capsys):
+    from rerun.chunk import RrdReader
+
+    from rwm_lab.cli import main
+
+    out = tmp_path / "cli-twin.rrd"
+    sets = [x for o in OVERRIDES for x in ("--set", o)]
+    rc = main(["record", "pointmass-aftereffect", *sets, "--twin", "--steps", "400",
+               "--no-progress", "--out", str(out)])  # fmt: skip
+    assert rc == 0 and "wrote 400 steps" in capsys.readouterr().out
+    entities = {c.entity_path for c in RrdReader(out).stream().to_chunks()}
+    assert "/twin/reach/directional_error_deg" in entities
+    assert "/twin/metrics/reward" in entities and "/twin/task/position" in entities
+    assert out.with_suffix(".reaches.png").is_file()
