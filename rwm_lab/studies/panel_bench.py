@@ -266,6 +266,8 @@ def bench_demo(scene: Scene, controller: str, twin: bool = False) -> dict:
             time.sleep(0.005)
         wall = time.perf_counter() - t0
         frames = app.runner.frames - frames0
+        while not app.result_md.content and time.perf_counter() - t0 < wall + 2.0:
+            time.sleep(0.005)  # the result line is written just after "demo done"
         costs = app.frame_cost_ms
         result = app.result_md.content
         steps = app.session.step_count
