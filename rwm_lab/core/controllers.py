@@ -239,12 +239,69 @@ class RWMController:
             x, v_out = acts[i], v
             if i > 0:
                 v = (v @ W) * (x > 0)  # back through the old weights, before the step
-            if sgd_lr is None:
-                linears[i].weight.grad = torch.from_numpy(np.outer(v_out, x))
-                linears[i].bias.grad = torch.from_numpy(v_out.copy())
+            if sgd_lr is None:  # into the persistent grad buffers: no 1 MB allocation a step
+                gw, gb = self._grad_buffer(i)
+                np.multiply(v_out[:, None], x[None, :], out=gw)
+                gb[:] = v_out
             else:
                 W -= sgd_lr * np.outer(v_out, x)
                 b -= sgd_lr * v_out
+
+    def _grad_buffer(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """NumPy views of layer i's .grad tensors, (re)attached if an optimiser's zero_grad
+        or a backward pass replaced them."""
+        m = self._linears[i]
+        for p in (m.weight, m.bias):
+            if p.grad is None or p.grad.shape != p.shape or p.grad.stride() != p.stride():
+                p.grad = torch.zeros_like(p)
+        return m.weight.grad.numpy(), m.bias.grad.numpy()
+
+    def _adam_step(self) -> None:
+        """`self.opt.step()`, the same fused kernel called directly once the optimiser's state
+        exists (torch.optim's wrapper costs ~0.2-0.3 ms a step around a ~0.2 ms kernel); the
+        same tensors, the same arithmetic, bit for bit."""
+        opt, cache = self.opt, getattr(self, "_adam_cache", None)
+        params = opt.param_groups[0]["params"]
+        if (
+            cache is None
+            or cache[0] is not opt
+            or any(p.grad is not g for p, g in zip(params, cache[2]))
+            or self.optimizer_name != "adam"
+            or len(opt.param_groups) != 1
+        ):
+            opt.step()
+            state = [opt.state.get(p, {}) for p in params]
+            if all("exp_avg" in s for s in state) and opt.defaults.get("fused"):
+                self._adam_cache = (
+                    opt,
+                    params,
+                    [p.grad for p in params],
+                    [s["exp_avg"] for s in state],
+                    [s["exp_avg_sq"] for s in state],
+                    [s["step"] for s in state],
+                )
+            return
+        _, params, grads, exp_avgs, exp_avg_sqs, steps = cache
+        group = opt.param_groups[0]
+        beta1, beta2 = group["betas"]
+        torch._foreach_add_(steps, 1)
+        torch._fused_adam_(
+            params,
+            grads,
+            exp_avgs,
+            exp_avg_sqs,
+            [],
+            steps,
+            amsgrad=group["amsgrad"],
+            lr=group["lr"],
+            beta1=beta1,
+            beta2=beta2,
+            weight_decay=group["weight_decay"],
+            eps=group["eps"],
+            maximize=group["maximize"],
+            grad_scale=None,
+            found_inf=None,
+        )
 
     def update(self, tr: Transition) -> None:
         self._window.append(tr)
@@ -278,7 +335,7 @@ class RWMController:
             return
         self._manual_grads(acts, v)
         with torch.no_grad():
-            self.opt.step()
+            self._adam_step()
 
     def _ac_gradient(
         self, g: torch.Tensor, ac: torch.Tensor, trs: list[Transition]
