@@ -233,7 +233,6 @@ class RWMController:
         """d(v . pi_c(z)) / dp for every layer, given the cached activations (acts[i] is layer
         i's input, after the ReLU): stored in p.grad, or, with `sgd_lr`, applied at once as a
         plain SGD step (p -= lr * grad) on the parameters' memory."""
-        linears = self._linears
         for i in range(len(self._np) - 1, -1, -1):
             W, b = self._np[i]
             x, v_out = acts[i], v
