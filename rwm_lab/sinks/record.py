@@ -235,7 +235,7 @@ class RerunRecorder:
         path: str | Path,
         scene: Scene,
         actuator_names: tuple[str, ...],
-        flush_every: int = 2048,
+        flush_every: int = 256,
         flush_seconds: float = 2.0,
         twin: bool = False,
     ):
