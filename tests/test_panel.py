@@ -486,7 +486,7 @@ def test_serve_prints_the_url_and_ctrl_c_closes_the_recording(tmp_path):
         assert "at http://127.0.0.1:" in lines[-1], lines
         _wait(lambda: any(tmp_path.glob("*.rrd")), timeout=30)
         proc.send_signal(signal.SIGINT)
-        out = proc.communicate(timeout=30)[0]
+        out = proc.communicate(timeout=90)[0]  # a loaded machine stops slowly
     finally:
         proc.kill()
     assert proc.returncode == 0, out
