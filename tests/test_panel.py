@@ -402,6 +402,7 @@ def test_the_twin_runs_in_lockstep_on_the_same_plots_and_can_be_dropped(lab):
         before = lab.session
         lab.switch_scene("pointmass-small")
         _wait(lambda: lab.session is not before, timeout=30)
+    _wait(lambda: not lab._loading.locked(), timeout=30)  # the switch has finished
     old = lab.session
     lab.twin_cb.value = True
     lab._set_twin(True)
