@@ -1,7 +1,7 @@
 """The live lab: a viser page over a running Session (`rwm-lab serve`).
 
 The page draws the scene's MuJoCo model, live plots and a status line, and offers the controls
-of issue 4 (labels are a public interface: tests and docs refer to them). Callbacks only
+of the README (labels are a public interface: tests and docs refer to them). Callbacks only
 enqueue: session commands go through `LabRunner.submit` (validated at once, applied by the
 loop), everything else through `LabRunner.call`, which the loop thread runs between steps.
 Slow work (building a scene) happens in a worker thread and is swapped in by the loop, so a

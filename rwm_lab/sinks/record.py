@@ -20,8 +20,9 @@ Layout (a public interface, documented in the README):
   `twin/task/position`, `twin/reach/directional_error_deg`, ...), on the same timelines; its
   perturbed steps fill `density/perturbed-none`
 Scalars and events are buffered and sent with `send_columns` every `flush_every` steps or
-`flush_seconds` of wall time, whichever comes first (far cheaper than one call per value, and
-one chunk per entity and flush keeps the memory rerun holds for the file's index small);
+`flush_seconds` of wall time, whichever comes first (far cheaper than one call per value; rerun
+keeps an index entry per chunk in memory until the file is closed, ~+17% RSS over 1M steps,
+`python -m rwm_lab.studies.soak`);
 `close()` flushes whatever is buffered, so an interrupted run keeps every step it made.
 
 Files: `check_destination` refuses a place that cannot be written before a run starts;

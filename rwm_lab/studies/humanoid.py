@@ -1,4 +1,4 @@
-"""Measurements for humanoid-stand (issue 5): falls and stand reward per controller, through the
+"""Measurements for the humanoid scenes: falls and stand reward per controller, through the
 Session, so that the lab reproduces every number.
 
     python -m rwm_lab.studies.humanoid episodes --variants none,rwm,jacobian --seeds 0-19
