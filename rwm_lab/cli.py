@@ -590,19 +590,6 @@ def _record(args) -> int:
     session = build_session(
         scene, controller=args.controller, perturbation=args.perturbation, seed=args.seed
     )
-    steps = args.steps or scene.run.steps
-    recorder = RerunRecorder(out, session.scene, session.env.actuator_names, twin=twin is not None)
-    planar = scene.env.kind == "pointmass"
-    reaches = _ReachFigureSink() if planar else None
-    twin_reaches = _ReachFigureSink() if planar and twin is not None else None
-    twin_sinks = [recorder.record_twin, *([twin_reaches] if twin_reaches else [])]
-    bar = ProgressBar(steps, disable=args.no_progress)
-    theory = []
-    if session.scene.run.theory:  # Theorem 1's gauge fills in each record before it is written
-        from rwm_lab.sinks.theory import TheorySink
-
-        theory = [TheorySink(session)]
-    sinks = [*theory, recorder, *([reaches] if reaches else []), bar]
     stop: list[int] = []
 
     def on_signal(signum, frame):  # stop between steps, so every written step is whole
@@ -610,29 +597,50 @@ def _record(args) -> int:
             raise KeyboardInterrupt
         stop.append(signum)
 
+    # installed before the file is opened: a signal from here on stops the run between steps
     main_thread = threading.current_thread() is threading.main_thread()
     stop_signals = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
     previous = {s: signal.signal(s, on_signal) for s in stop_signals} if main_thread else {}
+    steps = args.steps or scene.run.steps
+    recorder = bar = reaches = twin_reaches = None
     done = 0
     failure: OSError | None = None
     try:
+        recorder = RerunRecorder(
+            out, session.scene, session.env.actuator_names, twin=twin is not None
+        )
+        planar = scene.env.kind == "pointmass"
+        reaches = _ReachFigureSink() if planar else None
+        twin_reaches = _ReachFigureSink() if planar and twin is not None else None
+        twin_sinks = [recorder.record_twin, *([twin_reaches] if twin_reaches else [])]
+        bar = ProgressBar(steps, disable=args.no_progress)
+        theory = []
+        if session.scene.run.theory:  # Theorem 1's gauge fills in each record before it is written
+            from rwm_lab.sinks.theory import TheorySink
+
+            theory = [TheorySink(session)]
+        sinks = [*theory, recorder, *([reaches] if reaches else []), bar]
         if twin is None:
             done = run(session, steps, sinks, stop=lambda: bool(stop))
         else:
             done = run_lockstep(session, twin, steps, sinks, twin_sinks, stop=lambda: bool(stop))
     except KeyboardInterrupt:
         stop.append(stop[0] if stop else signal.SIGINT)
-        done = recorder.steps_seen
+        done = recorder.steps_seen if recorder is not None else 0
     except OSError as exc:  # RecordingWriteError: a full disk, an I/O error
         failure = exc
-        done = recorder.steps_written
+        done = recorder.steps_written if recorder is not None else 0
     finally:
-        bar.close()
         try:
-            recorder.close()
+            if bar is not None:
+                bar.close()
         finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
+            try:
+                if recorder is not None:
+                    recorder.close()
+            finally:
+                for sig, handler in previous.items():
+                    signal.signal(sig, handler)
     if failure is not None:
         raise failure
     interrupted = bool(stop)

@@ -83,6 +83,8 @@ def test_sigterm_and_sighup_during_record_close_the_file(tmp_path, sig):
     proc = _record(out)
     try:
         _wait(lambda: out.exists() and out.stat().st_size > 40_000)
+        opened = out.stat().st_size
+        _wait(lambda: out.stat().st_size > opened)  # steps are being written (a flush each 2 s)
         proc.send_signal(sig)
         stdout, stderr = proc.communicate(timeout=60)
     finally:
@@ -91,6 +93,24 @@ def test_sigterm_and_sighup_during_record_close_the_file(tmp_path, sig):
     assert "Traceback" not in stderr
     done = int(stdout.split("interrupted after ")[1].split()[0])
     assert done > 0 and signal.Signals(sig).name in stdout
+    v = _verify(out)
+    assert v.returncode == 0, v.stdout + v.stderr
+    assert _rows(out, "/metrics/latent_error") == done
+
+
+def test_sigterm_as_the_file_opens_still_closes_it(tmp_path):
+    """A signal while the recording is being set up (before the first step) stops the run there."""
+    out = tmp_path / "early.rrd"
+    proc = _record(out)
+    try:
+        _wait(lambda: out.exists(), timeout=120.0)
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, stderr
+    assert "Traceback" not in stderr
+    done = int(stdout.split("interrupted after ")[1].split()[0])
     v = _verify(out)
     assert v.returncode == 0, v.stdout + v.stderr
     assert _rows(out, "/metrics/latent_error") == done
