@@ -74,28 +74,49 @@ def parse_grid(items: Sequence[str]) -> list[tuple[str, list[str]]]:
     """['controller.lr=1e-3,3e-4', ...] -> [('controller.lr', ['1e-3', '3e-4']), ...].
 
     Values are kept as written and validated like `--set` (commas inside [...] belong to an
-    array value: `controller.hidden=[64,64],[256,256]`)."""
+    array value: `controller.hidden=[64,64],[256,256]`). Keys joined by `+` move together, their
+    values joined by `:` (one axis, not a product): `perturbation.gain_low+perturbation.gain_high
+    =-0.5:0.5,-0.9:-0.6` is two grid points."""
     grid: list[tuple[str, list[str]]] = []
+    seen: set[str] = set()
     for item in items:
         key, sep, values = item.partition("=")
         key = key.strip()
-        if not sep or "." not in key or not values.strip():
+        keys = [k.strip() for k in key.split("+")]
+        if not sep or not all("." in k and k.count(".") == 1 for k in keys) or not values.strip():
             raise ValueError(
                 f"--grid {item!r}: accepted form is section.key=v1,v2,..., e.g. "
-                "controller.lr=1e-3,3e-4"
+                "controller.lr=1e-3,3e-4, or keys that move together, "
+                "section.a+section.b=a1:b1,a2:b2"
             )
-        if key in (k for k, _ in grid):
-            raise ValueError(f"--grid {item!r}: {key} is already a grid axis")
+        for k in keys:
+            if k in seen:
+                raise ValueError(f"--grid {item!r}: {k} is already a grid axis")
+            seen.add(k)
         vals = [v.strip() for v in re.split(r",(?![^\[]*\])", values) if v.strip()]
-        grid.append((key, vals))
+        if len(keys) > 1:
+            bad = [v for v in vals if len(v.split(":")) != len(keys)]
+            if bad:
+                raise ValueError(
+                    f"--grid {item!r}: {bad[0]!r} must give {len(keys)} values joined by ':' "
+                    f"(one for each of {', '.join(keys)})"
+                )
+        grid.append(("+".join(keys), vals))
     return grid
 
 
 def grid_points(grid: list[tuple[str, list[str]]]) -> list[dict[str, str]]:
     """The product of all grid axes, each point as {section.key: value}; one empty point if no
-    grid."""
-    keys = [k for k, _ in grid]
-    return [dict(zip(keys, combo)) for combo in itertools.product(*(v for _, v in grid))]
+    grid. A paired axis (`a+b`, values `v:w`) sets its keys together."""
+    points = []
+    for combo in itertools.product(*(v for _, v in grid)):
+        point: dict[str, str] = {}
+        for (key, _), value in zip(grid, combo, strict=True):
+            keys = key.split("+")
+            parts = value.split(":") if len(keys) > 1 else [value]
+            point.update(zip(keys, (v.strip() for v in parts), strict=True))
+        points.append(point)
+    return points
 
 
 def point_label(point: dict[str, str]) -> str:
@@ -309,7 +330,6 @@ def dmc_table(results: dict[str, dict[int, dict]], drift: bool) -> dict[str, dic
     (`pooled_table`: cycles of all seeds pooled) with each median's interval recomputed with
     seeds as the unit. Drifting gains (no OFF periods): reward per step and control error, the
     mean over seeds."""
-    from rwm_lab.studies.experiment import normalised_table
     from rwm_lab.studies.protocol import pooled_table
 
     seeds = sorted({s for by_seed in results.values() for s in by_seed})
@@ -327,21 +347,16 @@ def dmc_table(results: dict[str, dict[int, dict]], drift: bool) -> dict[str, dic
             }
         return table
     table = pooled_table(per_seed)
-    by_seed_rows: dict[str, list[dict]] = {c: [] for c in table}
-    for s in seeds:
-        if "none" in per_seed[s]:
-            for cond, res in normalised_table(per_seed[s]).items():
-                by_seed_rows[cond].append(res)
-    for cond, p in table.items():
-        rows = by_seed_rows[cond]
-        p["seeds"] = len(rows)
+    for p in table.values():  # the cycles that count (pooled_table left out the excluded ones)
+        counted = sorted({r["seed"] for r in p["cycles"]})
+        by_seed = {
+            key: [[r[key] for r in p["cycles"] if r["seed"] == s] for s in counted]
+            for key in ("norm_reward_on", "norm_error_on")
+        }
+        p["seeds"] = len(counted)
         p["seed_bootstrap"] = {
-            "reward": seed_bootstrap(
-                [[r["norm_reward_on"] for r in res["cycles"]] for res in rows]
-            ),
-            "control_error": seed_bootstrap(
-                [[r["norm_error_on"] for r in res["cycles"]] for res in rows]
-            ),
+            "reward": seed_bootstrap(by_seed["norm_reward_on"]),
+            "control_error": seed_bootstrap(by_seed["norm_error_on"]),
         }
     return table
 
