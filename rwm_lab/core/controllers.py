@@ -16,7 +16,6 @@ and a divergence guard restores the last good controller state and counts the ev
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 from collections import deque
@@ -511,7 +510,7 @@ class BoundedController:
         return self.inner.needs_jacobian
 
     def _healthy(self, raw: np.ndarray) -> bool:
-        return bool(np.isfinite(raw).all()) and float(np.abs(raw).max(initial=0.0)) <= self.limit
+        return bool(np.abs(raw).max(initial=0.0) <= self.limit)  # False for a NaN or inf
 
     def act(self, z: torch.Tensor, a0: torch.Tensor | None = None) -> torch.Tensor:
         self.event = None
@@ -531,7 +530,7 @@ class BoundedController:
 
     def update(self, tr: Transition) -> None:
         if self._low is not None:
-            tr = dataclasses.replace(tr, low=self._low, high=self._high)
+            tr.low, tr.high = self._low, self._high
         self.inner.update(tr)
         self._clean += 1
         if self._clean >= self.good_after:  # the candidate ran clean: it is the last good one

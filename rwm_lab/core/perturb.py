@@ -82,6 +82,8 @@ class Perturbation:
             self.permutation = perm
         self._manual: PerturbationState | None = None
         self._cycles: list[tuple[int, int, int]] = []  # (on_start, on_end, off_end)
+        self._gains_config: PerturbationConfig | None = None
+        self._gains_of: dict[int, np.ndarray] = {}
         self._drift = np.zeros(n)
         self._drift_smooth = np.zeros(n)
         self._drift_step = -1
@@ -119,11 +121,19 @@ class Perturbation:
 
     def cycle_gains(self, k: int) -> np.ndarray:
         """Gains 1 + p of ON period k, p ~ U[gain_low, gain_high] per actuator."""
-        if self.config.gains:
-            return np.asarray(self.config.gains, dtype=np.float64)
-        rng = np.random.default_rng([self.seed, k, 2])
-        p = rng.uniform(self.config.gain_low, self.config.gain_high, size=len(self.mask))
-        return self._gains_from(p)
+        if self._gains_config is not self.config:  # drawn once per period and configuration
+            self._gains_config, self._gains_of = self.config, {}
+        gains = self._gains_of.get(k)
+        if gains is None:
+            if self.config.gains:
+                gains = np.asarray(self.config.gains, dtype=np.float64)
+            else:
+                rng = np.random.default_rng([self.seed, k, 2])
+                p = rng.uniform(self.config.gain_low, self.config.gain_high, size=len(self.mask))
+                gains = self._gains_from(p)
+            gains.setflags(write=False)  # shared by every step of the period
+            self._gains_of[k] = gains
+        return gains
 
     def _gains_from(self, p: np.ndarray) -> np.ndarray:
         return np.where(self.mask, np.maximum(1.0 + p, self.config.gain_min), 1.0)

@@ -103,13 +103,35 @@ class DMCEnv:
         if self.initial_state is not None:
             self.initial_state(self, self._episode_seed)  # sets the state in a reset_context
             ts = ts._replace(observation=self._env.task.get_observation(self._env.physics))
-        return check_finite(self._observe(ts), self.name)
+        return check_finite(self._observe(ts.observation), self.name)
 
-    def _observe(self, ts) -> np.ndarray:
+    def _observe(self, observation: dict | None) -> np.ndarray:
         if self.obs_mode == "state":
             d = self.data
             return np.concatenate([d.qpos, d.qvel]).astype(np.float32)
-        return flatten_observation(ts.observation)
+        return flatten_observation(observation)
+
+    def _control_step(self, action: np.ndarray, observe: bool) -> tuple[float, dict | None, bool]:
+        """dm_control's `Environment.step`, the same calls in the same order, without building
+        an observation nobody reads (the first `action_repeat - 1` of each agent step) or a
+        TimeStep: (reward, observation or None, episode over). `tests/test_envs.py` checks it
+        against `Environment.step` bit for bit."""
+        env = self._env
+        task, physics = env._task, env._physics
+        task.before_step(action, physics)
+        physics.step(env._n_sub_steps)
+        task.after_step(physics)
+        reward = task.get_reward(physics)
+        env._step_count += 1
+        if env._step_count >= env._step_limit:
+            discount = 1.0
+        else:
+            discount = task.get_termination(physics)
+        over = discount is not None
+        if over:
+            env._reset_next_step = True
+        observation = task.get_observation(physics) if observe or over else None
+        return reward, observation, over
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, dict]:
         """Apply `action` for `action_repeat` control steps; reward is summed over them."""
@@ -117,16 +139,15 @@ class DMCEnv:
             np.asarray(action, dtype=np.float64), -self.action_bound, self.action_bound
         )
         reward = 0.0
-        for _ in range(self.action_repeat):
+        for i in range(self.action_repeat):
             try:
-                ts = self._env.step(action)
+                r, observation, done = self._control_step(action, i == self.action_repeat - 1)
             except PhysicsError as exc:
                 raise SimulationDiverged(f"{self.name}: {exc}") from exc
-            reward += float(ts.reward or 0.0)
-            if ts.last():
+            reward += float(r or 0.0)
+            if done:
                 break
-        obs = check_finite(self._observe(ts), self.name)
-        done = bool(ts.last())
+        obs = check_finite(self._observe(observation), self.name)
         if self.fall_height > 0 and self.head_height() < self.fall_height:
             self.fell = done = True
         return obs, reward, done, {"fell": self.fell} if self.fall_height > 0 else {}

@@ -239,7 +239,7 @@ class Session:
         bound = env.action_bound
         # a_c corrects the base action as executed (a0 clipped to the bound); the outer clamp
         # only guards rounding, since a_c lies in usable_range(a0, bound)
-        action = torch.clamp(torch.clamp(a0, -bound, bound) + ac, -bound, bound).numpy()
+        action = np.clip(np.clip(a0.numpy(), -bound, bound) + ac.numpy(), -bound, bound)
         pert = self.perturbation.state(self.step_count)
         effective = apply_perturbation(action, pert)
         if hasattr(env, "curl"):  # a velocity-dependent force field, applied by the body

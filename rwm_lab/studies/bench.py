@@ -67,32 +67,49 @@ def steps_per_second(session: Session, steps: int) -> float:
     return steps / (time.perf_counter() - t)
 
 
-BARE = "bare dm_control loop (physics only)"
-"""The scene's dm_control task stepped directly (action repeat included, a zero action, no
-agent, no lab): the ceiling the lab's No Adaptation loop is compared with."""
+BARE = "bare dm_control loop, the lab's actions"
+"""The scene's dm_control task stepped directly (action repeat included, no agent, no lab) with
+the actions No Adaptation executed, replayed in order: the same physics as the lab's loop, and
+the ceiling its No Adaptation loop is compared with."""
+BARE_ZERO = "bare dm_control loop, zero action"
+"""The same with a zero action: the body lies still, whose contacts cost the physics less than a
+walking body's (shown beside it, so the two ceilings can be compared)."""
 
 
 class BareDMCLoop:
     """`suite.load(domain, task)` stepped `action_repeat` times per agent step, reset at its
-    episode ends: what a user's own loop costs before any network runs."""
+    episode ends: what a user's own loop costs before any network runs. `actions` (steps, A):
+    replayed in order (cycled); None: a zero action."""
 
-    def __init__(self, scene):
+    def __init__(self, scene, actions: np.ndarray | None = None):
         from dm_control import suite
 
         self.env = suite.load(scene.env.domain, scene.env.task, task_kwargs={"random": 0})
+        model = self.env.physics.model  # the lab's action bound (as `DMCEnv` widens it)
+        model.actuator_ctrlrange[:] = (-scene.env.action_bound, scene.env.action_bound)
         self.repeat = scene.env.action_repeat
-        self.action = np.zeros(self.env.action_spec().shape)
+        shape = self.env.action_spec().shape
+        self.actions = np.zeros((1, *shape)) if actions is None else np.asarray(actions, float)
         self.env.reset()
 
     def steps_per_second(self, steps: int) -> float:
-        env, a = self.env, self.action
+        env, actions = self.env, self.actions
+        n = len(actions)
         t = time.perf_counter()
-        for _ in range(steps):
+        for i in range(steps):
+            a = actions[i % n]
             for _ in range(self.repeat):
                 ts = env.step(a)
             if ts.last():
                 env.reset()
         return steps / (time.perf_counter() - t)
+
+
+def executed_actions(session: Session, steps: int) -> np.ndarray:
+    """The actions `session` executes (after the perturbation) over `steps` agent steps."""
+    actions: list[np.ndarray] = []
+    run(session, steps, [lambda r: actions.append(r.effective_action.copy())])
+    return np.array(actions)
 
 
 def run_bench(scenes: list[str], steps: int, repeats: int) -> dict[str, dict[str, float]]:
@@ -103,7 +120,9 @@ def run_bench(scenes: list[str], steps: int, repeats: int) -> dict[str, dict[str
         measures = {name: (lambda n, s=s: steps_per_second(s, n)) for name, s in sessions.items()}
         scene = sessions["none"].scene
         if scene.env.kind == "dmc" and scene_name != "walker-untrained":
-            measures[BARE] = BareDMCLoop(scene).steps_per_second
+            replay = executed_actions(_session(scene_name, "none"), steps)
+            measures[BARE] = BareDMCLoop(scene, replay).steps_per_second
+            measures[BARE_ZERO] = BareDMCLoop(scene).steps_per_second
         best = dict.fromkeys(measures, 0.0)
         for _ in range(repeats):
             for name, measure in measures.items():
@@ -112,7 +131,7 @@ def run_bench(scenes: list[str], steps: int, repeats: int) -> dict[str, dict[str
         results[scene_name] = best
         print(f"\n{scene_name}: agent steps/s (best of {repeats} interleaved rounds of {steps})")
         for name, sps in best.items():
-            if name == BARE:
+            if name in (BARE, BARE_ZERO):
                 print(
                     f"  {name:32s} {sps:9.1f} steps/s   none runs at "
                     f"{best['none'] / sps:5.0%} of it"
