@@ -234,7 +234,10 @@ class TrainerCommand:
             print(f"exported {dest} ({exported(export(run, dest, args.export_which))})")
             return 0
         stored = RunFolder(run).stored_state() if args.resume else None
-        configs = self.settings(args, stored)
+        try:
+            configs = self.settings(args, stored)
+        except ValueError as exc:  # a config's own check of its values: a usage error
+            self.parser().error(str(exc))
         command = [*self.prog.split(), *(sys.argv[1:] if argv is None else argv)]
         state = train(run, *configs, args.resume, command)
         if args.export_to:

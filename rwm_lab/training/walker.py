@@ -62,6 +62,26 @@ class TrainConfig:
     """Stop once `target_count` evaluations in a row reach this return (0: never)."""
     target_count: int = 3
     """Consecutive evaluations at `target_return` that end the run."""
+    gain_low: float = 0.0
+    """Domain randomisation: each training episode's actuator gains are 1 + p, p ~ U[gain_low,
+    gain_high] per actuator, drawn from (seed, episode) (0 and 0: none, the shipped agent)."""
+    gain_high: float = 0.0
+    """The upper end of the randomised gains' p (see `gain_low`)."""
+
+    def __post_init__(self):
+        if not -1.0 < self.gain_low <= self.gain_high:
+            raise ValueError(
+                f"gain_low {self.gain_low}, gain_high {self.gain_high}: accepted "
+                "-1 < gain_low <= gain_high"
+            )
+
+
+def episode_gains(cfg: TrainConfig, episode: int, n: int) -> np.ndarray:
+    """The actuator gains of training episode `episode` (all 1 without domain randomisation)."""
+    if cfg.gain_low == cfg.gain_high == 0.0:
+        return np.ones(n)
+    p = np.random.default_rng([cfg.seed, episode, 3]).uniform(cfg.gain_low, cfg.gain_high, n)
+    return 1.0 + p
 
 
 def evaluate(learner: TDMPC2, env: DMCEnv, episodes: int, seed: int) -> dict:
@@ -114,6 +134,7 @@ def train(run: Path, cfg: TrainConfig, model_cfg: TDMPC2Config, resume: bool, co
     metrics: dict = {}
     while not _finished(state, cfg):
         obs = env.reset(seed=cfg.seed * 1_000_003 + state["episode"])
+        gains = episode_gains(cfg, state["episode"], env.action_dim)
         replay.start_episode(obs)
         ep_return, ep_cost, done = 0.0, 0.0, False
         while not done:
@@ -121,7 +142,7 @@ def train(run: Path, cfg: TrainConfig, model_cfg: TDMPC2Config, resume: bool, co
                 a = rng.uniform(-1.0, 1.0, env.action_dim).astype(np.float32)
             else:
                 a = learner.act(obs, eval_mode=False)
-            obs, r, done, _ = env.step(a)
+            obs, r, done, _ = env.step(a * gains)  # the body executes a with these gains
             cost = action_cost(a, cfg.action_cost, cfg.action_threshold)
             replay.add(a, r - cost, obs)
             ep_return, ep_cost = ep_return + r, ep_cost + cost
