@@ -348,6 +348,33 @@ def test_trajectory_density_is_shown(lab):
     assert image.std() > 0  # not a blank tile
 
 
+def test_the_theory_gauge_shows_theorem_1_live_and_goes_into_a_recording(lab):
+    lab.runner.play()
+    assert lab._theory_sink is None and "off" in lab.theory_md.content
+    lab.runner.call(lambda _: lab._set_theory(True))
+    _wait(lambda: "assumption" in lab.theory_md.content)
+    assert lab.theory_cb.value is True and lab.runner.sinks[0] is lab._theory_sink
+    latest = lab._theory_sink.latest
+    assert latest["alpha"] > 0 and latest["bound"] >= latest["epsilon"]
+    _wait(lambda: len(lab.theory_plot.data[0]) > 5)
+    step, err, bound = lab.theory_plot.data
+    assert np.all(np.diff(step) > 0) and np.isfinite(err).all() and np.isfinite(bound).all()
+    lab.runner.call(lambda _: lab._start_recording())  # the recorder after the gauge: theory/*
+    _wait(lambda: lab.recording is not None)
+    path = lab.recording.path
+    n = lab.session.step_count
+    _wait(lambda: lab.session.step_count > n + 30)
+    lab.runner.call(lambda _: lab._stop_recording("stopped"))
+    _wait(lambda: lab.recording is None)
+    from rerun.chunk import RrdReader
+
+    chunks = RrdReader(str(path)).stream().filter(content="/theory/bound").to_chunks()
+    assert sum(c.to_record_batch().num_rows for c in chunks if not c.is_static) > 0
+    lab.runner.call(lambda _: lab._set_theory(False))
+    _wait(lambda: lab._theory_sink is None)
+    assert "off" in lab.theory_md.content and lab.theory_cb.value is False
+
+
 def test_recording_writes_a_file(lab):
     lab.runner.call(lambda _: lab._start_recording())
     _wait(lambda: lab.recording is not None)

@@ -66,6 +66,10 @@ TWIN_COLOUR = "rgba(90, 90, 90, 0.7)"
 """The twin's series: grey, as its ghost (the reach plot's rotation is orange)."""
 
 
+THEORY_LABEL = "Theory gauge"
+THEORY_OFF_TEXT = "off: tick the gauge to measure Theorem 1's quantities on every step"
+
+
 class Rolling:
     """The last `n` rows of a (n, width) table of floats (the plots' rolling window)."""
 
@@ -214,6 +218,7 @@ class LabApp:
         self.runner = LabRunner(session, self._on_frame, frame_hz=frame_hz, playing=playing)
         self._twin_shown = False
         self._demo_controller = "rwm"
+        self._theory_sink = None
         self._build_gui(session)
         self._install_scene(session, geom_specs(session.env.model))
         self.magnitude.value = self._default_magnitude(session.scene.perturbation.mode)
@@ -326,6 +331,22 @@ class LabApp:
         with gui.add_folder("Trajectory density", expand_by_default=False):
             self.density_md = gui.add_markdown("no steps yet")
             self.density_img = gui.add_image(np.zeros((8, 8, 3), np.uint8), label="density")
+        with gui.add_folder("Theorem 1 (live)", expand_by_default=session.scene.run.theory):
+            self.theory_cb = gui.add_checkbox(
+                THEORY_LABEL,
+                session.scene.run.theory,
+                hint="Per step: L = ||dF/da||, alpha = sigma_min(dF/da), the bound "
+                "sqrt(eps^2 + P^2/alpha^2) on the latent error and whether alpha > L P holds "
+                "(one action Jacobian of F per step: slower on the walker).",
+            )
+            self.theory_md = gui.add_markdown(THEORY_OFF_TEXT)
+            self.theory_plot = _add_plot(
+                gui,
+                "Theorem 1: measured error vs bound",
+                ("measured ||e||", "bound"),
+                ("#d62728", "#7f7f7f"),
+                y_label="log10 ||e||",
+            )
         with gui.add_folder("Live plots") as self.plots_folder:
             self.plots = {
                 "reward": _add_plot(
@@ -375,6 +396,9 @@ class LabApp:
         self.remove_btn.on_click(lambda _: self._remove_perturbation())
         self.resume_btn.on_click(lambda _: self._resume_schedule())
         self.twin_cb.on_update(user(lambda _: self._set_twin(bool(self.twin_cb.value))))
+        self.theory_cb.on_update(
+            user(lambda _: r.call(lambda _: self._set_theory(bool(self.theory_cb.value))))
+        )
         self.large_plots.on_update(lambda _: self._set_plot_size())
         self.drift_speed.on_update(user(lambda _: self._set_drift_speed()))
         self.demo_btn.on_click(lambda _: self.run_aftereffect_demo())
@@ -451,6 +475,45 @@ class LabApp:
             plot.aspect = aspect
         if self._rotation_plot is not None:
             self._rotation_plot.aspect = aspect
+
+    def _set_theory(self, on: bool, session: Session | None = None) -> None:
+        """Loop thread: attach Theorem 1's gauge to the loop (first among the sinks, so that an
+        open recording gets `theory/*` too), or detach it."""
+        session = session or self.session
+        if self._theory_sink is not None and self._theory_sink in self.runner.sinks:
+            self.runner.sinks.remove(self._theory_sink)
+        self._theory_sink = None
+        if on:
+            from rwm_lab.sinks.theory import TheorySink
+
+            try:
+                self._theory_sink = TheorySink(session)
+            except Exception as exc:  # noqa: BLE001 - said; the loop goes on without it
+                self.runner.note(f"theory gauge unavailable: {type(exc).__name__}: {exc}")
+                on = False
+            else:
+                self.runner.sinks.insert(0, self._theory_sink)
+        if self.theory_cb.value != on:
+            self.theory_cb.value = on
+        self._theory.clear()
+        self._show(self.theory_md, "waiting for the first step..." if on else THEORY_OFF_TEXT)
+
+    def _update_theory(self, s: Session) -> None:
+        sink = self._theory_sink
+        if sink is None or not sink.latest or not self._theory.count:
+            return
+        t = np.nan_to_num(self._theory.view(), nan=LOG_FLOOR, posinf=1e12, neginf=LOG_FLOOR)
+        floor = lambda v: np.log10(np.maximum(v, LOG_FLOOR))
+        self.theory_plot.data = (t[:, 0], floor(t[:, 1]), floor(t[:, 2]))
+        v = sink.latest
+        holds = "holds" if v["assumption_holds"] else "fails"
+        self._show(
+            self.theory_md,
+            f"L {v['L']:.3g} &middot; alpha {v['alpha']:.3g} &middot; P {v['P']:.3g} &middot; "
+            f"epsilon {v['epsilon']:.3g}<br>bound {v['bound']:.3g}, measured ||e|| "
+            f"{v['error_norm']:.3g}; assumption alpha > L P **{holds}** "
+            f"(alpha / L = {v['alpha'] / max(v['L'], 1e-30):.3g})",
+        )
 
     def _set_mode(self, mode: str) -> None:
         # Degrees for a rotation, a spread p in [0, 1] for gains: reset the field when it changes.
@@ -610,6 +673,8 @@ class LabApp:
         self._reach_phases: list[str] = []
         self._remove_ghost()
         self._twin_metrics = Rolling(self.window, 3)
+        self._theory = Rolling(self.window, 3)
+        self._set_theory(self.theory_cb.value or session.scene.run.theory, session)
         self._twin_pos = Rolling(self.window, 2)
         self._twin_reaches = Rolling(2000, 2)
         self._twin_phases: list[str] = []
@@ -860,6 +925,7 @@ class LabApp:
         gains = np.asarray(r.gains, np.float64)
         ac = float(np.linalg.norm(r.ac))
         self._metrics.append([r.step, r.reward, r.latent_error, ac, r.angle_deg, *gains])
+        self._add_theory(r)
         if "position" in r.task:
             pos = np.asarray(r.task["position"], np.float64)
             self._pos.append(pos)
@@ -870,6 +936,11 @@ class LabApp:
         if r.reach is not None and not past_demo:
             self._reaches.append([r.reach.index, r.reach.directional_error_deg, r.angle_deg])
             self._reach_phases.append(reach_phase(r))
+
+    def _add_theory(self, r: StepRecord) -> None:
+        t = r.theory
+        if t:
+            self._theory.append([r.step, t["error_norm"], t["bound"]])
 
     def _add_twin_record(self, r: StepRecord) -> None:
         self._twin_metrics.append([r.step, r.reward, r.latent_error])
@@ -964,6 +1035,7 @@ class LabApp:
             self._gains_plot.data = (step, gains.min(1), gains.mean(1), gains.max(1))
         if self._rotation_plot is not None:
             self._rotation_plot.data = (step, finite[:, 4])
+        self._update_theory(s)
         reaches = self._reaches.view()
         if twin_on:
             twin = self._twin_reaches.view()

@@ -1,0 +1,196 @@
+"""The walker's strength curve: adaptation against how strongly the actuators are weakened.
+
+`python -m rwm_lab.studies.strength --out-dir DIR` runs (or reuses) one `rwm-lab sweep
+walker-step` over `STRENGTHS`, a line from the paper's harmless 1 + U[-0.5, 0.5] to a damaging
+1 + U[-0.9, -0.6] (each actuator's gain redrawn per ON period), for No Adaptation, RWM (the
+scene's controller), Theorem 1's law (`jacobian`) and the paper's setting (`rwm-paper`), and
+draws per strength, with seeds as the unit of every 95% interval:
+
+- the mean reward per agent step while the perturbation is ON (and No Adaptation's OFF reward,
+  the unperturbed level);
+- the normalised ON reward (0 = No Adaptation, 1 = unperturbed), only from cycles in which No
+  Adaptation's reward drops by at least `protocol.MIN_DROP` (else the ratio divides by noise);
+- the normalised control error (1 = No Adaptation's ON error, 0 = its OFF error).
+
+A dashed line marks a mean gain of 0.5: below it the executed action's bound (|a| <= 2) cannot
+restore a full-scale base action (|a0| = 1), whatever the controller learns.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from rwm_lab.studies.experiment import complete_cycles, cycle_means
+from rwm_lab.studies.sweep import as_trace, load_result, run_sweep, seed_bootstrap
+
+STRENGTHS = ("-0.5:0.5", "-0.4:0.0", "-0.6:-0.2", "-0.75:-0.35", "-0.9:-0.6")
+"""(gain_low:gain_high) of p in 1 + p, harmless to damaging."""
+GRID = "perturbation.gain_low+perturbation.gain_high=" + ",".join(STRENGTHS)
+CONTROLLERS = ("none", "rwm", "jacobian", "rwm-paper")
+EVALUATION_SEEDS = "200-204"
+"""Evaluation seeds of walker-step (scenes/walker-step.toml): never used to choose a setting."""
+
+
+def mean_gain(point: dict[str, str]) -> float:
+    return (
+        1.0 + (float(point["perturbation.gain_low"]) + float(point["perturbation.gain_high"])) / 2
+    )
+
+
+def curve(summary: dict, traces_dir: Path) -> list[dict]:
+    """Per grid point: the mean gain and, per condition, the ON reward per step (seed means
+    and their interval), No Adaptation's OFF reward, and the normalised numbers."""
+    rows = []
+    for pt in summary["points"]:
+        row = {"grid": pt["grid"], "mean_gain": mean_gain(pt["grid"]), "conditions": {}}
+        for cond, by_seed in pt["traces"].items():
+            on_means, off_means = [], []
+            for key in by_seed.values():
+                result = load_result(traces_dir / f"{key}.npz")
+                if result is None:
+                    continue
+                t = as_trace(result)
+                cycles = [cycle_means(t, k) for k in complete_cycles(t)]
+                on_means.append([np.mean([c["reward_on"] for c in cycles])])
+                off_means.append([np.mean([c["reward_off"] for c in cycles])])
+            entry = pt["conditions"].get(cond, {})
+            boot = entry.get("seed_bootstrap", {})
+            row["conditions"][cond] = {
+                "seeds": len(on_means),
+                "reward_on": seed_bootstrap(on_means, np.mean),
+                "reward_off": seed_bootstrap(off_means, np.mean),
+                "norm_reward_on": boot.get("reward"),
+                "norm_control_error": boot.get("control_error"),
+                "cycles_counted": len(entry.get("cycles", [])),
+                "cycles_excluded": len(entry.get("excluded_cycles", [])),
+            }
+        rows.append(row)
+    return rows
+
+
+def plot(rows: list[dict], controllers: list[str], seeds: list[int], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = np.array([r["mean_gain"] for r in rows])
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    colors = {"none": "#555555", "rwm": "#1f77b4", "jacobian": "#2ca02c", "rwm-paper": "#d62728"}
+    labels = {
+        "none": "No Adaptation",
+        "rwm": "RWM (the scene's controller)",
+        "jacobian": "Theorem 1's law (jacobian)",
+        "rwm-paper": "RWM, the paper's setting",
+    }
+    panels = (
+        ("reward_on", "reward per agent step, perturbation ON"),
+        ("norm_reward_on", "normalised ON reward (0 = none, 1 = unperturbed)"),
+        ("norm_control_error", "normalised control error (1 = none)"),
+    )
+    for ax, (key, title) in zip(axes, panels, strict=True):
+        for i, cond in enumerate(controllers):
+            if key != "reward_on" and cond == "none":
+                continue
+            vals = [r["conditions"].get(cond, {}).get(key) for r in rows]
+            est = np.array([v[0] if v else np.nan for v in vals])
+            lo = np.array([v[0] - v[1] if v else np.nan for v in vals])
+            hi = np.array([v[2] - v[0] if v else np.nan for v in vals])
+            dx = (i - (len(controllers) - 1) / 2) * 0.008
+            ax.errorbar(
+                x + dx,
+                est,
+                yerr=[lo, hi],
+                marker="o",
+                capsize=3,
+                color=colors.get(cond),
+                label=labels.get(cond, cond),
+            )
+        if key == "reward_on":
+            off = [r["conditions"]["none"]["reward_off"][0] for r in rows]
+            ax.plot(x, off, ":", color="#555555", label="unperturbed (No Adaptation, OFF)")
+        if key == "norm_reward_on":
+            ax.axhline(1.0, color="#999999", lw=0.8)
+            ax.axhline(0.0, color="#999999", lw=0.8)
+        ax.axvline(0.5, color="#aa5500", ls="--", lw=1)
+        ax.set_xlim(x.max() + 0.05, x.min() - 0.05)  # harmless (gain ~1) left, damaging right
+        ax.set_xlabel("mean actuator gain while ON (1 + mean p)")
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0].text(
+        0.49,
+        axes[0].get_ylim()[0],
+        " action bound:\n cannot restore\n |a0| = 1 below",
+        color="#aa5500",
+        fontsize=8,
+        va="bottom",
+    )
+    axes[0].legend(fontsize=8, loc="lower left")
+    fig.suptitle(
+        f"walker-step: strength curve, evaluation seeds {seeds[0]}-{seeds[-1]} "
+        f"({len(seeds)} seeds); 95% intervals, seeds as the unit",
+        fontsize=11,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from rwm_lab.config.process import configure_process
+    from rwm_lab.studies.sweep import parse_seeds
+
+    p = argparse.ArgumentParser(prog="python -m rwm_lab.studies.strength", description=__doc__)
+    p.add_argument("--out-dir", type=Path, default=Path("recordings/strength"))
+    p.add_argument("--seeds", default=EVALUATION_SEEDS)
+    p.add_argument("--controllers", default=",".join(CONTROLLERS))
+    p.add_argument("--steps", type=int, default=None, help="agent steps per run (the scene's)")
+    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--figure", type=Path, default=None, help="default: OUT_DIR/walker-strength.png")
+    p.add_argument(
+        "--from-sweep",
+        action="store_true",
+        help="only draw, from the sweep already in OUT_DIR (e.g. one run with --address)",
+    )
+    args = p.parse_args(argv)
+    configure_process()
+    seeds = parse_seeds(args.seeds)
+    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    code = 0
+    if not args.from_sweep:
+        code = run_sweep(
+            "walker-step",
+            [],
+            controllers,
+            seeds,
+            [GRID],
+            args.steps,
+            args.out_dir,
+            workers=args.workers,
+        )
+    summary = json.loads((args.out_dir / "walker-step-sweep.json").read_text())
+    seeds = summary["seeds"]
+    rows = curve(summary, args.out_dir / "traces")
+    figure = args.figure or args.out_dir / "walker-strength.png"
+    plot(rows, summary["controllers"], seeds, figure)
+    out = figure.with_suffix(".json")
+    out.write_text(json.dumps({"seeds": seeds, "grid": GRID, "rows": rows}, indent=2))
+    for r in rows:
+        cells = []
+        for cond, c in r["conditions"].items():
+            n = c["norm_reward_on"]
+            cells.append(
+                f"{cond} {c['reward_on'][0]:.3f}"
+                + (f" (norm {n[0]:.2f} [{n[1]:.2f}, {n[2]:.2f}])" if n else "")
+            )
+        print(f"gain {r['mean_gain']:.3f}: " + "; ".join(cells))
+    print(f"figure: {figure}\ntable: {out}")
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
