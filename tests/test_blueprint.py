@@ -95,3 +95,11 @@ def test_latent_error_has_its_own_plot_and_the_trajectory_is_framed(recording):
     b = traj["bounds"]
     np.testing.assert_allclose([*b["x_range"], *b["y_range"]], [x0, x1, y0, y1], atol=1e-6)
     assert any("/task/" in q for q in traj["contents"])
+
+
+def test_the_rotation_is_not_on_the_gains_axis(recording):
+    path, _ = recording
+    series = {n: v for n, v in read_views(path).items() if v["kind"] == "TimeSeries"}
+    rotation = [v for v in series.values() if any("rotation_deg" in q for q in v["contents"])]
+    gains = [v for v in series.values() if any("perturbation/gain" in q for q in v["contents"])]
+    assert len(rotation) == 1 and len(gains) == 1 and rotation[0] is not gains[0]

@@ -94,7 +94,22 @@ def blueprint(
             contents=both("/controller/ac_norm"),
             name="controller |a_c| (action units)",
         ),
-        rrb.TimeSeriesView(origin="/perturbation", name="perturbation"),
+        rrb.TimeSeriesView(
+            origin="/perturbation",
+            contents=["/perturbation/gain/**", "/perturbation/on"],
+            name="perturbation: gains (1 + p) and ON (0/1)",
+        ),
+        *(
+            [
+                rrb.TimeSeriesView(
+                    origin="/perturbation",
+                    contents=["/perturbation/rotation_deg"],
+                    name="perturbation: rotation (deg)",
+                )
+            ]
+            if planar
+            else []
+        ),
         rrb.TimeSeriesView(origin="/episode", name="episodes"),
         *(
             [

@@ -27,7 +27,7 @@ import numpy as np
 from rwm_lab.studies.experiment import complete_cycles, cycle_means
 from rwm_lab.studies.sweep import as_trace, load_result, run_sweep, seed_bootstrap
 
-STRENGTHS = ("-0.5:0.5", "-0.4:0.0", "-0.6:-0.2", "-0.75:-0.35", "-0.9:-0.6")
+STRENGTHS = ("-0.5:0.5", "-0.6:-0.2", "-0.75:-0.35", "-0.9:-0.6")
 """(gain_low:gain_high) of p in 1 + p, harmless to damaging."""
 GRID = "perturbation.gain_low+perturbation.gain_high=" + ",".join(STRENGTHS)
 CONTROLLERS = ("none", "rwm", "jacobian", "rwm-paper")
