@@ -289,6 +289,32 @@ def bench_demo(scene: Scene, controller: str, twin: bool = False) -> dict:
     }
 
 
+def loop_floor(scene: Scene, steps: int = 3000, repeats: int = 3) -> dict:
+    """ms per agent step of the lab's loop alone (no panel, no sink) with the scene's controller
+    and with No Adaptation, interleaved rounds, the best of each: what the demo's steps cost
+    before anything is drawn."""
+    from rwm_lab.sim.conditions import condition_session
+    from rwm_lab.studies.bench import steps_per_second
+
+    sessions = {c: condition_session(scene, c, scene.run.seed) for c in ("rwm", "none")}
+    best = dict.fromkeys(sessions, 0.0)
+    for _ in range(repeats):
+        for c, session in sessions.items():
+            best[c] = max(best[c], steps_per_second(session, steps))
+    p = scene.perturbation
+    demo_steps = p.offset_steps + p.on_steps + (p.off_steps or p.on_steps)
+    return {"ms": {c: 1e3 / sps for c, sps in best.items()}, "demo_steps": demo_steps}
+
+
+def _report_floor(r: dict) -> str:
+    rwm, none, n = r["ms"]["rwm"], r["ms"]["none"], r["demo_steps"]
+    return (
+        f"  the loop alone (no panel): rwm {rwm:.3f} ms per step, none {none:.3f} ms; the "
+        f"controller's share of the demo's {n} steps: {(rwm - none) * n / 1e3:.1f} s, the whole "
+        f"loop {rwm * n / 1e3:.1f} s"
+    )
+
+
 def _report_demo(r: dict) -> str:
     twin = " + No-Adaptation twin" if r["twin"] else ""
     rest = r["wall_s"] - r["step_s"] - r["frame_s_total"]
@@ -356,6 +382,7 @@ def main(argv: list[str] | None = None) -> int:
         runs = [("rwm", False), ("none", False)] + ([("rwm", True)] if args.twin else [])
         for controller, twin in runs:
             print(_report_demo(bench_demo(scene, controller, twin)), flush=True)
+        print(_report_floor(loop_floor(scene)), flush=True)
         return 0
     tmp = Path(tempfile.mkdtemp(prefix="rwm-panel-bench-"))
     names = [n.strip() for n in args.scenes.split(",")] if args.scenes else default_scenes()
