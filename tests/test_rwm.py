@@ -196,3 +196,43 @@ def test_gauss_newton_needs_one_step_windows():
 
     with pytest.raises(SceneError, match="horizon = 1"):
         load_scene("walker-step", ["controller.precondition=gauss-newton", "controller.horizon=3"])
+
+
+def _gain_plant_errors(g: np.ndarray, steps: int, bound: float | None = None, seed: int = 0):
+    """The gain law on a linear plant z' = z + J (g * a): per step the base action a0 is new
+    (random), a = a0 + a_c, e = z' - F(z, a0) = J (g * a - a0). Returns the controller and the
+    relative error per step."""
+    from rwm_lab.core.controllers import BoundedController
+
+    rng = np.random.default_rng(seed)
+    D, A = 8, len(g)
+    J = torch.from_numpy(rng.normal(size=(D, A)).astype(np.float32))
+    inner = JacobianController(A, eta=0.5, mode="gain", leak=0.0, damping=0.01)
+    ctrl = BoundedController(inner, bound if bound is not None else 1e9)
+    rel = []
+    z = torch.zeros(D)
+    for _ in range(steps):
+        a0 = torch.from_numpy(rng.uniform(-1, 1, A).astype(np.float32))
+        ac = ctrl.act(z, a0)
+        a = a0 + ac
+        err = J @ (torch.from_numpy(g.astype(np.float32)) * a - a0)
+        rel.append(float(err.norm() / (J @ a0).norm()))
+        ctrl.update(Transition(z, a0, z + J @ a0 + err, None, J, err, False))
+    return inner, np.array(rel)
+
+
+def test_the_gain_law_learns_each_actuators_inverse_gain():
+    g = np.array([0.5, 0.8, 0.4])
+    inner, rel = _gain_plant_errors(g, 400)
+    np.testing.assert_allclose(inner.k.numpy(), 1 / g - 1, rtol=0.05)  # k -> 1/g - 1
+    assert rel[-50:].mean() < 0.05 * rel[:5].mean()  # the error is gone, whatever a0 is
+
+
+def test_the_gain_law_does_not_wind_up_where_the_action_saturates():
+    g = np.array([0.2, 0.8])  # the first needs a_c = 4 a0: beyond the bound for |a0| > 0.4
+    inner, _ = _gain_plant_errors(g, 400, bound=1.0)
+    k = inner.k.numpy()
+    # learned from the actions it can still correct, not pushed around by the saturated ones
+    # (without the anti-windup k[0] ends near 0.7 here)
+    np.testing.assert_allclose(k[0], 1 / 0.2 - 1, rtol=0.1)
+    np.testing.assert_allclose(k[1], 1 / 0.8 - 1, atol=0.1)

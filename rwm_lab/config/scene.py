@@ -179,9 +179,10 @@ class ControllerConfig:
     """Gauss-Newton (RWM and the Jacobian law): Levenberg damping, relative to ||J||^2."""
     eta: float = 0.5
     """Jacobian: step size as a fraction of Theorem 1's bound 1 / ||dF/da||^2 (must be < 1)."""
-    jacobian_mode: Literal["proportional", "integral", "gauss-newton"] = "integral"
+    jacobian_mode: Literal["proportional", "integral", "gauss-newton", "gain"] = "integral"
     """Jacobian: a_c = -eta J^T e from the last error only, or accumulated over steps; or
-    accumulated Gauss-Newton steps a_c <- (1 - leak) a_c - eta (J^T J + damping ||J||^2 I)^-1 J^T e."""
+    accumulated Gauss-Newton steps a_c <- (1 - leak) a_c - eta (J^T J + damping ||J||^2 I)^-1 J^T e;
+    or those steps kept as one gain per actuator, a_c = k * a0 (`gain`)."""
     jacobian_leak: float = 0.01
     """Jacobian (integral): fraction of a_c forgotten per step, keeps it bounded."""
     windup_gain: float = 0.0

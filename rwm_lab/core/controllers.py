@@ -397,6 +397,16 @@ def gauss_newton(J: np.ndarray, g: np.ndarray, damping: float) -> np.ndarray:
     return x.astype(J.dtype, copy=False)
 
 
+MODES = ("integral", "proportional", "gauss-newton", "gain")
+"""The Jacobian controller's laws (see `JacobianController`)."""
+GAIN_FLOOR = 0.1
+"""`gain` mode: |a0| below this explains little of a step (normalised least squares)."""
+GAIN_LIMIT = 9.0
+"""`gain` mode: |k| at most this (a gain of 0.1 needs k = 9)."""
+BOUND_FOR_GAIN = 2.0
+"""`gain` mode: a0 as executed (clipped to the action bound) is what a gain multiplies."""
+
+
 class JacobianController:
     """Theorem 1's law a_c = -eta (dF/da)^T e, with eta = eta_frac / ||dF/da||_2^2.
 
@@ -406,7 +416,11 @@ class JacobianController:
     `proportional` applies it to the last error only (partial compensation, no memory);
     `gauss-newton` accumulates `-eta (J^T J + damping ||J||^2 I)^-1 J^T e` instead, which moves
     every action direction at the same rate (the plain law corrects a direction in proportion to
-    its squared singular value, so weak actuators adapt slowly).
+    its squared singular value, so weak actuators adapt slowly); `gain` takes the same
+    Gauss-Newton step in action space but keeps it as one gain per actuator, `a_c = k * a0`,
+    moving `k_i` by the normalised least-squares share of the step that `a0_i` explains
+    (`eta dA_i a0_i / (a0_i^2 + gain_floor^2)`): a weakened actuator's `1 / g - 1` is learned
+    once and applies to every action the base policy takes, large or small.
     """
 
     name = "jacobian"
@@ -421,15 +435,39 @@ class JacobianController:
         leak: float = 0.01,
         damping: float = 0.1,
     ):
-        if mode not in ("integral", "proportional", "gauss-newton"):
-            raise ValueError(f"mode={mode!r}; accepted: 'integral', 'proportional', 'gauss-newton'")
+        if mode not in MODES:
+            raise ValueError(f"mode={mode!r}; accepted: {', '.join(map(repr, MODES))}")
         self.eta_frac, self.mode, self.leak, self.damping = eta, mode, leak, damping
+        self.acts_on_a0 = mode == "gain"
+        """`act` is given a0 (BoundedController passes it)."""
         self.ac = torch.zeros(action_dim)
+        self.k = torch.zeros(action_dim)
+        """`gain` mode: a_c = k * a0."""
 
-    def act(self, z: torch.Tensor) -> torch.Tensor:
+    def act(self, z: torch.Tensor, a0: torch.Tensor | None = None) -> torch.Tensor:
+        if self.mode == "gain":
+            return self.k * (a0 if a0 is not None else torch.zeros_like(self.k))
         return self.ac
 
+    def _update_gain(self, tr: Transition) -> None:
+        """One Gauss-Newton step in action space, kept as per-actuator gains (anti-windup: a
+        gain does not grow where its correction is already at the usable range's end)."""
+        J = tr.jacobian.numpy()
+        step = -self.eta_frac * gauss_newton(J, J.T @ tr.error.numpy(), self.damping)
+        a0 = np.clip(tr.a0.numpy(), -BOUND_FOR_GAIN, BOUND_FOR_GAIN)
+        dk = step * a0 / (a0 * a0 + GAIN_FLOOR**2)
+        k = self.k.numpy()
+        if tr.low is not None:
+            ac = k * a0
+            outward = ((ac >= tr.high) & (dk * a0 > 0)) | ((ac <= tr.low) & (dk * a0 < 0))
+            dk = np.where(outward, 0.0, dk)
+        k = (1.0 - self.leak) * k + dk
+        self.k = torch.from_numpy(np.clip(k, -GAIN_LIMIT, GAIN_LIMIT).astype(np.float32))
+
     def update(self, tr: Transition) -> None:
+        if self.mode == "gain":
+            self._update_gain(tr)
+            return
         J = tr.jacobian
         if self.mode == "gauss-newton":
             Jn, gte = J.numpy(), (J.T @ tr.error).numpy()
@@ -456,12 +494,14 @@ class JacobianController:
 
     def reset(self) -> None:
         self.ac = torch.zeros_like(self.ac)
+        self.k = torch.zeros_like(self.k)
 
     def state(self) -> torch.Tensor:
-        return self.ac.clone()
+        return torch.cat([self.ac, self.k])
 
     def load_state(self, state: torch.Tensor) -> None:
-        self.ac = state.clone()
+        n = len(self.ac)
+        self.ac, self.k = state[:n].clone(), state[n:].clone()
 
 
 class BoundedController:
@@ -514,15 +554,20 @@ class BoundedController:
 
     def act(self, z: torch.Tensor, a0: torch.Tensor | None = None) -> torch.Tensor:
         self.event = None
-        raw = self.inner.act(z).numpy()
+        if getattr(self.inner, "acts_on_a0", False):  # a correction proportional to a0
+            a0c = None if a0 is None else a0.clamp(-self.bound, self.bound)
+            inner_act = lambda: self.inner.act(z, a0c)
+        else:
+            inner_act = lambda: self.inner.act(z)
+        raw = inner_act().numpy()
         if not self._healthy(raw):
             what = "non-finite" if not np.isfinite(raw).all() else "runaway"
             self.restore(f"{what} correction a_c (max |a_c| {np.abs(raw).max():.3g})")
-            raw = self.inner.act(z).numpy()
+            raw = inner_act().numpy()
             if not self._healthy(raw):  # the saved state fails too: back to the initial one
                 self.inner.reset()
                 self._good = self._candidate = self.inner.state()
-                raw = self.inner.act(z).numpy()
+                raw = inner_act().numpy()
         a0n = np.zeros_like(raw) if a0 is None else a0.numpy()
         self._low, self._high = usable_range(a0n, self.bound)
         ac = np.clip(raw, self._low, self._high).astype(raw.dtype, copy=False)

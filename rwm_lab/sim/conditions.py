@@ -47,6 +47,11 @@ CONDITIONS: dict[str, Condition] = {
         {"jacobian_mode": "proportional"},
         "Theorem 1's law on the last error only (no memory)",
     ),
+    "jacobian-gain": Condition(
+        "jacobian",
+        {"jacobian_mode": "gain"},
+        "Gauss-Newton steps of Theorem 1's law kept as per-actuator gains, a_c = k * a0",
+    ),
     "rwm-paper": Condition(
         "rwm", PAPER, "the paper's: 2x512, Adam 3e-4, H=1, no leak, plain gradient"
     ),
