@@ -49,8 +49,9 @@ CONDITIONS: dict[str, Condition] = {
     ),
     "jacobian-gain": Condition(
         "jacobian",
-        {"jacobian_mode": "gain"},
-        "Gauss-Newton steps of Theorem 1's law kept as per-actuator gains, a_c = k * a0",
+        {"jacobian_mode": "gain", "eta": 0.1, "jacobian_leak": 0.001},
+        "Gauss-Newton steps of Theorem 1's law kept as per-actuator gains, a_c = k * a0 "
+        "(eta 0.1, leak 0.001: chosen on the walker's development seeds 100, 101)",
     ),
     "rwm-paper": Condition(
         "rwm", PAPER, "the paper's: 2x512, Adam 3e-4, H=1, no leak, plain gradient"
