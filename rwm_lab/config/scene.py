@@ -116,37 +116,101 @@ class EnvConfig:
 
 @dataclass(frozen=True)
 class AgentConfig:
-    kind: Literal["pd", "tdmpc2", "lqr", "sac"] = "pd"
+    kind: Literal["pd", "tdmpc2", "lqr", "sac", "mppi"] = "pd"
     """Base policy and world model: PD reaching controller with a linear F fitted to its
-    rollouts, a TD-MPC2 checkpoint, an LQR stand controller with a fitted world model, or a
-    SAC policy (`rwm-lab train humanoid-walk`) with a fitted world model."""
+    rollouts, a TD-MPC2 checkpoint, an LQR stand controller with a fitted world model, a SAC
+    policy (`rwm-lab train humanoid-walk`) with a fitted world model, or a sampling MPC planner
+    (MPPI on the nominal humanoid, `mppi_*` below) with a fitted world model."""
     checkpoint: str = ""
     """Checkpoint path (relative to the project) for `tdmpc2`, the world model for `lqr`, or
     the SAC policy for `sac`."""
     world_model: str = ""
-    """`sac` only: the world model fitted to the policy's rollouts (`rwm-lab train world-model`),
-    relative to the project."""
+    """`sac` and `mppi` only: the world model fitted to the humanoid's rollouts (`rwm-lab train
+    world-model`), relative to the project."""
     kp: float = 60.0
     """Point mass PD: stiffness, N/m."""
     kd: float = 14.0
     """Point mass PD: damping, N s/m."""
     fit_steps: int = 6000
     """Point mass: agent steps of unperturbed rollouts (with exploration noise) used to fit F."""
+    mppi_samples: int = 64
+    """MPPI: sampled control sequences per iteration (the current plan is one of them)."""
+    mppi_horizon: int = 10
+    """MPPI: planning horizon, agent steps."""
+    mppi_knots: int = 5
+    """MPPI: spline knots over the horizon; the controls between them are linear, held over
+    each agent step (as the environment holds them)."""
+    mppi_iterations: int = 4
+    """MPPI: sampling iterations per agent step."""
+    mppi_noise: float = 0.3
+    """MPPI: standard deviation of the knots' Gaussian perturbations (action units)."""
+    mppi_temperature: float = 0.3
+    """MPPI: softmin temperature, relative to the samples' median cost less their lowest (robust
+    to the few samples that fall)."""
+    mppi_threads: int = 1
+    """MPPI: threads of the batched rollouts (`mujoco.rollout`)."""
+    mppi_timestep: float = 0.01
+    """MPPI: physics timestep of the planning model, s; it must divide the agent step."""
+    mppi_solver_iterations: int = 4
+    """MPPI: constraint-solver iterations of the planning model (the task's model uses 100)."""
+    mppi_speed: float = 1.0
+    """MPPI: target forward (x) speed of the centre of mass, m/s (the walk task's 1 m/s)."""
+    mppi_head_height: float = 1.4
+    """MPPI: head height below which the cost rises, m (the stand reward's 1.4)."""
+    mppi_w_height: float = 30.0
+    """MPPI cost: weight of the head's height below `mppi_head_height` (per m)."""
+    mppi_w_upright: float = 10.0
+    """MPPI cost: weight of the tilt beyond 18 degrees, 0.95 - (torso's z axis)_z where positive."""
+    mppi_w_speed: float = 3.0
+    """MPPI cost: weight of the centre-of-mass velocity error |(v_x - speed, v_y)| (per m/s,
+    smoothed within 0.1 m/s of zero)."""
+    mppi_w_heading: float = 1.0
+    """MPPI cost: weight of 1 - cos(heading), the torso's x axis in the horizontal plane (+x)."""
+    mppi_w_capture: float = 15.0
+    """MPPI cost: weight of the horizontal distance of the capture point (CoM + v sqrt(z / g))
+    from the centre of the foot capsules (per m, smoothed within 2 cm of zero)."""
+    mppi_w_feet: float = 10.0
+    """MPPI cost: weight of the lateral foot separation short of 0.2 m (per m)."""
+    mppi_w_control: float = 0.01
+    """MPPI cost: weight of the squared controls."""
+    mppi_w_joint_velocity: float = 0.001
+    """MPPI cost: weight of the squared joint velocities (per (rad/s)^2)."""
+    mppi_w_posture: float = 0.3
+    """MPPI cost: weight of the squared joint offsets from the standing pose (per rad^2)."""
 
     def check(self) -> None:
         _positive(self, "kp", 1e5)
         _in_range(self, "kd", 0.0, 1e4)
         _in_range(self, "fit_steps", 200, 1_000_000)
+        _in_range(self, "mppi_samples", 2, 4096)
+        _in_range(self, "mppi_horizon", 1, 200)
+        _in_range(self, "mppi_knots", 2, max(2, self.mppi_horizon))
+        _in_range(self, "mppi_iterations", 1, 50)
+        _positive(self, "mppi_noise", 10.0)
+        _positive(self, "mppi_temperature", 100.0)
+        _in_range(self, "mppi_threads", 1, 64)
+        _positive(self, "mppi_timestep", 0.05)
+        _in_range(self, "mppi_solver_iterations", 1, 1000)
+        _in_range(self, "mppi_speed", 0.0, 10.0)
+        _in_range(self, "mppi_head_height", 0.0, 3.0)
+        for name in MPPI_WEIGHTS:
+            _in_range(self, name, 0.0, 1e6)
         if self.kind == "sac" and not (self.checkpoint and self.world_model):
             raise ValueError(
                 f"kind='sac' needs checkpoint (the policy) and world_model; got checkpoint="
                 f"{self.checkpoint!r}, world_model={self.world_model!r}"
             )
-        if self.world_model and self.kind != "sac":
+        if self.kind == "mppi" and not self.world_model:
+            raise ValueError("kind='mppi' needs world_model (its encoder and F); got ''")
+        if self.world_model and self.kind not in ("sac", "mppi"):
             raise ValueError(
                 f"world_model={self.world_model!r} with kind={self.kind!r}: accepted only with "
-                "kind='sac' (other kinds keep their world model in checkpoint)"
+                "kind='sac' or 'mppi' (other kinds keep their world model in checkpoint)"
             )
+
+
+MPPI_WEIGHTS = tuple(f.name for f in dataclasses.fields(AgentConfig) if f.name[:7] == "mppi_w_")
+"""The MPPI cost's weights (AgentConfig fields)."""
 
 
 @dataclass(frozen=True)
@@ -381,7 +445,7 @@ class Scene:
         return p if p.is_absolute() else PROJECT_DIR / p
 
     def world_model_path(self) -> Path:
-        """The `sac` agent's world model, resolved against the project directory."""
+        """The `sac` or `mppi` agent's world model, resolved against the project directory."""
         p = Path(self.agent.world_model)
         return p if p.is_absolute() else PROJECT_DIR / p
 
@@ -615,7 +679,9 @@ def dmc_tasks() -> tuple[tuple[str, str], ...]:
     return _DMC_TASKS
 
 
-AGENT_ENVS = {"pd": ("pointmass",), "tdmpc2": ("dmc",), "lqr": ("dmc",), "sac": ("dmc",)}
+AGENT_ENVS = {
+    "pd": ("pointmass",), "tdmpc2": ("dmc",), "lqr": ("dmc",), "sac": ("dmc",), "mppi": ("dmc",),
+}  # fmt: skip
 """Which environments each agent kind can drive."""
 
 
@@ -626,7 +692,9 @@ def _check_kinds(env: EnvConfig, agent: AgentConfig) -> None:
         raise ValueError(
             f"agent.kind={agent.kind!r} cannot drive env.kind={env.kind!r}; accepted: {fits}"
         )
-    if agent.kind in ("lqr", "sac") and (env.domain != "humanoid" or env.obs_mode != "state"):
+    if agent.kind in ("lqr", "sac", "mppi") and (
+        env.domain != "humanoid" or env.obs_mode != "state"
+    ):
         raise ValueError(
             f"agent.kind={agent.kind!r} needs env.domain='humanoid' and env.obs_mode='state'; "
             f"got {env.domain!r} and {env.obs_mode!r}"

@@ -1,0 +1,86 @@
+"""humanoid-walk-mppi: the MPPI base policy builds into a Session, is deterministic, walks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from rwm_lab.agents.mppi import MPPIAgent, interpolation
+from rwm_lab.config.scene import SceneError, load_scene
+from rwm_lab.envs.standing import FALL_HEAD_HEIGHT
+from rwm_lab.sim.preflight import SessionBuildError, build_session
+
+FAST = ["agent.mppi_samples=16", "agent.mppi_iterations=1", "perturbation.mode=off"]
+"""A cheap planner for the mechanics (not enough to walk)."""
+
+
+def _session(overrides=FAST, seed: int = 0):
+    scene = load_scene("humanoid-walk-mppi", overrides)
+    return build_session(scene, controller="none", perturbation=None, seed=seed)
+
+
+def test_scene_builds_and_acts_within_the_bound() -> None:
+    session = _session()
+    assert isinstance(session.agent, MPPIAgent)
+    assert session.env.control_dt == pytest.approx(0.05)  # 2 control steps of 25 ms
+    assert session.agent.planner.substeps == 5  # the planner's 10 ms steps per agent step
+    for _ in range(3):
+        record = session.step()
+        assert record.a0.shape == (session.env.action_dim,)
+        assert np.isfinite(record.a0).all()
+        assert np.abs(record.a0).max() <= session.env.action_bound
+        assert np.isfinite(record.zhat).all() and record.zhat.shape == record.z.shape
+    z = session.agent.encode(torch.from_numpy(session.obs))
+    assert session.agent.next(z, torch.zeros(session.env.action_dim)).shape == z.shape
+
+
+def test_planner_is_deterministic_for_a_seed() -> None:
+    def actions(seed: int) -> np.ndarray:
+        session = _session(seed=seed)
+        return np.stack([session.step().a0 for _ in range(3)])
+
+    first = actions(0)
+    np.testing.assert_array_equal(first, actions(0))
+    assert not np.array_equal(first, actions(1))
+
+
+def test_warm_start_restarts_on_a_new_episode(monkeypatch) -> None:
+    session = _session()
+    planner, restarts = session.agent.planner, []
+    monkeypatch.setattr(planner, "reset", lambda: restarts.append(1))
+    for _ in range(2):
+        session.step()
+    assert restarts == []  # a plan carried over from step to step
+    jumped = session.obs.copy()
+    jumped[0] += 1.0  # the root 1 m away: a new episode
+    planner.act(jumped)
+    assert restarts == [1]
+
+
+def test_spline_interpolates_and_holds() -> None:
+    B = interpolation(np.array([0.0, 0.5, 1.0, 3.0]), np.array([0.0, 1.0, 2.0]))
+    np.testing.assert_allclose(B, [[1, 0, 0], [0.5, 0.5, 0], [0, 1, 0], [0, 0, 1]])
+
+
+def test_settings_are_validated() -> None:
+    with pytest.raises(SceneError, match="mppi_knots"):
+        load_scene("humanoid-walk-mppi", ["agent.mppi_knots=11"])
+    with pytest.raises(SceneError, match="kind=.mppi. needs world_model"):
+        load_scene("humanoid-walk-mppi", ["agent.world_model="])
+    with pytest.raises(SessionBuildError, match="mppi_timestep"):
+        _session(["agent.mppi_timestep=0.03"])
+
+
+def test_walks_forward_upright() -> None:
+    """40 agent steps (2 s) of the shipped planner: the head stays above the fall
+    height and the centre of mass moves forward on average."""
+    session = _session(["perturbation.mode=off"])
+    heads, speeds = [], []
+    for _ in range(40):
+        record = session.step()
+        assert not record.done
+        heads.append(record.task["head_height"])
+        speeds.append(record.task["forward_speed"])
+    assert min(heads) > FALL_HEAD_HEIGHT
+    assert np.mean(speeds) > 0.0
