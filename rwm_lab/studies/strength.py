@@ -3,7 +3,8 @@
 `python -m rwm_lab.studies.strength --out-dir DIR` runs (or reuses) one `rwm-lab sweep
 walker-step` over `STRENGTHS`, a line from the paper's harmless 1 + U[-0.5, 0.5] to a damaging
 1 + U[-0.9, -0.6] (each actuator's gain redrawn per ON period), for No Adaptation, RWM (the
-scene's controller), Theorem 1's law (`jacobian`) and the paper's setting (`rwm-paper`), and
+scene's controller), Theorem 1's law (`jacobian`), the same law kept as per-actuator gains
+(`jacobian-gain`) and the paper's setting (`rwm-paper`), and
 draws per strength, with seeds as the unit of every 95% interval:
 
 - the mean reward per agent step while the perturbation is ON (and No Adaptation's OFF reward,
@@ -30,7 +31,7 @@ from rwm_lab.studies.sweep import as_trace, load_result, run_sweep, seed_bootstr
 STRENGTHS = ("-0.5:0.5", "-0.6:-0.2", "-0.75:-0.35", "-0.9:-0.6")
 """(gain_low:gain_high) of p in 1 + p, harmless to damaging."""
 GRID = "perturbation.gain_low+perturbation.gain_high=" + ",".join(STRENGTHS)
-CONTROLLERS = ("none", "rwm", "jacobian", "rwm-paper")
+CONTROLLERS = ("none", "rwm", "jacobian", "jacobian-gain", "rwm-paper")
 EVALUATION_SEEDS = "200-204"
 """Evaluation seeds of walker-step (scenes/walker-step.toml): never used to choose a setting."""
 
@@ -41,6 +42,29 @@ def mean_gain(point: dict[str, str]) -> float:
     )
 
 
+def merge(summaries: list[tuple[dict, Path]]) -> dict:
+    """One summary from sweeps over the same grid (e.g. a condition added later): each point's
+    conditions from every sweep, the first sweep's where two have the same one, each trace
+    key with the folder it lies in."""
+    first = summaries[0][0]
+    merged = {**first, "points": [], "controllers": list(first["controllers"])}
+    for pt in first["points"]:
+        point = {**pt, "traces": {}, "conditions": {}, "folders": {}}
+        for summary, traces_dir in summaries:
+            other = next((q for q in summary["points"] if q["grid"] == pt["grid"]), None)
+            if other is None:
+                continue
+            for cond, by_seed in other["traces"].items():
+                if cond not in point["traces"]:
+                    point["traces"][cond] = by_seed
+                    point["conditions"][cond] = other["conditions"].get(cond, {})
+                    point["folders"][cond] = str(traces_dir)
+                    if cond not in merged["controllers"]:
+                        merged["controllers"].append(cond)
+        merged["points"].append(point)
+    return merged
+
+
 def curve(summary: dict, traces_dir: Path) -> list[dict]:
     """Per grid point: the mean gain and, per condition, the ON reward per step (seed means
     and their interval), No Adaptation's OFF reward, and the normalised numbers."""
@@ -48,9 +72,10 @@ def curve(summary: dict, traces_dir: Path) -> list[dict]:
     for pt in summary["points"]:
         row = {"grid": pt["grid"], "mean_gain": mean_gain(pt["grid"]), "conditions": {}}
         for cond, by_seed in pt["traces"].items():
+            folder = Path(pt.get("folders", {}).get(cond, traces_dir))
             on_means, off_means = [], []
             for key in by_seed.values():
-                result = load_result(traces_dir / f"{key}.npz")
+                result = load_result(folder / f"{key}.npz")
                 if result is None:
                     continue
                 t = as_trace(result)
@@ -80,11 +105,18 @@ def plot(rows: list[dict], controllers: list[str], seeds: list[int], path: Path)
 
     x = np.array([r["mean_gain"] for r in rows])
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
-    colors = {"none": "#555555", "rwm": "#1f77b4", "jacobian": "#2ca02c", "rwm-paper": "#d62728"}
+    colors = {
+        "none": "#555555",
+        "rwm": "#1f77b4",
+        "jacobian": "#2ca02c",
+        "jacobian-gain": "#9467bd",
+        "rwm-paper": "#d62728",
+    }
     labels = {
         "none": "No Adaptation",
         "rwm": "RWM (the scene's controller)",
         "jacobian": "Theorem 1's law (jacobian)",
+        "jacobian-gain": "Theorem 1's law as per-actuator gains",
         "rwm-paper": "RWM, the paper's setting",
     }
     panels = (
@@ -152,6 +184,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--figure", type=Path, default=None, help="default: OUT_DIR/walker-strength.png")
     p.add_argument(
+        "--also",
+        type=Path,
+        action="append",
+        default=[],
+        help="another sweep's OUT_DIR over the same grid: its conditions join the figure",
+    )
+    p.add_argument(
         "--from-sweep",
         action="store_true",
         help="only draw, from the sweep already in OUT_DIR (e.g. one run with --address)",
@@ -172,7 +211,10 @@ def main(argv: list[str] | None = None) -> int:
             args.out_dir,
             workers=args.workers,
         )
-    summary = json.loads((args.out_dir / "walker-step-sweep.json").read_text())
+    dirs = [args.out_dir, *args.also]
+    summary = merge(
+        [(json.loads((d / "walker-step-sweep.json").read_text()), d / "traces") for d in dirs]
+    )
     seeds = summary["seeds"]
     rows = curve(summary, args.out_dir / "traces")
     figure = args.figure or args.out_dir / "walker-strength.png"
