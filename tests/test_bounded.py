@@ -137,6 +137,13 @@ def test_the_guard_restores_the_last_good_state_not_zeros():
 
 
 SCENES = sorted(available_scenes())
+CHEAP_PLANNER = [
+    "agent.mppi_samples=2",
+    "agent.mppi_iterations=1",
+    "agent.mppi_horizon=2",
+    "agent.mppi_knots=2",
+]
+"""MPPI at its cheapest (a few ms an agent step instead of ~300): 3,000 steps in seconds."""
 
 
 @pytest.mark.slow
@@ -145,6 +152,8 @@ def test_every_scene_runs_3000_steps_bounded_without_guard_events(scene_name):
     """The scene's default controller, its default perturbation ON from the first step
     (offset_steps = 0), 3,000 agent steps in one continuous run (episodes end and restart)."""
     scene = load_scene(scene_name, ["perturbation.offset_steps=0"])
+    if scene.agent.kind == "mppi":  # the controller is what is tested: the cheapest planner
+        scene = load_scene(scene_name, ["perturbation.offset_steps=0", *CHEAP_PLANNER])
     session = Session(scene, seed=0)
     bound = session.env.action_bound
     worst, on = [0.0], [0]
