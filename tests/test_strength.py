@@ -60,3 +60,18 @@ def test_the_curve_reads_the_on_reward_and_the_normalised_numbers(tmp_path):
     strength.plot(rows, ["none", "rwm"], [0, 1], png)
     assert png.stat().st_size > 10_000
     assert as_trace(_trace(1.0, 2.0)).reward.size == 500
+
+
+def test_on_off_reads_an_experiments_traces(tmp_path):
+    from rwm_lab.studies import onoff
+
+    for seed, on_reward in ((0, 1.0), (1, 1.5)):
+        np.savez(
+            tmp_path / f"walker-step-seed{seed}-none.npz", digest="x", **_trace(on_reward, 2.0)
+        )
+    (tmp_path / "walker-step-protocol.json").write_text("{}")  # other files are ignored
+    table = onoff.read_folder(tmp_path)
+    assert list(table) == ["none"] and sorted(table["none"]) == [0, 1]
+    r = onoff.on_off(table["none"])
+    assert r["seeds"] == 2 and abs(r["on"][0] - 1.25) < 1e-12 and r["off"][0] == 2.0
+    assert r["on"][1] == 1.0 and r["on"][2] == 1.5  # a resample is one seed or both
