@@ -109,6 +109,7 @@ def test_smoke_settings_yield_to_steps() -> None:
     [
         ("walker", walker, ("train_config", "model_config")),
         ("walker-nocost", walker, ("train_config", "model_config")),
+        ("walker-dr", walker, ("train_config", "model_config")),
         ("humanoid-walk", humanoid_walk, ("train_config", "sac_config")),
     ],
 )
@@ -117,7 +118,13 @@ def test_shipped_commands_rebuild_their_configs(name, trainer, configs) -> None:
     args = trainer.parser().parse_args(shlex.split(manifest["command"])[3:])
     built = trainer.COMMAND.settings(args)
     for cfg, key in zip(built, configs, strict=True):
-        assert dataclasses.asdict(cfg) == manifest[key], key
+        fields = dataclasses.asdict(cfg)
+        # a field added after the run was made must hold its default: what the run did then
+        added = {f.name for f in dataclasses.fields(cfg)} - set(manifest[key])
+        for f in dataclasses.fields(cfg):
+            if f.name in added:
+                assert fields.pop(f.name) == f.default, (key, f.name)
+        assert fields == manifest[key], key
 
 
 @pytest.mark.parametrize("name", ["humanoid-stand-wm", "humanoid-walk-wm"])
