@@ -13,6 +13,7 @@ dynamics are a fitted humanoid world model's (`lqr.lqr_world_model_agent`).
 
 from __future__ import annotations
 
+import logging
 import weakref
 
 import mujoco
@@ -25,6 +26,17 @@ from rwm_lab.agents.base import FrozenAgent
 from rwm_lab.agents.lqr import LQRAgent, lqr_world_model_agent
 from rwm_lab.config.scene import MPPI_WEIGHTS, AgentConfig
 from rwm_lab.envs.standing import FOOT_GEOMS
+
+
+class _UnstableRollouts(logging.Filter):
+    """Drops MuJoCo's "simulation is unstable" warnings (logged through absl) while the planner
+    rolls out its samples: a diverged sample gets an infinite cost and is never chosen."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "simulation is unstable" not in record.getMessage()
+
+
+_UNSTABLE = _UnstableRollouts()
 
 _S, _O = mujoco.mjtSensor, mujoco.mjtObj
 SENSORS = {
@@ -162,10 +174,15 @@ class MPPIPlanner:
     def cost(self, knots: np.ndarray) -> np.ndarray:
         """(S, K, nu) knots -> (S,) mean running cost of their rollouts from the set state."""
         ctrl = self.controls(knots)
-        self.pool.rollout(
-            self.model, self.datas, self._initial, ctrl,
-            state=self._state, sensordata=self._sensors,
-        )  # fmt: skip
+        absl = logging.getLogger("absl")
+        absl.addFilter(_UNSTABLE)  # a sample that diverges is dropped below, not a warning
+        try:
+            self.pool.rollout(
+                self.model, self.datas, self._initial, ctrl,
+                state=self._state, sensordata=self._sensors,
+            )  # fmt: skip
+        finally:
+            absl.removeFilter(_UNSTABLE)
         cost = self.running_cost(self._sensors, self._state, ctrl).mean(axis=1)
         # MuJoCo resets a diverged rollout's data, so its clock falls behind: never pick it
         dt = self.model.opt.timestep
