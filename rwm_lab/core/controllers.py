@@ -403,8 +403,6 @@ GAIN_FLOOR = 0.1
 """`gain` mode: |a0| below this explains little of a step (normalised least squares)."""
 GAIN_LIMIT = 9.0
 """`gain` mode: |k| at most this (a gain of 0.1 needs k = 9)."""
-BOUND_FOR_GAIN = 2.0
-"""`gain` mode: a0 as executed (clipped to the action bound) is what a gain multiplies."""
 
 
 class JacobianController:
@@ -443,10 +441,13 @@ class JacobianController:
         self.ac = torch.zeros(action_dim)
         self.k = torch.zeros(action_dim)
         """`gain` mode: a_c = k * a0."""
+        self._a0: torch.Tensor | None = None
 
     def act(self, z: torch.Tensor, a0: torch.Tensor | None = None) -> torch.Tensor:
+        """`a0`: the base action as executed (`BoundedController` clips it to the bound)."""
         if self.mode == "gain":
-            return self.k * (a0 if a0 is not None else torch.zeros_like(self.k))
+            self._a0 = a0 if a0 is not None else torch.zeros_like(self.k)
+            return self.k * self._a0
         return self.ac
 
     def _update_gain(self, tr: Transition) -> None:
@@ -454,7 +455,7 @@ class JacobianController:
         gain does not grow where its correction is already at the usable range's end)."""
         J = tr.jacobian.numpy()
         step = -self.eta_frac * gauss_newton(J, J.T @ tr.error.numpy(), self.damping)
-        a0 = np.clip(tr.a0.numpy(), -BOUND_FOR_GAIN, BOUND_FOR_GAIN)
+        a0 = (self._a0 if self._a0 is not None else tr.a0).numpy()  # what the gain multiplied
         dk = step * a0 / (a0 * a0 + GAIN_FLOOR**2)
         k = self.k.numpy()
         if tr.low is not None:
@@ -554,20 +555,18 @@ class BoundedController:
 
     def act(self, z: torch.Tensor, a0: torch.Tensor | None = None) -> torch.Tensor:
         self.event = None
+        args = (z,)
         if getattr(self.inner, "acts_on_a0", False):  # a correction proportional to a0
-            a0c = None if a0 is None else a0.clamp(-self.bound, self.bound)
-            inner_act = lambda: self.inner.act(z, a0c)
-        else:
-            inner_act = lambda: self.inner.act(z)
-        raw = inner_act().numpy()
+            args = (z, None if a0 is None else a0.clamp(-self.bound, self.bound))
+        raw = self.inner.act(*args).numpy()
         if not self._healthy(raw):
             what = "non-finite" if not np.isfinite(raw).all() else "runaway"
             self.restore(f"{what} correction a_c (max |a_c| {np.abs(raw).max():.3g})")
-            raw = inner_act().numpy()
+            raw = self.inner.act(*args).numpy()
             if not self._healthy(raw):  # the saved state fails too: back to the initial one
                 self.inner.reset()
                 self._good = self._candidate = self.inner.state()
-                raw = inner_act().numpy()
+                raw = self.inner.act(*args).numpy()
         a0n = np.zeros_like(raw) if a0 is None else a0.numpy()
         self._low, self._high = usable_range(a0n, self.bound)
         ac = np.clip(raw, self._low, self._high).astype(raw.dtype, copy=False)

@@ -172,16 +172,44 @@ def plot(rows: list[dict], controllers: list[str], seeds: list[int], path: Path)
     plt.close(fig)
 
 
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value}: accepted: an integer >= 1")
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
     from rwm_lab.config.process import configure_process
+    from rwm_lab.sim.conditions import parse_condition
     from rwm_lab.studies.sweep import parse_seeds
 
     p = argparse.ArgumentParser(prog="python -m rwm_lab.studies.strength", description=__doc__)
-    p.add_argument("--out-dir", type=Path, default=Path("recordings/strength"))
-    p.add_argument("--seeds", default=EVALUATION_SEEDS)
-    p.add_argument("--controllers", default=",".join(CONTROLLERS))
-    p.add_argument("--steps", type=int, default=None, help="agent steps per run (the scene's)")
-    p.add_argument("--workers", type=int, default=None)
+    p.add_argument(
+        "--out-dir",
+        type=Path,
+        default=Path("recordings/strength"),
+        help="the sweep's traces, summary and the figure (default: recordings/strength)",
+    )
+    p.add_argument(
+        "--seeds",
+        default=EVALUATION_SEEDS,
+        help=f"seeds, a list with ranges (default: the evaluation seeds {EVALUATION_SEEDS})",
+    )
+    p.add_argument(
+        "--controllers",
+        default=",".join(CONTROLLERS),
+        help=f"comma-separated conditions (default: {','.join(CONTROLLERS)})",
+    )
+    p.add_argument(
+        "--steps", type=_positive, default=None, help="agent steps per run (default: the scene's)"
+    )
+    p.add_argument(
+        "--workers",
+        type=_positive,
+        default=None,
+        help="local Ray workers (default: one per core)",
+    )
     p.add_argument("--figure", type=Path, default=None, help="default: OUT_DIR/walker-strength.png")
     p.add_argument(
         "--also",
@@ -197,8 +225,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = p.parse_args(argv)
     configure_process()
-    seeds = parse_seeds(args.seeds)
+    try:
+        seeds = parse_seeds(args.seeds)
+    except ValueError as exc:
+        p.error(str(exc))
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    try:
+        for c in controllers:
+            parse_condition(c)
+    except ValueError as exc:
+        p.error(f"--controllers: {exc}")
     code = 0
     if not args.from_sweep:
         code = run_sweep(

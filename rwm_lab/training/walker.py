@@ -69,10 +69,10 @@ class TrainConfig:
     """The upper end of the randomised gains' p (see `gain_low`)."""
 
     def __post_init__(self):
-        if not -1.0 < self.gain_low <= self.gain_high:
+        if not -1.0 < self.gain_low <= self.gain_high <= 1.0:
             raise ValueError(
                 f"gain_low {self.gain_low}, gain_high {self.gain_high}: accepted "
-                "-1 < gain_low <= gain_high"
+                "-1 < gain_low <= gain_high <= 1 (gains 1 + p between 0 and 2)"
             )
 
 
