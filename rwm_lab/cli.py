@@ -167,9 +167,10 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--controller",
-        choices=("none", "rwm", "jacobian"),
+        choices=("none", "rwm", "jacobian", "identify", "oracle"),
         default=None,
-        help="adaptive controller (default: the scene's)",
+        help="adaptive controller (default: the scene's; oracle: told the perturbation, the "
+        "ceiling of any correction within the action bound)",
     )
     p.add_argument(
         "--perturbation",
@@ -413,6 +414,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="pointmass-aftereffect,walker-untrained,walker-step,humanoid-stand,humanoid-walk",
         help="comma-separated scenes (walker-untrained: the walker wrapper with an "
         "untrained network of the walker's sizes)",
+    )
+    p.add_argument(
+        "--breakdown",
+        action="store_true",
+        help="instead: microseconds per agent step in each stage of the loop (environment, "
+        "encoder, policy, F, controller, record, the rest), none and rwm, beside the bare loop",
     )
     p.add_argument(
         "--update-times",
@@ -782,10 +789,13 @@ def _bench(args) -> int:
     from rwm_lab.config.process import configure_process
 
     configure_process()
-    from rwm_lab.studies.bench import run_bench, update_times
+    from rwm_lab.studies.bench import run_bench, run_breakdown, update_times
 
     if args.update_times:
         update_times(args.repeats)
+        return 0
+    if args.breakdown:
+        run_breakdown([s.strip() for s in args.scenes.split(",")], args.steps, args.repeats)
         return 0
     run_bench([s.strip() for s in args.scenes.split(",")], args.steps, args.repeats)
     return 0

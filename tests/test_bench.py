@@ -42,3 +42,19 @@ def test_the_bare_loop_replays_the_labs_actions_through_the_same_physics():
         assert np.allclose(bare.env.physics.data.actuator_force, expected)
         assert np.allclose(lab.physics.data.actuator_force, expected)
     assert bare.steps_per_second(10) > 0
+
+
+def test_the_breakdown_times_every_stage_and_leaves_the_session_as_it_was():
+    from rwm_lab.config.scene import load_scene
+    from rwm_lab.sim.conditions import condition_session
+    from rwm_lab.studies.bench import STAGES, breakdown
+
+    session = condition_session(load_scene("pointmass-aftereffect"), "rwm", 0)
+    parts = breakdown(session, 40)
+    assert set(parts) == {*STAGES, "the loop's own", "total"}
+    staged = sum(parts[s] for s in STAGES)
+    assert abs(staged + parts["the loop's own"] - parts["total"]) < 1e-6 * parts["total"]
+    for stage in ("environment step", "encoder e(s')", "controller update"):
+        assert parts[stage] > 0.0, stage
+    assert "step" not in vars(session.env) and "_record" not in vars(session)  # timers gone
+    assert session.step_count == 90

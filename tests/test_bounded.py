@@ -8,6 +8,7 @@ import torch
 from rwm_lab.config.scene import available_scenes, load_scene
 from rwm_lab.core.controllers import (
     BoundedController,
+    IdentifyController,
     JacobianController,
     RWMController,
     Transition,
@@ -73,7 +74,9 @@ def saturating_plant(steps, controller, gain=0.2, off_after=None):
         g_now = 1.0 if off_after is not None and t >= off_after else gain
         a0 = torch.full((2,), 0.6)
         ac = controller.act(z, a0)
-        raws.append(controller.inner.act(z).numpy().copy())
+        on_a0 = getattr(controller.inner, "acts_on_a0", False)  # the raw output, as acted on
+        raw = controller.inner.act(*((z, torch.clamp(a0, -BOUND, BOUND)) if on_a0 else (z,)))
+        raws.append(raw.numpy().copy())
         acs.append(ac.numpy().copy())
         executed = torch.clamp(torch.clamp(a0, -BOUND, BOUND) + ac, -BOUND, BOUND)
         z_next = A @ z + g_now * executed
@@ -98,6 +101,7 @@ def _controllers():
     )
     yield "jacobian", JacobianController(2, eta=0.5, leak=0.0)
     yield "jacobian-gn", JacobianController(2, eta=0.5, mode="gauss-newton", leak=0.0)
+    yield "identify", IdentifyController(2, BOUND)
 
 
 @pytest.mark.parametrize("name", [n for n, _ in _controllers()])

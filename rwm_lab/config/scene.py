@@ -215,9 +215,11 @@ MPPI_WEIGHTS = tuple(f.name for f in dataclasses.fields(AgentConfig) if f.name[:
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    name: Literal["none", "rwm", "jacobian"] = "rwm"
-    """Adaptive controller: none (No Adaptation), rwm (the paper's pi_c) or jacobian
-    (Theorem 1's law a_c = -eta (dF/da)^T e)."""
+    name: Literal["none", "rwm", "jacobian", "identify", "oracle"] = "rwm"
+    """Adaptive controller: none (No Adaptation), rwm (the paper's pi_c), jacobian
+    (Theorem 1's law a_c = -eta (dF/da)^T e), identify (F's Jacobian identifies a gain per
+    actuator by recursive least squares; a_c cancels it) or oracle (told the perturbation: the
+    ceiling of any correction within the action bound)."""
     hidden: tuple[int, ...] = (512, 512)
     """RWM: hidden layer widths of pi_c (the paper: 2 x 512, ReLU)."""
     lr: float = 3e-4
@@ -249,6 +251,15 @@ class ControllerConfig:
     or those steps kept as one gain per actuator, a_c = k * a0 (`gain`)."""
     jacobian_leak: float = 0.01
     """Jacobian (integral): fraction of a_c forgotten per step, keeps it bounded."""
+    identify_forgetting: float = 0.98
+    """Identify: the least squares' forgetting factor per agent step (memory ~1 / (1 - f)
+    steps: the gains are re-identified that fast when they change)."""
+    identify_ridge: float = 0.01
+    """Identify: ridge towards gain 1, relative to the mean diagonal of the accumulated normal
+    matrix (an actuator the body barely used keeps a gain near 1)."""
+    identify_gain_floor: float = 0.15
+    """Identify: the lowest gain identified (the correction a0 (1 / g - 1) is then at most
+    ~5.7 a0 before the usable range caps it)."""
     windup_gain: float = 0.0
     """RWM: optional back-calculation on top of the anti-windup (which always stops a saturated
     component integrating outwards): a raw output beyond the usable correction is pulled back
@@ -280,6 +291,9 @@ class ControllerConfig:
         _in_range(self, "update_every", 1, 100_000)
         _in_range(self, "eta", 1e-6, 0.999)
         _in_range(self, "jacobian_leak", 0.0, 1.0)
+        _in_range(self, "identify_forgetting", 0.5, 1.0)
+        _in_range(self, "identify_ridge", 1e-6, 100.0)
+        _in_range(self, "identify_gain_floor", 0.01, 1.0)
         _at_least(self, "windup_gain", 0.0)
         _at_least(self, "guard", 1.0)
         _at_least(self, "max_step", 0.0)

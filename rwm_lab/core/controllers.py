@@ -505,6 +505,134 @@ class JacobianController:
         self.ac, self.k = state[:n].clone(), state[n:].clone()
 
 
+class IdentifyController:
+    """Indirect adaptation: the world model identifies the weakness, the correction cancels it.
+
+    Under per-actuator gains G the body receives `G a` for the executed action `a = clip(a0) +
+    a_c`, so to first order `z' - F(z, a0) = J (G a - clip(a0))` with `J = dF/da`. Each step adds
+    that equation, `(J diag(a)) G = e + J clip(a0)`, to a least squares over the steps so far,
+    forgetting older ones by `forgetting` per step and pulled towards G = 1 by `ridge`; the
+    identified gains (at least `gain_floor`) give `a_c = clip(a0) (1 / G - 1)`, which the usable
+    range then caps. Nothing integrates the error, so nothing winds up; the identified gains are
+    the adapted state and carry across episodes."""
+
+    name = "identify"
+    needs_grad = False
+    needs_jacobian = True
+    acts_on_a0 = True
+
+    def __init__(
+        self,
+        action_dim: int,
+        bound: float,
+        forgetting: float = 0.98,
+        ridge: float = 0.01,
+        gain_floor: float = 0.15,
+    ):
+        self.n, self.bound = action_dim, float(bound)
+        self.forgetting, self.ridge, self.gain_floor = forgetting, ridge, gain_floor
+        self.reset()
+
+    @property
+    def gains(self) -> np.ndarray:
+        """The identified gains, (A,)."""
+        return self._g.copy()
+
+    def act(self, z: torch.Tensor, a0: torch.Tensor | None = None) -> torch.Tensor:
+        a0c = np.zeros(self.n) if a0 is None else a0.numpy().astype(np.float64)
+        executed = np.clip(a0c / self._g, -self.bound, self.bound)  # within the usable range
+        self._acted = (a0c, executed)
+        return torch.from_numpy((executed - a0c).astype(np.float32))
+
+    def update(self, tr: Transition) -> None:
+        if self._acted is None:
+            return
+        a0c, a = self._acted
+        self._acted = None
+        J = tr.jacobian.numpy().astype(np.float64)
+        M = J * a[None, :]
+        y = tr.error.numpy().astype(np.float64) + J @ a0c
+        f = self.forgetting
+        self._A = f * self._A + M.T @ M
+        self._b = f * self._b + M.T @ y
+        d = self.ridge * float(np.trace(self._A)) / self.n + 1e-12
+        g = np.linalg.solve(self._A + d * np.eye(self.n), self._b + d)
+        if np.all(np.isfinite(g)):
+            self._g = np.clip(g, self.gain_floor, 1.0 / self.gain_floor)
+
+    def reset(self) -> None:
+        self._A = np.zeros((self.n, self.n))
+        self._b = np.zeros(self.n)
+        self._g = np.ones(self.n)
+        self._acted: tuple[np.ndarray, np.ndarray] | None = None
+
+    def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self._A.copy(), self._b.copy(), self._g.copy()
+
+    def load_state(self, state) -> None:
+        A, b, g = state
+        self._A, self._b, self._g = A.copy(), b.copy(), g.copy()
+        self._acted = None
+
+
+def undo_perturbation(action: np.ndarray, state) -> np.ndarray:
+    """The executed action whose perturbed effect `apply_perturbation(., state)` is `action`:
+    the gains divided out, the rotation and the swap undone (a curl field is not undone: it
+    acts on the velocity, not the command). (A,) -> (A,) float64."""
+    u = np.asarray(action, dtype=np.float64)
+    g = state.gains
+    u = np.divide(u, g, out=np.sign(u) * np.inf, where=g > 1e-9)  # a dead actuator: all in
+    if state.angle_deg != 0.0:
+        th = -np.deg2rad(state.angle_deg)
+        c, s = np.cos(th), np.sin(th)
+        u = u.copy()
+        u[:2] = (c * u[0] - s * u[1], s * u[0] + c * u[1])
+    if state.permutation is not None:
+        a = np.empty_like(u)
+        a[state.permutation] = u
+        u = a
+    return u
+
+
+class OracleController:
+    """The ceiling: a controller told the perturbation in force (no world model, nothing
+    learned). a_c = undo(clip(a0)) - clip(a0), so that the perturbed body receives exactly the
+    base action; `BoundedController` then keeps it within the usable range, which is the best
+    any correction of the executed action can do within the action bound. A weakness too deep
+    for the bound (gain 0.2 needs 5x the command) stays uncorrected, as it would for every
+    adaptive controller."""
+
+    name = "oracle"
+    needs_grad = False
+    needs_jacobian = False
+    acts_on_a0 = True
+
+    def __init__(self, action_dim: int, bound: float, perturbation_now: Callable[[], object]):
+        self.bound = float(bound)
+        self._now = perturbation_now
+        """The `PerturbationState` of the step being acted on (the session's)."""
+        self._zero = torch.zeros(action_dim)
+
+    def act(self, z: torch.Tensor, a0: torch.Tensor | None = None) -> torch.Tensor:
+        if a0 is None:
+            return self._zero
+        a = a0.numpy().astype(np.float64)  # already clipped to the bound by BoundedController
+        executed = np.clip(undo_perturbation(a, self._now()), -self.bound, self.bound)
+        return torch.from_numpy((executed - a).astype(np.float32))
+
+    def update(self, tr: Transition) -> None:
+        pass
+
+    def reset(self) -> None:
+        pass
+
+    def state(self) -> None:
+        return None
+
+    def load_state(self, state) -> None:
+        pass
+
+
 class BoundedController:
     """Any controller, bounded by construction: the one form in which the session uses them.
 
@@ -532,6 +660,8 @@ class BoundedController:
         self._good = self._candidate = inner.state()
         self._clean = 0
         self._low = self._high = None
+        self._zero = inner.act(None) if isinstance(inner, NoController) else None
+        """No Adaptation's a_c (a constant zero: nothing to bound, nothing to guard)."""
 
     def __getattr__(self, name: str):  # the inner controller's own attributes (net, set_lr, ...)
         if name == "inner":
@@ -555,6 +685,8 @@ class BoundedController:
 
     def act(self, z: torch.Tensor, a0: torch.Tensor | None = None) -> torch.Tensor:
         self.event = None
+        if self._zero is not None:  # No Adaptation: a_c = 0 lies in every usable range
+            return self._zero
         args = (z,)
         if getattr(self.inner, "acts_on_a0", False):  # a correction proportional to a0
             args = (z, None if a0 is None else a0.clamp(-self.bound, self.bound))

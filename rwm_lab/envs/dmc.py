@@ -23,8 +23,8 @@ from rwm_lab.envs import SimulationDiverged, check_finite
 
 def flatten_observation(obs: dict) -> np.ndarray:
     """dm_control's OrderedDict of arrays -> one float32 vector."""
-    return np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in obs.values()]).astype(
-        np.float32
+    return np.concatenate(
+        [np.ravel(v) for v in obs.values()], dtype=np.float32, casting="same_kind"
     )
 
 
@@ -67,6 +67,12 @@ class DMCEnv:
         self.control_dt = float(self._env.control_timestep()) * action_repeat
         phys = self._env.physics
         self.actuator_names = tuple(phys.model.id2name(i, "actuator") for i in range(phys.model.nu))
+        # The body whose height `head_height` reads (the task's own accessor names it), by index:
+        # dm_control's named indexing costs microseconds a call, the same read by index does not.
+        body = "head" if hasattr(phys, "head_height") else "torso"
+        self._height_body = (
+            phys.model.name2id(body, "body") if hasattr(phys, f"{body}_height") else -1
+        )
         self.episode_steps = round(self._env._step_limit) // action_repeat  # agent steps
 
     def _widen_ctrlrange(self) -> None:
@@ -155,9 +161,9 @@ class DMCEnv:
     def head_height(self) -> float:
         """Height of the head (humanoid) or torso (walker), metres."""
         phys = self._env.physics
-        if hasattr(phys, "head_height"):
-            return float(phys.head_height())
-        return float(phys.torso_height())
+        if self._height_body >= 0:  # = phys.head_height() / phys.torso_height(), bit for bit
+            return float(phys.data.xpos[self._height_body, 2])
+        return float(phys.torso_height())  # no such body: the task's accessor says what is wrong
 
     def forward_speed(self) -> float:
         """x velocity of the body's centre of mass (the subtree of its root body), m/s."""

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-CONTROLLERS = ("none", "rwm", "jacobian")
+CONTROLLERS = ("none", "rwm", "jacobian", "identify", "oracle")
 PERTURBATION_MODES = ("off", "step", "drift", "rotation", "curl")
 
 

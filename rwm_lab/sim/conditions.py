@@ -42,6 +42,16 @@ CONDITIONS: dict[str, Condition] = {
     "none": Condition("none", help="No Adaptation: a_c = 0"),
     "rwm": Condition("rwm", help="RWM with the scene's controller settings"),
     "jacobian": Condition("jacobian", help="Theorem 1's law, a_c = -eta (dF/da)^T e"),
+    "identify": Condition(
+        "identify",
+        help="F's Jacobian identifies a gain per actuator (recursive least squares); a_c = "
+        "clip(a0) (1 / gain - 1) cancels it within the usable range",
+    ),
+    "oracle": Condition(
+        "oracle",
+        help="told the perturbation in force: a_c undoes it within the usable range (the "
+        "ceiling of any correction within the action bound; no world model, nothing learned)",
+    ),
     "jacobian-prop": Condition(
         "jacobian",
         {"jacobian_mode": "proportional"},

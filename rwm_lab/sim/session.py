@@ -29,8 +29,10 @@ from rwm_lab.config.scene import ControllerConfig, Scene
 from rwm_lab.core.controllers import (
     BoundedController,
     Controller,
+    IdentifyController,
     JacobianController,
     NoController,
+    OracleController,
     RWMController,
     Transition,
 )
@@ -87,15 +89,31 @@ class StepRecord:
 
 
 def build_controller(
-    name: str, cfg: ControllerConfig, agent, seed: int, bound: float
+    name: str, cfg: ControllerConfig, agent, seed: int, bound: float, perturbation_now=None
 ) -> BoundedController:
-    """The named controller, bounded by construction for the action bound `bound`."""
-    return BoundedController(_inner_controller(name, cfg, agent, seed), bound, cfg.guard)
+    """The named controller, bounded by construction for the action bound `bound`
+    (`perturbation_now`: the oracle's view of the perturbation in force)."""
+    inner = _inner_controller(name, cfg, agent, seed, bound, perturbation_now)
+    return BoundedController(inner, bound, cfg.guard)
 
 
-def _inner_controller(name: str, cfg: ControllerConfig, agent, seed: int) -> Controller:
+def _inner_controller(
+    name: str, cfg: ControllerConfig, agent, seed: int, bound: float, perturbation_now=None
+) -> Controller:
     if name == "none":
         return NoController(agent.action_dim)
+    if name == "identify":
+        return IdentifyController(
+            agent.action_dim,
+            bound,
+            cfg.identify_forgetting,
+            cfg.identify_ridge,
+            cfg.identify_gain_floor,
+        )
+    if name == "oracle":
+        if perturbation_now is None:
+            raise ValueError("the oracle controller needs the session's perturbation")
+        return OracleController(agent.action_dim, bound, perturbation_now)
     if name == "jacobian":
         return JacobianController(
             agent.action_dim, cfg.eta, cfg.jacobian_mode, cfg.jacobian_leak, cfg.damping
@@ -161,6 +179,8 @@ class Session:
         self.episode_step = 0
         self.episode_return = 0.0
         self.obs = self.env.reset(seed=self.seed)
+        self._pert: PerturbationState | None = None
+        """The perturbation in force at the step being made (set before the controller acts)."""
         self._encoded: tuple[np.ndarray, torch.Tensor] | None = None
         """(observation, its latent) of the last step's z_{t+1}: encoded once, used twice."""
 
@@ -175,7 +195,12 @@ class Session:
     def _get_controller(self, name: str) -> BoundedController:
         if name not in self._controllers:
             self._controllers[name] = build_controller(
-                name, self.scene.controller, self.agent, self.seed, self.env.action_bound
+                name,
+                self.scene.controller,
+                self.agent,
+                self.seed,
+                self.env.action_bound,
+                lambda: self._pert,
             )
         return self._controllers[name]
 
@@ -232,6 +257,9 @@ class Session:
             cached = self._encoded
             z = cached[1] if cached is not None and cached[0] is obs else agent.encode(obs_t)
             a0 = agent.base_action(obs_t, z)
+        # the perturbation in force does not depend on the action: drawn first, so that the
+        # oracle controller (told it) acts on this step's
+        self._pert = pert = self.perturbation.state(self.step_count)
         ac = self.controller.act(z, a0)  # within the usable range, guarded
         events: list[str] = []
         if self.controller.event is not None:
@@ -240,7 +268,6 @@ class Session:
         # a_c corrects the base action as executed (a0 clipped to the bound); the outer clamp
         # only guards rounding, since a_c lies in usable_range(a0, bound)
         action = np.clip(np.clip(a0.numpy(), -bound, bound) + ac.numpy(), -bound, bound)
-        pert = self.perturbation.state(self.step_count)
         effective = apply_perturbation(action, pert)
         if hasattr(env, "curl"):  # a velocity-dependent force field, applied by the body
             env.curl = pert.curl
@@ -257,8 +284,8 @@ class Session:
         self._encoded = (obs_next, z_next) if model_obs is obs_next else None
         c = self.controller
         zhat, grad, jac = self.dynamics.evaluate(z, a0, z_next, c.needs_grad, c.needs_jacobian)
-        error = z_next - zhat
-        e = error.numpy()
+        e = z_next.numpy() - zhat.numpy()  # NumPy: torch's dispatch costs more at this size
+        error = torch.from_numpy(e)
         latent_error = float(np.dot(e, e)) / e.size
         if not np.isfinite(latent_error):
             self._guard_event("non-finite latent error", events)

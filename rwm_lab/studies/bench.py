@@ -143,6 +143,80 @@ def run_bench(scenes: list[str], steps: int, repeats: int) -> dict[str, dict[str
     return results
 
 
+STAGES = {
+    "environment step": ("env", "step"),
+    "encoder e(s')": ("agent", "encode"),
+    "policy prior pi0(z)": ("agent", "base_action"),
+    "F(z, a0) (+ its gradient)": ("dynamics", "evaluate"),
+    "controller act": ("controller", "act"),
+    "controller update": ("controller", "update"),
+    "perturbation": ("perturbation", "state"),
+    "step record": (None, "_record"),
+}
+"""Breakdown stage -> (the session's attribute holding it, or None: the session; its method)."""
+
+
+def breakdown(session: Session, steps: int) -> dict[str, float]:
+    """Microseconds per agent step spent in each of `STAGES` while `run(session, steps)` steps
+    it, each stage's call timed in place (a timer wraps the method on this session's own
+    objects, ~0.1 us a call), and "the loop's own" for the rest (the session's glue, `run`)."""
+    run(session, 50)
+    spent = dict.fromkeys(STAGES, 0.0)
+    wrapped = []
+    for stage, (owner, method) in STAGES.items():
+        obj = session if owner is None else getattr(session, owner)
+        inner = getattr(obj, method)
+
+        def timed(*args, _inner=inner, _stage=stage, **kwargs):
+            t = time.perf_counter()
+            try:
+                return _inner(*args, **kwargs)
+            finally:
+                spent[_stage] += time.perf_counter() - t
+
+        setattr(obj, method, timed)  # an instance attribute shadows the method
+        wrapped.append((obj, method))
+    try:
+        t = time.perf_counter()
+        run(session, steps)
+        total = time.perf_counter() - t
+    finally:
+        for obj, method in wrapped:
+            delattr(obj, method)
+    per_step = {stage: s / steps * 1e6 for stage, s in spent.items()}
+    per_step["the loop's own"] = total / steps * 1e6 - sum(per_step.values())
+    per_step["total"] = total / steps * 1e6
+    return per_step
+
+
+def run_breakdown(scenes: list[str], steps: int, repeats: int) -> dict[str, dict]:
+    """`breakdown` of none and the scene's rwm on each scene (the round with the shortest
+    total of `repeats` interleaved rounds), printed as a table beside the bare loop's time."""
+    results: dict[str, dict] = {}
+    for scene_name in scenes:
+        sessions = {c: _session(scene_name, c) for c in ("none", "rwm")}
+        best: dict[str, dict] = {}
+        for _ in range(repeats):
+            for c, session in sessions.items():
+                b = breakdown(session, steps)
+                if c not in best or b["total"] < best[c]["total"]:
+                    best[c] = b
+        scene = sessions["none"].scene
+        bare = None
+        if scene.env.kind == "dmc" and scene_name != "walker-untrained":
+            replay = executed_actions(_session(scene_name, "none"), steps)
+            loop = BareDMCLoop(scene, replay)
+            bare = 1e6 / max(loop.steps_per_second(steps) for _ in range(repeats))
+        results[scene_name] = {**best, "bare dm_control loop": bare}
+        print(f"\n{scene_name}: microseconds per agent step (the best of {repeats} rounds)")
+        print(f"  {'stage':28s} {'none':>8s} {'rwm':>8s}")
+        for stage in [*STAGES, "the loop's own", "total"]:
+            print(f"  {stage:28s} {best['none'][stage]:8.1f} {best['rwm'][stage]:8.1f}")
+        if bare is not None:
+            print(f"  {'bare dm_control loop':28s} {bare:8.1f}")
+    return results
+
+
 def update_times(repeats: int, updates: int = 20, batch: int = 128) -> dict[str, float]:
     """ms per TD-MPC2 update of the walker's size (random data: the cost does not depend on
     it), for fp32/bf16 x SiLU/Mish, measured in interleaved rounds (best round reported)."""
