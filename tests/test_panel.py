@@ -371,8 +371,9 @@ def test_the_theory_gauge_shows_theorem_1_live_and_goes_into_a_recording(lab):
     chunks = RrdReader(str(path)).stream().filter(content="/theory/bound").to_chunks()
     assert sum(c.to_record_batch().num_rows for c in chunks if not c.is_static) > 0
     lab.runner.call(lambda _: lab._set_theory(False))
-    _wait(lambda: lab._theory_sink is None)
-    assert "off" in lab.theory_md.content and lab.theory_cb.value is False
+    # the command ends by showing "off": wait for that (the sink is dropped a moment before)
+    _wait(lambda: lab._theory_sink is None and "off" in lab.theory_md.content)
+    assert lab.theory_cb.value is False
 
 
 def test_recording_writes_a_file(lab):
