@@ -84,6 +84,9 @@ class LQRStandController:
     symmetry: np.ndarray
     """(2 nv, 3) orthonormal basis of the invariant directions (x, y, heading)."""
     action_bound: float = 2.0
+    _last: list = dataclasses.field(default_factory=list, init=False, repr=False, compare=False)
+    """[(obs, its state error)] of the last single observation: the session encodes each
+    observation (the world model's features) and then acts on it, the same error twice."""
 
     @property
     def nq(self) -> int:
@@ -93,6 +96,15 @@ class LQRStandController:
         """(..., nq + nv) obs = [qpos, qvel] -> (..., 2 nv) error from the reference, which is first
         moved to the body's horizontal position and turned to its heading."""
         obs = np.asarray(obs, dtype=np.float64)
+        if obs.ndim == 1:
+            if self._last and np.array_equal(self._last[0][0], obs):
+                return self._last[0][1].copy()
+            error = self._state_error(obs)
+            self._last[:] = [(obs.copy(), error.copy())]
+            return error
+        return self._state_error(obs)
+
+    def _state_error(self, obs: np.ndarray) -> np.ndarray:
         q, v = obs[..., : self.nq], obs[..., self.nq :]
         turn = _heading(q[..., 3:7]) - _heading(self.q_ref[3:7])
         quat_ref = _quat_mul(_yaw_quat(turn), np.broadcast_to(self.q_ref[3:7], q[..., 3:7].shape))
