@@ -156,3 +156,18 @@ def test_reset_to_standing_is_seeded(env: DMCEnv, controller: lqr.LQRStandContro
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
     assert env.physics.head_height() > 1.4
+
+
+def test_the_reused_state_error_is_the_one_computed_afresh(
+    env: DMCEnv, controller: lqr.LQRStandController
+) -> None:
+    rng = np.random.default_rng(0)
+    obs = [env.reset(seed=s).astype(np.float64) + rng.normal(0, 0.01, 55) for s in range(3)]
+    for o in obs:  # a repeated observation reuses its error; a new one is computed
+        fresh = controller._state_error(o)
+        first, again = controller.state_error(o), controller.state_error(o.copy())
+        assert np.array_equal(first, fresh) and np.array_equal(again, fresh)
+        again[:] = 0.0  # a caller writing into its result cannot change the next one
+        assert np.array_equal(controller.state_error(o), fresh)
+    batch = np.stack(obs)
+    assert np.array_equal(controller.state_error(batch), controller._state_error(batch))
