@@ -567,3 +567,45 @@ def test_a_scene_that_cannot_be_drawn_leaves_the_old_one(lab, monkeypatch):
     assert lab.session is old and lab.scene_dd.value == old.scene.name
     n = old.step_count
     _wait(lambda: old.step_count > n + 5)
+
+
+def test_the_pose_blend_moves_between_two_agent_steps():
+    from rwm_lab.panel.geometry import PoseBlend
+
+    blend = PoseBlend()
+    assert blend.at(0.0) is None
+    q0 = np.array([[1.0, 0.0, 0.0, 0.0]])
+    q1 = np.array([[np.cos(0.5), 0.0, 0.0, np.sin(0.5)]])  # turned 1 rad about z
+    blend.push(0.0, np.zeros((1, 3)), q0)
+    blend.push(0.05, np.array([[1.0, 2.0, 0.0]]), -q1)  # -q1: the same turn, the far sign
+    p, q, w = blend.at(0.025)
+    assert w == pytest.approx(0.5)
+    np.testing.assert_allclose(p, [[0.5, 1.0, 0.0]])
+    np.testing.assert_allclose(np.abs(q), [[np.cos(0.25), 0.0, 0.0, np.sin(0.25)]], atol=1e-3)
+    assert blend.at(None)[2] == 1.0 and blend.at(1.0)[2] == 1.0  # paused / behind: the latest
+    assert blend.at(-1.0)[2] == 0.0  # never before the older pose
+    blend.push(0.1, np.full((1, 3), 9.0), q0, snap=True)  # an episode restarted: no blend
+    np.testing.assert_allclose(blend.at(0.07)[0], 9.0)
+
+
+def test_paced_play_draws_a_new_pose_every_frame_between_agent_steps(tmp_path):
+    """At 1x on a dm_control scene agent steps come every 50 ms and frames every 33 ms: every
+    frame still changes the page (the bodies are blended between the last two steps)."""
+    from rwm_lab.panel.app import LabApp
+
+    own = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)  # app.stop() stops it
+    app = LabApp(own, load_scene("walker-step"), recordings_dir=tmp_path)
+    try:
+        app.start()
+        _wait(lambda: app.runner.frames > 10 and app.session.step_count > 5)
+        f0, n0, s0 = app.runner.frames, app.frames_with_news, app.session.step_count
+        _wait(lambda: app.runner.frames > f0 + 30)
+        frames, news = app.runner.frames - f0, app.frames_with_news - n0
+        steps = app.session.step_count - s0
+        assert steps < 0.8 * frames  # fewer steps than frames: some frames fall between steps
+        assert news >= frames - 1, (news, frames)
+        assert app.runner.display_time(time.perf_counter()) is not None
+        app.runner.pause()
+        _wait(lambda: app.runner.display_time(time.perf_counter()) is None)
+    finally:
+        app.stop()

@@ -31,7 +31,7 @@ from viser import uplot
 from rwm_lab.config.scene import PROJECT_DIR, Scene, available_scenes, load_scene
 from rwm_lab.core.metrics import TrajectoryDensity
 from rwm_lab.core.two_state import fit_two_state
-from rwm_lab.panel.geometry import BodyNodes, GeomSpec, follow_body, geom_specs
+from rwm_lab.panel.geometry import BodyNodes, GeomSpec, PoseBlend, follow_body, geom_specs
 from rwm_lab.panel.runner import MIN_SPEED, LabRunner
 from rwm_lab.sim.commands import gain_span
 from rwm_lab.sim.session import CONTROLLERS, PERTURBATION_MODES, Session, StepRecord
@@ -211,6 +211,11 @@ class LabApp:
         self._scene_gui: list = []
         self._task_nodes: dict = {}
         self._frame_costs: list[float] = []
+        self.frames_with_news = 0
+        """Frames drawn that changed what the page shows (new steps or new text): viser sends
+        nothing for a frame that changes nothing (at 1x on a dm_control scene, a third of the
+        30 frames a second fall between two 50 ms agent steps)."""
+        self._changed = False
         self._demo_end: int | None = None
         self._node_serial = 0
         server.scene.set_up_direction("+z")
@@ -665,6 +670,8 @@ class LabApp:
             self._add_task_nodes(session)
             self._rebuild_scene_gui(session)
         self._follow_body = follow_body(model)
+        self._blend, self._ghost_blend = PoseBlend(), PoseBlend()
+        self._drawn: dict[str, tuple] = {}
         self._follow = None
         self._pos = Rolling(self.window, 2)
         self._pred = Rolling(self.window, 2)
@@ -694,6 +701,8 @@ class LabApp:
             if g.body_id != 0
         ]
         root = f"{self.nodes.root_name}_twin"
+        self._ghost_blend = PoseBlend()
+        self._drawn.pop("ghost", None)
         with self.server.atomic():
             self._ghost = BodyNodes(self.server.scene, session.env.model, root, ghost)
             if "trail" in self._task_nodes:
@@ -875,20 +884,24 @@ class LabApp:
     def _draw_frame(self, runner: LabRunner, records: list[StepRecord]) -> None:
         t0 = time.perf_counter()
         s = runner.session
+        self._changed = bool(records)
         with self.server.atomic():
             if records:
                 for r in records:
                     self._add_record(r)
                 for r in runner.twin_records:
                     self._add_twin_record(r)
-                self.nodes.update(s.env.data)
+                restart = any(r.done for r in records)
+                self._blend.push(s.sim_time, s.env.data.xpos, s.env.data.xquat, restart)
                 if self._ghost is not None and runner.twin is not None:
-                    self._ghost.update(runner.twin.env.data)
+                    twin = runner.twin.env.data
+                    self._ghost_blend.push(s.sim_time, twin.xpos, twin.xquat, restart)
                 self._update_follow(s, records)
                 self._update_task_nodes(s, records[-1])
                 self._update_plots(s)
                 self._sync_gain_sliders(records[-1].gains)
                 self._update_demo(s)
+            self._draw_bodies(runner)
             self._show(self.status, self._status_text(runner))
             self._show(self.message_md, self._messages_text(runner))
             if runner.frames % 10 == 0:
@@ -896,12 +909,33 @@ class LabApp:
             if runner.frames % 30 == 0 and self._density.counts:
                 self._update_density(s)
         self.server.flush()
+        self.frames_with_news += self._changed
         self._frame_costs.append((time.perf_counter() - t0) * 1e3)
         del self._frame_costs[:-300]
+
+    def _draw_bodies(self, runner: LabRunner) -> None:
+        """The bodies at the paced display time, blended between the last two agent steps:
+        every frame of paced play moves them, not only frames that follow a step."""
+        t = runner.display_time(time.perf_counter())
+        for blend, nodes, key in (
+            (self._blend, self.nodes, "main"),
+            (self._ghost_blend, self._ghost, "ghost"),
+        ):
+            pose = blend.at(t) if nodes is not None else None
+            if pose is None:
+                continue
+            xpos, xquat, w = pose
+            drawn = (blend.pushes, w)
+            if self._drawn.get(key) == drawn:
+                continue  # the same pose as last frame: nothing to send
+            self._drawn[key] = drawn
+            nodes.pose(xpos, xquat)
+            self._changed = True
 
     def _show(self, handle, text: str) -> None:
         if handle.content != text:
             handle.content = text
+            self._changed = True
 
     def _update_density(self, s: Session) -> None:
         """Side-by-side heatmaps (log occupancy) of every condition seen so far."""

@@ -243,9 +243,13 @@ class BodyNodes:
 
     def update(self, data: mujoco.MjData) -> None:
         """Pose every body frame from `xpos` / `xquat` (call inside `server.atomic()`)."""
+        self.pose(data.xpos, data.xquat)
+
+    def pose(self, xpos: np.ndarray, xquat: np.ndarray) -> None:
+        """Pose every body frame from (nbody, 3) positions and (nbody, 4) quaternions."""
         for b, frame in self.frames.items():
-            frame.position = data.xpos[b]
-            frame.wxyz = data.xquat[b]
+            frame.position = xpos[b]
+            frame.wxyz = xquat[b]
 
     def set_offset(self, offset: np.ndarray) -> None:
         """Translate the whole model (the panel keeps the agent in view this way)."""
@@ -267,3 +271,39 @@ def follow_body(model: mujoco.MjModel) -> int:
         if model.body(b).name == "torso":
             return b
     return 1 if model.nbody > 1 else 0
+
+
+class PoseBlend:
+    """The body poses after the last two agent steps drawn, and the pose between them at a
+    simulated time: the page moves at its frame rate while the simulation moves in agent
+    steps (50 ms on dm_control: 20 poses a second at 1x for 30 frames a second). Positions are
+    blended linearly, quaternions along the shorter arc (normalised)."""
+
+    def __init__(self):
+        self._a: tuple[float, np.ndarray, np.ndarray] | None = None
+        self._b: tuple[float, np.ndarray, np.ndarray] | None = None
+        self.pushes = 0
+        """Poses pushed so far (with the blend weight, what identifies a drawn pose)."""
+
+    def push(self, t: float, xpos: np.ndarray, xquat: np.ndarray, snap: bool = False) -> None:
+        """The poses at simulated time `t` (copied); `snap`: no blend from the previous ones
+        (an episode restarted in between)."""
+        new = (float(t), np.array(xpos, np.float64), np.array(xquat, np.float64))
+        self._a = new if snap or self._b is None else self._b
+        self._b = new
+        self.pushes += 1
+
+    def at(self, t: float | None) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """(positions, quaternions, w) at simulated time `t`, w in [0, 1] the share of the
+        latest poses; None: the latest (w = 1). None before the first `push`."""
+        if self._b is None:
+            return None
+        t1, p1, q1 = self._b
+        t0, p0, q0 = self._a
+        if t is None or t >= t1 or t1 <= t0:
+            return p1, q1, 1.0
+        w = max(0.0, (t - t0) / (t1 - t0))
+        q0 = np.where((np.sum(q0 * q1, axis=1) < 0)[:, None], -q0, q0)
+        q = q0 + w * (q1 - q0)
+        q /= np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
+        return p0 + w * (p1 - p0), q, w

@@ -201,6 +201,14 @@ class LabRunner:
                 self._wake.wait(wait)
                 self._wake.clear()
 
+    def display_time(self, now: float) -> float | None:
+        """The simulated time the page should show at wall time `now` while paced play runs
+        (the loop steps up to one agent step ahead of it); None when paused or unpaced (show
+        the latest state)."""
+        if not self.playing or math.isinf(self.speed):
+            return None
+        return self._anchor_sim + self.speed * (now - self._anchor_wall)
+
     def _step_due(self, now: float) -> bool:
         if self._pending_steps > 0:
             return True

@@ -157,6 +157,7 @@ class RawClient:
 def _measure(app: LabApp, clients: list[RawClient], seconds: float) -> dict:
     app._frame_costs.clear()
     frames0, t0 = app.runner.frames, time.perf_counter()
+    news0 = app.frames_with_news
     sim0 = app.session.sim_time
     time.sleep(seconds)
     t1 = time.perf_counter()
@@ -165,6 +166,7 @@ def _measure(app: LabApp, clients: list[RawClient], seconds: float) -> dict:
         "frame_ms_median": statistics.median(costs),
         "frame_ms_p90": float(np.percentile(costs, 90)),
         "fps_sent": (app.runner.frames - frames0) / (t1 - t0),
+        "fps_with_news": (app.frames_with_news - news0) / (t1 - t0),
         "fps_delivered": [c.rate(t0, t1) for c in clients],
         "sim_speed": (app.session.sim_time - sim0) / (t1 - t0),
     }
@@ -333,7 +335,8 @@ def _report(r: dict) -> str:
     for label, m in (("1 client ", one), ("3 clients", three)):
         lines.append(
             f"  {label}: frame {m['frame_ms_median']:.2f} ms (p90 {m['frame_ms_p90']:.2f}), "
-            f"{m['fps_sent']:.1f} fps sent, delivered {_fmt(m['fps_delivered'])}, "
+            f"{m['fps_sent']:.1f} fps drawn, {m['fps_with_news']:.1f} with something new, "
+            f"delivered {_fmt(m['fps_delivered'])}, "
             f"sim {m['sim_speed']:.2f}x"
         )
     lines.append(
