@@ -1348,16 +1348,15 @@ def serve(
     except BaseException:
         server.stop()
         raise
-    app.start()
     shown = f"[{host}]" if ":" in host else host
-    print(
-        f"rwm-lab: serving scene {loaded.name!r} at http://{shown}:{server.get_port()} "
-        "(Ctrl-C to stop)",
-        flush=True,
-    )
+    url = f"http://{shown}:{server.get_port()}"
     if not block:
+        app.start()
+        print(f"rwm-lab: serving scene {loaded.name!r} at {url} (Ctrl-C to stop)", flush=True)
         return app
-    try:
+    try:  # from the loop's start: a Ctrl-C at any moment closes what is open
+        app.start()
+        print(f"rwm-lab: serving scene {loaded.name!r} at {url} (Ctrl-C to stop)", flush=True)
         while app.runner.running:
             time.sleep(0.5)
     except KeyboardInterrupt:
