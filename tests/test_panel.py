@@ -481,8 +481,12 @@ def test_speed_marks_do_not_overlap_and_sim_speed_restarts_on_a_swap(session_fac
 
 # ---- serve ----------------------------------------------------------------------------------------
 SERVE_SCRIPT = """
+import faulthandler
+import signal
 import sys
 import rwm_lab.panel.app as app
+
+faulthandler.register(signal.SIGUSR1, all_threads=True)  # the test asks for stacks on a hang
 
 start = app.LabApp.start
 def start_recording_too(self):  # as if the user pressed "Start recording" at once
@@ -515,7 +519,13 @@ def test_serve_prints_the_url_and_ctrl_c_closes_the_recording(tmp_path):
         assert "at http://127.0.0.1:" in lines[-1], lines
         _wait(lambda: any(tmp_path.glob("*.rrd")), timeout=30)
         proc.send_signal(signal.SIGINT)
-        out = proc.communicate(timeout=90)[0]  # a loaded machine stops slowly
+        try:
+            out = proc.communicate(timeout=90)[0]  # a loaded machine stops slowly
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGUSR1)  # every thread's stack into the output
+            time.sleep(2.0)
+            proc.kill()
+            raise AssertionError("serve did not stop:\n" + proc.communicate()[0]) from None
     finally:
         proc.kill()
     assert proc.returncode == 0, out

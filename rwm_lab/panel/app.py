@@ -671,6 +671,7 @@ class LabApp:
             self._rebuild_scene_gui(session)
         self._follow_body = follow_body(model)
         self._blend, self._ghost_blend = PoseBlend(), PoseBlend()
+        self._blend_session: Session | None = None
         self._drawn: dict[str, tuple] = {}
         self._follow = None
         self._pos = Rolling(self.window, 2)
@@ -891,7 +892,8 @@ class LabApp:
                     self._add_record(r)
                 for r in runner.twin_records:
                     self._add_twin_record(r)
-                restart = any(r.done for r in records)
+                restart = any(r.done for r in records) or s is not self._blend_session
+                self._blend_session = s
                 self._blend.push(s.sim_time, s.env.data.xpos, s.env.data.xquat, restart)
                 if self._ghost is not None and runner.twin is not None:
                     twin = runner.twin.env.data

@@ -287,9 +287,10 @@ class PoseBlend:
 
     def push(self, t: float, xpos: np.ndarray, xquat: np.ndarray, snap: bool = False) -> None:
         """The poses at simulated time `t` (copied); `snap`: no blend from the previous ones
-        (an episode restarted in between)."""
+        (an episode restarted in between; also when the body or the clock changed)."""
         new = (float(t), np.array(xpos, np.float64), np.array(xquat, np.float64))
-        self._a = new if snap or self._b is None else self._b
+        snap = snap or self._b is None or self._b[1].shape != new[1].shape or t < self._b[0]
+        self._a = new if snap else self._b
         self._b = new
         self.pushes += 1
 
