@@ -487,6 +487,9 @@ import sys
 import rwm_lab.panel.app as app
 
 faulthandler.register(signal.SIGUSR1, all_threads=True)  # the test asks for stacks on a hang
+# Ctrl-C as in a terminal, however pytest was started: a shell's background job inherits
+# SIGINT ignored, and so would this process
+signal.signal(signal.SIGINT, signal.default_int_handler)
 
 start = app.LabApp.start
 def start_recording_too(self):  # as if the user pressed "Start recording" at once
