@@ -71,3 +71,29 @@ def test_the_oracle_gives_the_body_the_base_action():
             r.effective_action[within], np.clip(r.a0, -2, 2)[within], rtol=1e-5, atol=1e-6
         )
     assert s.resets == 0
+
+
+def _falls(condition: str, seed: int, steps: int):
+    from rwm_lab.sim.conditions import condition_session
+
+    s = condition_session(load_scene("humanoid-stand"), condition, seed)
+    counts = {"falls": 0, "episodes": 0, "max_ac": 0.0}
+
+    def sink(r):
+        counts["falls"] += "fell" in r.events
+        counts["episodes"] += r.done
+        counts["max_ac"] = max(counts["max_ac"], float(np.abs(r.ac).max()))
+
+    run(s, steps, [sink])
+    return counts, s.resets
+
+
+def test_identify_keeps_the_weakened_humanoid_standing_in_continuous_use():
+    """Development seed 20, 3,000 agent steps of humanoid-stand, the controller carried across
+    episodes: the identification law falls in under half No Adaptation's share of episodes,
+    bounded (|a_c,i| <= 2 x the bound) and without a guard event."""
+    none, _ = _falls("none", 20, 3000)
+    ident, resets = _falls("identify", 20, 3000)
+    share = lambda c: c["falls"] / max(c["episodes"], 1)
+    assert share(ident) < 0.5 * share(none), (ident, none)
+    assert ident["max_ac"] <= 4.0 and resets == 0
