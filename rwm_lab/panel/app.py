@@ -285,7 +285,13 @@ class LabApp:
             )
         with gui.add_folder("Controller"):
             self.controller_dd = gui.add_dropdown(
-                "Controller", CONTROLLERS, initial_value=session.controller.name
+                "Controller",
+                CONTROLLERS,
+                initial_value=session.controller.name,
+                hint="none: No Adaptation. rwm: the paper's pi_c, learning from the world "
+                "model's prediction error. jacobian: Theorem 1's law. identify: F's Jacobian "
+                "identifies each actuator's gain and the correction cancels it. oracle: told the "
+                "perturbation, the best any correction within the action bound can do.",
             )
             self.rwm_cb = gui.add_checkbox("RWM", session.controller.name == "rwm")
             self.twin_cb = gui.add_checkbox(
