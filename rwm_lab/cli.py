@@ -169,8 +169,9 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
         "--controller",
         choices=("none", "rwm", "jacobian", "identify", "oracle"),
         default=None,
-        help="adaptive controller (default: the scene's; oracle: told the perturbation, the "
-        "ceiling of any correction within the action bound)",
+        help="adaptive controller (default: the scene's; identify: F's Jacobian identifies a "
+        "gain per actuator and a_c cancels it; oracle: told the perturbation, the ceiling of any "
+        "correction within the action bound)",
     )
     p.add_argument(
         "--perturbation",

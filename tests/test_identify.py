@@ -97,3 +97,9 @@ def test_identify_keeps_the_weakened_humanoid_standing_in_continuous_use():
     share = lambda c: c["falls"] / max(c["episodes"], 1)
     assert share(ident) < 0.5 * share(none), (ident, none)
     assert ident["max_ac"] <= 4.0 and resets == 0
+
+
+def test_the_oracle_faces_a_dead_actuator_without_a_nan():
+    state = PerturbationState(np.array([0.0, 0.0, 1.0]), 0.0, True, 0)
+    u = undo_perturbation(np.array([0.0, 0.5, -0.3]), state)
+    assert u[0] == 0.0 and u[1] == np.inf and u[2] == -0.3  # unused, all in, untouched

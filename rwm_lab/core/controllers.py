@@ -97,18 +97,8 @@ class Controller(Protocol):
         ...
 
 
-class NoController:
-    """No Adaptation: a_c = 0."""
-
-    name = "none"
-    needs_grad = False
-    needs_jacobian = False
-
-    def __init__(self, action_dim: int):
-        self._zero = torch.zeros(action_dim)
-
-    def act(self, z: torch.Tensor) -> torch.Tensor:
-        return self._zero
+class _Stateless:
+    """A controller that learns nothing: no update, no state to keep or restore."""
 
     def update(self, tr: Transition) -> None:
         pass
@@ -121,6 +111,20 @@ class NoController:
 
     def load_state(self, state) -> None:
         pass
+
+
+class NoController(_Stateless):
+    """No Adaptation: a_c = 0."""
+
+    name = "none"
+    needs_grad = False
+    needs_jacobian = False
+
+    def __init__(self, action_dim: int):
+        self._zero = torch.zeros(action_dim)
+
+    def act(self, z: torch.Tensor) -> torch.Tensor:
+        return self._zero
 
 
 def controller_mlp(
@@ -581,7 +585,9 @@ def undo_perturbation(action: np.ndarray, state) -> np.ndarray:
     acts on the velocity, not the command). (A,) -> (A,) float64."""
     u = np.asarray(action, dtype=np.float64)
     g = state.gains
-    u = np.divide(u, g, out=np.sign(u) * np.inf, where=g > 1e-9)  # a dead actuator: all in
+    # a dead actuator (gain 0, as the panel's sliders allow): all it can get, none if unused
+    dead = np.where(u == 0.0, 0.0, np.copysign(np.inf, u))
+    u = np.divide(u, g, out=dead, where=g > 1e-9)
     if state.angle_deg != 0.0:
         th = -np.deg2rad(state.angle_deg)
         c, s = np.cos(th), np.sin(th)
@@ -594,7 +600,7 @@ def undo_perturbation(action: np.ndarray, state) -> np.ndarray:
     return u
 
 
-class OracleController:
+class OracleController(_Stateless):
     """The ceiling: a controller told the perturbation in force (no world model, nothing
     learned). a_c = undo(clip(a0)) - clip(a0), so that the perturbed body receives exactly the
     base action; `BoundedController` then keeps it within the usable range, which is the best
@@ -619,18 +625,6 @@ class OracleController:
         a = a0.numpy().astype(np.float64)  # already clipped to the bound by BoundedController
         executed = np.clip(undo_perturbation(a, self._now()), -self.bound, self.bound)
         return torch.from_numpy((executed - a).astype(np.float32))
-
-    def update(self, tr: Transition) -> None:
-        pass
-
-    def reset(self) -> None:
-        pass
-
-    def state(self) -> None:
-        return None
-
-    def load_state(self, state) -> None:
-        pass
 
 
 class BoundedController:

@@ -159,7 +159,8 @@ STAGES = {
 def breakdown(session: Session, steps: int) -> dict[str, float]:
     """Microseconds per agent step spent in each of `STAGES` while `run(session, steps)` steps
     it, each stage's call timed in place (a timer wraps the method on this session's own
-    objects, ~0.1 us a call), and "the loop's own" for the rest (the session's glue, `run`)."""
+    objects; its own cost lands in "the loop's own"), and "the loop's own" for the rest (the
+    session's glue, `run`)."""
     run(session, 50)
     spent = dict.fromkeys(STAGES, 0.0)
     wrapped = []
