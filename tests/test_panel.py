@@ -165,6 +165,13 @@ def session_factory():
     return lambda **kw: Session(_scene(**kw))
 
 
+def _switch(lab, name: str) -> None:
+    """`lab.switch_scene(name)` once no earlier switch is still finishing: the panel refuses a
+    switch while one is loading ("still loading a scene"), and a test must not race it."""
+    _wait(lambda: not lab._loading.locked(), timeout=30)
+    lab.switch_scene(name)
+
+
 def _wait(cond, timeout=10.0):
     t0 = time.perf_counter()
     while not cond():
@@ -390,7 +397,7 @@ def test_recording_writes_a_file(lab):
 
 def test_a_scene_that_fails_keeps_the_old_one_running(lab):
     old = lab.session
-    lab.switch_scene("broken")
+    _switch(lab, "broken")
     _wait(lambda: any("'broken' failed to load" in m for m in lab.runner.messages))
     assert lab.session is old and lab.scene_dd.value == old.scene.name
     n = old.step_count
@@ -399,7 +406,7 @@ def test_a_scene_that_fails_keeps_the_old_one_running(lab):
 
 def test_switching_scene_rebuilds_the_loop_and_the_3d_scene(lab):
     old_session, old_root = lab.session, lab.nodes.root_name
-    lab.switch_scene("pointmass-small")
+    _switch(lab, "pointmass-small")
     _wait(lambda: lab.session is not old_session, timeout=30)
     assert lab.nodes.root_name != old_root and lab.scene_dd.value == "pointmass-small"
     np.testing.assert_allclose(np.linalg.norm(lab.session.env.targets, axis=1), 0.08)
@@ -410,9 +417,10 @@ def test_switching_scene_rebuilds_the_loop_and_the_3d_scene(lab):
 def test_aftereffect_demo_runs_the_schedule_and_shows_reach_errors(lab):
     if lab.session.scene.name != "pointmass-small":
         before = lab.session
-        lab.switch_scene("pointmass-small")
+        _switch(lab, "pointmass-small")
         _wait(lambda: lab.session is not before, timeout=30)
     old = lab.session
+    _wait(lambda: not lab._loading.locked(), timeout=30)  # a switch still finishing refuses it
     lab.run_aftereffect_demo()
     _wait(lambda: lab.session is not old, timeout=30)
     assert lab.session.controller.name == "rwm" and math.isinf(lab.runner.speed)
@@ -421,14 +429,14 @@ def test_aftereffect_demo_runs_the_schedule_and_shows_reach_errors(lab):
     _, errors, angle = lab.reach_plot.data
     assert len(errors) == 1920 // 160 and set(angle) == {0.0, 45.0}
     assert "first washout reach" in lab.demo_md.content and lab.runner.speed == 1.0
-    lab.switch_scene("pointmass-aftereffect")
+    _switch(lab, "pointmass-aftereffect")
     _wait(lambda: lab.session.scene.name == "pointmass-aftereffect", timeout=30)
 
 
 def test_the_twin_runs_in_lockstep_on_the_same_plots_and_can_be_dropped(lab):
     if lab.session.scene.name != "pointmass-small":
         before = lab.session
-        lab.switch_scene("pointmass-small")
+        _switch(lab, "pointmass-small")
         _wait(lambda: lab.session is not before, timeout=30)
     _wait(lambda: not lab._loading.locked(), timeout=30)  # the switch has finished
     old = lab.session
@@ -573,8 +581,8 @@ def test_a_scene_that_cannot_be_drawn_leaves_the_old_one(lab, monkeypatch):
         return real(*args, **kwargs)
 
     monkeypatch.setattr(app_module, "BodyNodes", failing_once)
-    lab.switch_scene(
-        "pointmass-small" if old.scene.name != "pointmass-small" else "pointmass-aftereffect"
+    _switch(
+        lab, "pointmass-small" if old.scene.name != "pointmass-small" else "pointmass-aftereffect"
     )
     _wait(lambda: any("could not be drawn" in m for m in lab.runner.messages), timeout=30)
     assert lab.session is old and lab.scene_dd.value == old.scene.name
