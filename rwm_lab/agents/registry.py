@@ -34,6 +34,10 @@ def build_agent(scene: Scene, env):
         from rwm_lab.agents.sac import load_sac_agent
 
         return load_sac_agent(scene, env)
+    if cfg.kind == "bc":
+        from rwm_lab.agents.bc import load_bc_agent
+
+        return load_bc_agent(scene, env)
     if cfg.kind == "mppi":
         from rwm_lab.agents.mppi import load_mppi_agent
 

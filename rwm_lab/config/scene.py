@@ -116,16 +116,17 @@ class EnvConfig:
 
 @dataclass(frozen=True)
 class AgentConfig:
-    kind: Literal["pd", "tdmpc2", "lqr", "sac", "mppi"] = "pd"
+    kind: Literal["pd", "tdmpc2", "lqr", "sac", "mppi", "bc"] = "pd"
     """Base policy and world model: PD reaching controller with a linear F fitted to its
     rollouts, a TD-MPC2 checkpoint, an LQR stand controller with a fitted world model, a SAC
-    policy (`rwm-lab train humanoid-walk`) with a fitted world model, or a sampling MPC planner
-    (MPPI on the nominal humanoid, `mppi_*` below) with a fitted world model."""
+    policy (`rwm-lab train humanoid-walk`) with a fitted world model, a sampling MPC planner
+    (MPPI on the nominal humanoid, `mppi_*` below) with a fitted world model, or that planner
+    distilled into a network (`rwm-lab train humanoid-walk --dagger`) with a fitted world model."""
     checkpoint: str = ""
     """Checkpoint path (relative to the project) for `tdmpc2`, the world model for `lqr`, or
-    the SAC policy for `sac`."""
+    the SAC policy for `sac`, or the distilled policy for `bc`."""
     world_model: str = ""
-    """`sac` and `mppi` only: the world model fitted to the humanoid's rollouts (`rwm-lab train
+    """`sac`, `mppi` and `bc` only: the world model fitted to the humanoid's rollouts (`rwm-lab train
     world-model`), relative to the project."""
     kp: float = 60.0
     """Point mass PD: stiffness, N/m."""
@@ -200,12 +201,17 @@ class AgentConfig:
                 f"kind='sac' needs checkpoint (the policy) and world_model; got checkpoint="
                 f"{self.checkpoint!r}, world_model={self.world_model!r}"
             )
+        if self.kind == "bc" and not (self.checkpoint and self.world_model):
+            raise ValueError(
+                f"kind='bc' needs checkpoint (the distilled policy) and world_model; got "
+                f"checkpoint={self.checkpoint!r}, world_model={self.world_model!r}"
+            )
         if self.kind == "mppi" and not self.world_model:
             raise ValueError("kind='mppi' needs world_model (its encoder and F); got ''")
-        if self.world_model and self.kind not in ("sac", "mppi"):
+        if self.world_model and self.kind not in ("sac", "mppi", "bc"):
             raise ValueError(
                 f"world_model={self.world_model!r} with kind={self.kind!r}: accepted only with "
-                "kind='sac' or 'mppi' (other kinds keep their world model in checkpoint)"
+                "kind='sac', 'mppi' or 'bc' (other kinds keep their world model in checkpoint)"
             )
 
 
@@ -695,6 +701,7 @@ def dmc_tasks() -> tuple[tuple[str, str], ...]:
 
 AGENT_ENVS = {
     "pd": ("pointmass",), "tdmpc2": ("dmc",), "lqr": ("dmc",), "sac": ("dmc",), "mppi": ("dmc",),
+    "bc": ("dmc",),
 }  # fmt: skip
 """Which environments each agent kind can drive."""
 
@@ -706,7 +713,7 @@ def _check_kinds(env: EnvConfig, agent: AgentConfig) -> None:
         raise ValueError(
             f"agent.kind={agent.kind!r} cannot drive env.kind={env.kind!r}; accepted: {fits}"
         )
-    if agent.kind in ("lqr", "sac", "mppi") and (
+    if agent.kind in ("lqr", "sac", "mppi", "bc") and (
         env.domain != "humanoid" or env.obs_mode != "state"
     ):
         raise ValueError(

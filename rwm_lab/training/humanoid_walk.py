@@ -1,4 +1,4 @@
-"""Train the humanoid's walking base policy pi0 with SAC (`rwm-lab train humanoid-walk`).
+"""Train the humanoid's walking pi0 with SAC, or with `--dagger` distil the MPPI planner.
 
 dm_control humanoid-walk, action repeat 2 (agent step 50 ms, 500 agent steps per episode). Each
 episode starts standing (the LQR module's flat-footed `standing_pose`, facing +x, with seeded
@@ -533,7 +533,15 @@ def _exported(m: dict) -> str:
 
 
 def cli(argv: list[str] | None = None) -> int:
-    """Entry point of `rwm-lab train humanoid-walk`."""
+    """Entry point of `rwm-lab train humanoid-walk`; `--dagger` selects the distillation of the
+    MPPI planner (`training.dagger`) instead of SAC."""
+    import sys
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--dagger" in argv:
+        from rwm_lab.training import dagger
+
+        return dagger.cli([a for a in argv if a != "--dagger"])
     return COMMAND.main(argv, train, export, _exported)
 
 

@@ -1,0 +1,311 @@
+"""Distil the MPPI planner into a fast walking policy (`rwm-lab train humanoid-walk --dagger`).
+
+DAgger (Ross et al. 2011): the planner of the scene `scene` (its `[agent]` `mppi_*` settings, on
+the nominal body, no perturbation) labels every state the rollouts visit with its action; the
+rollouts of iteration k execute the planner's action with probability `beta ** k` per step and
+the learner's otherwise, so iteration 0 is behaviour cloning and later iterations visit the
+states the learner itself reaches. After each iteration (`iteration_steps` labels) the policy
+(`agents.bc.BCPolicy`) is fitted to every label so far (mean squared action error, Adam) and
+evaluated alone: `eval_episodes` episodes of `eval_steps` agent steps from the scene's standing
+starts (seeds fixed), reporting the task return, the upright fraction (head above 1 m; a fall
+ends the episode and counts its remaining steps as not upright) and the mean forward speed.
+
+The planner costs ~100-350 ms a label on one CPU thread, so runs are long: they go in the
+background in chunks (`--max-wall-s`, then `--resume`), checkpointed at episode ends with the
+labels (`data.npz`) in the run folder (default `runs/humanoid-walk-dagger/`), laid out as
+`training.runfolder` says.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from rwm_lab.agents.bc import BCPolicy
+from rwm_lab.agents.lqr import compute_standing_lqr
+from rwm_lab.agents.mppi import MPPIPlanner
+from rwm_lab.config.scene import load_scene
+from rwm_lab.envs import SimulationDiverged
+from rwm_lab.envs.registry import build_env
+from rwm_lab.training.options import TrainerCommand
+from rwm_lab.training.runfolder import (
+    Loop,
+    RunFolder,
+    atomic_write,
+    new_state,
+    run_manifest,
+    write_manifest,
+)
+
+UPRIGHT_HEAD_HEIGHT = 1.0
+"""An evaluation step counts as upright while the head is above this height (m)."""
+CURVE_KEYS = ("iteration", "labels", "mean_return", "mean_upright_frac", "mean_forward_speed",
+              "falls", "wall_time_s")  # fmt: skip
+"""An evaluation's entries in the manifest's learning curve."""
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """DAgger's settings: the teacher scene, the iterations, the policy and its fit."""
+
+    scene: str = "humanoid-walk-mppi"
+    """The scene whose planner teaches (`agent.kind = "mppi"`) and whose env is used."""
+    steps: int = 20_000
+    """Labelled agent steps in total."""
+    iteration_steps: int = 2_000
+    """Labelled agent steps per DAgger iteration (a fit and an evaluation after each)."""
+    beta: float = 0.5
+    """Iteration k executes the planner's action with probability `beta` ** k (else the
+    learner's)."""
+    episode_steps: int = 500
+    """Agent steps per rollout episode at most (a fall ends it sooner)."""
+    hidden: tuple[int, ...] = (256, 256)
+    """The policy's hidden layer widths."""
+    epochs: int = 40
+    """Passes over all labels per fit."""
+    batch_size: int = 256
+    """Labels per gradient step."""
+    lr: float = 1e-3
+    """Adam's learning rate."""
+    eval_episodes: int = 3
+    """Evaluation episodes after each fit (the policy alone)."""
+    eval_steps: int = 500
+    """Agent steps per evaluation episode."""
+    max_wall_s: float = 0.0
+    """Stop (checkpointed, resumable) after this much wall time in all (0: no cap)."""
+    seed: int = 0
+    """Seed of the planner, the rollouts' starts and mixing, and the fits."""
+
+    def __post_init__(self):
+        if min(self.steps, self.iteration_steps, self.episode_steps, self.epochs) < 1:
+            raise ValueError("steps, iteration_steps, episode_steps and epochs must be >= 1")
+        if not 0.0 <= self.beta <= 1.0:
+            raise ValueError(f"beta must be in [0, 1], got {self.beta!r}")
+
+
+class Learner:
+    """The policy, its optimiser and the labels: what a checkpoint holds."""
+
+    def __init__(self, cfg: DaggerConfig, obs_dim: int, action_dim: int, bound: float):
+        torch.manual_seed(cfg.seed)
+        self.cfg = cfg
+        self.policy = BCPolicy(obs_dim, action_dim, cfg.hidden, bound)
+        self.opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.lr)
+        self.obs: list[np.ndarray] = []
+        self.labels: list[np.ndarray] = []
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return self.policy(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+
+    def fit(self, rng: np.random.Generator) -> float:
+        """`epochs` passes of Adam over every label; returns the last epoch's mean squared
+        action error."""
+        obs = torch.as_tensor(np.stack(self.obs), dtype=torch.float32)
+        target = torch.as_tensor(np.stack(self.labels), dtype=torch.float32)
+        self.policy.set_normaliser(obs)
+        n, loss_sum = len(obs), 0.0
+        for _ in range(self.cfg.epochs):
+            order, loss_sum = torch.from_numpy(rng.permutation(n)), 0.0
+            for lo in range(0, n, self.cfg.batch_size):
+                idx = order[lo : lo + self.cfg.batch_size]
+                loss = ((self.policy(obs[idx]) - target[idx]) ** 2).mean()
+                self.opt.zero_grad(set_to_none=True)
+                loss.backward()
+                self.opt.step()
+                loss_sum += loss.item() * len(idx)
+        return loss_sum / n
+
+    def state_dict(self) -> dict:
+        return {
+            "policy": self.policy.state_dict(),
+            "opt": self.opt.state_dict(),
+            "obs": torch.as_tensor(np.stack(self.obs)) if self.obs else torch.zeros(0),
+            "labels": torch.as_tensor(np.stack(self.labels)) if self.labels else torch.zeros(0),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.opt.load_state_dict(state["opt"])
+        self.obs = list(state["obs"].numpy()) if state["obs"].numel() else []
+        self.labels = list(state["labels"].numpy()) if state["labels"].numel() else []
+
+
+def evaluate(learner: Learner, env, episodes: int, steps: int, seed: int) -> dict:
+    """The policy alone from standing starts (module docstring)."""
+    returns, upright, speeds, falls = [], [], [], 0
+    for ep in range(episodes):
+        obs, ret, up, speed = env.reset(seed=seed + ep), 0.0, 0, []
+        for _ in range(steps):
+            try:
+                obs, r, done, info = env.step(learner.act(obs))
+            except SimulationDiverged:
+                falls += 1
+                break
+            ret += r
+            up += env.head_height() > UPRIGHT_HEAD_HEIGHT
+            speed.append(env.forward_speed())
+            if done:
+                falls += bool(info.get("fell"))
+                break
+        returns.append(ret)
+        upright.append(up / steps)
+        speeds.append(float(np.mean(speed)) if speed else 0.0)
+    return {
+        "mean_return": float(np.mean(returns)),
+        "returns": returns,
+        "mean_upright_frac": float(np.mean(upright)),
+        "mean_forward_speed": float(np.mean(speeds)),
+        "falls": falls,
+        "episodes": episodes,
+    }
+
+
+def train(run: Path, cfg: DaggerConfig, resume: bool, command: list[str]) -> dict:
+    """The DAgger loop; returns the final loop state."""
+    scene = load_scene(cfg.scene, ["perturbation.mode=off"])
+    if scene.agent.kind != "mppi":
+        raise ValueError(f"--scene {cfg.scene}: agent.kind is {scene.agent.kind!r}, not 'mppi'")
+    folder = RunFolder(run)
+    env = build_env(scene, cfg.seed)
+    eval_env = build_env(scene, cfg.seed + 10_000)
+    lqr = compute_standing_lqr(env)
+    planner = MPPIPlanner(scene.agent, env, lqr.q_ref, lqr.u_ref, cfg.seed)
+    learner = Learner(cfg, env.obs_dim, env.action_dim, float(env.action_bound))
+    rng = np.random.default_rng(cfg.seed)
+    state = new_state(command, label_time_s=0.0, iteration=0)
+    if resume:
+        folder.resume(learner, rng, state)
+        planner.rng = np.random.default_rng([cfg.seed, state["step"]])
+    state.update(train_config=dataclasses.asdict(cfg), action_repeat=scene.env.action_repeat,
+                 sizes=[env.obs_dim, env.action_dim, float(env.action_bound)])  # fmt: skip
+    loop = Loop(folder, state, cfg.steps, mininterval=30, smoothing=0.05)
+
+    def out_of_time() -> bool:
+        return cfg.max_wall_s > 0 and loop.wall_time() >= cfg.max_wall_s
+
+    def export(path: Path) -> None:
+        learner.policy.export(path, {"teacher_scene": cfg.scene})
+
+    while state["step"] < cfg.steps and not out_of_time():
+        iteration = state["step"] // cfg.iteration_steps
+        p_planner = cfg.beta**iteration
+        end = min((iteration + 1) * cfg.iteration_steps, cfg.steps)
+        obs = env.reset(seed=cfg.seed * 1_000_003 + state["episode"])
+        planner.reset()
+        ret, length, fell = 0.0, 0, False
+        while length < cfg.episode_steps and state["step"] < end:
+            t0 = time.perf_counter()
+            label = planner.act(obs)
+            state["label_time_s"] += time.perf_counter() - t0
+            learner.obs.append(obs.copy())
+            learner.labels.append(label.astype(np.float32))
+            a = label if rng.random() < p_planner else learner.act(obs)
+            loop.step()
+            length += 1
+            try:
+                obs, r, done, info = env.step(a)
+            except SimulationDiverged:
+                fell = True
+                break
+            ret += r
+            if done:
+                fell = bool(info.get("fell"))
+                break
+        loop.end_episode({}, **{"return": ret, "length": length, "fell": fell,
+                                "iteration": iteration, "p_planner": p_planner})  # fmt: skip
+        if state["step"] >= end or out_of_time():
+            if state["step"] >= end:  # an iteration's labels are in: fit and evaluate
+                t0 = time.perf_counter()
+                mse = learner.fit(rng)
+                state["update_time_s"] += time.perf_counter() - t0
+                state["updates"] += 1
+                state["iteration"] = iteration + 1
+                ev = evaluate(learner, eval_env, cfg.eval_episodes, cfg.eval_steps, 20_000)
+                ev.update(iteration=iteration + 1, labels=len(learner.labels), fit_mse=mse)
+                loop.evaluated(ev, export)
+                tqdm.write(
+                    f"iteration {iteration + 1}: {len(learner.labels)} labels, fit mse "
+                    f"{mse:.4f}; alone: return {ev['mean_return']:.1f}, upright "
+                    f"{ev['mean_upright_frac']:.2f}, v_x {ev['mean_forward_speed']:.2f} m/s, "
+                    f"falls {ev['falls']}/{ev['episodes']}"
+                )
+            loop.checkpoint(learner, rng, lambda _: None)
+    return loop.close(learner, rng, lambda _: None)
+
+
+def export(run: Path, dest: Path, which: str = "best") -> dict:
+    """Copy the best (or latest) policy to `dest` with its manifest `dest.json`."""
+    folder = RunFolder(run)
+    lstate, _, state = folder.load_checkpoint()
+    cfg = DaggerConfig(
+        **{**state["train_config"], "hidden": tuple(state["train_config"]["hidden"])}
+    )
+    if which == "best" and folder.best() is not None:
+        policy, ev = BCPolicy.load(folder.best_weights), folder.best()
+    else:
+        learner = Learner(cfg, *state["sizes"])
+        learner.load_state_dict(lstate)
+        policy, ev = learner.policy, (state["evals"][-1] if state["evals"] else {})
+    base = run_manifest(state, ev, "humanoid-walk", state.get("action_repeat", 1))
+    atomic_write(dest, lambda tmp: policy.export(tmp, {"teacher_scene": cfg.scene}))
+    goal = ev.get("mean_upright_frac", 0) >= 0.95 and ev.get("mean_forward_speed", 0) >= 0.5
+    manifest = {
+        **base,
+        "which": which,
+        "policy": "MPPI planner distilled by DAgger: ELU MLP on [qpos without x, y; qvel], "
+        "bound * tanh output",
+        "teacher_scene": cfg.scene,
+        "labels": state["step"],
+        "planner_cpu_s": state["label_time_s"],
+        "goal_upright_0.95_at_0.5_m_per_s": goal,
+        "evaluation_protocol": (
+            f"{cfg.eval_episodes} episodes of {cfg.eval_steps} agent steps from standing starts, "
+            f"the policy alone; upright = head above {UPRIGHT_HEAD_HEIGHT} m, a fall counts "
+            "the episode's remaining steps as not upright; forward speed = mean CoM v_x"
+        ),
+        "learning_curve": [{k: e[k] for k in CURVE_KEYS} for e in state["evals"]],
+    }
+    write_manifest(dest, manifest)
+    return manifest
+
+
+COMMAND = TrainerCommand(
+    prog="rwm-lab train humanoid-walk --dagger",
+    description=__doc__.split("\n")[0],
+    out="runs/humanoid-walk-dagger",
+    export_to="checkpoints/humanoid-walk-bc.safetensors",
+    configs={"train_config": DaggerConfig},
+    resumable=("steps", "max_wall_s", "eval_episodes"),
+    smoke={
+        DaggerConfig: {
+            "steps": 40,
+            "iteration_steps": 20,
+            "episode_steps": 15,
+            "epochs": 2,
+            "hidden": (16,),
+            "eval_episodes": 1,
+            "eval_steps": 10,
+        }
+    },
+    smoke_help="a tiny run (a test): 2 iterations of 20 labels",
+)
+
+
+def _exported(m: dict) -> str:
+    ev = m["evaluation"]
+    return (
+        f"{m['labels']} labels, upright {ev.get('mean_upright_frac')}, v_x "
+        f"{ev.get('mean_forward_speed')}"
+    )
+
+
+def cli(argv: list[str] | None = None) -> int:
+    """Entry point of `rwm-lab train humanoid-walk --dagger`."""
+    return COMMAND.main(argv, train, export, _exported)
