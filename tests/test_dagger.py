@@ -41,7 +41,7 @@ def test_dagger_trains_resumes_exports_and_the_scene_runs_it(tmp_path):
     assert cli(["--dagger", "--smoke", "--out", str(run_dir)]) == 0
     state = _state(run_dir)
     assert state["step"] == 40 and state["iteration"] == 2 and len(state["evals"]) == 2
-    assert state["label_time_s"] > 0 and state["action_repeat"] == 2
+    assert state["label_time_s"] > 0 and state["action_repeat"] == 1  # the planner scene's
     assert cli(["--dagger", "--resume", "--steps", "60", "--out", str(run_dir)]) == 0
     state = _state(run_dir)
     assert state["step"] == 60 and state["iteration"] == 3
@@ -61,7 +61,18 @@ def test_dagger_trains_resumes_exports_and_the_scene_runs_it(tmp_path):
     assert a.shape == (4, 21) and a.abs().max() <= 2.0
     torch.testing.assert_close(a, policy(obs))
 
-    session = Session(load_scene(str(_bc_scene(tmp_path, dest))), controller="identify", seed=0)
+    # a world model fitted to the distilled policy's own rollouts (tiny), then the lab's loop
+    from rwm_lab.training import fit_world_model as fwm
+
+    wm = tmp_path / "wm.safetensors"
+    scene_path = str(_bc_scene(tmp_path, dest))
+    tiny = ["--steps", "240", "--epochs", "2", "--hidden-dim", "32", "--latent-dim", "16",
+            "--batch-size", "32", "--quiet"]  # fmt: skip
+    assert fwm.cli([scene_path, "--out", str(wm), *tiny]) == 0
+    manifest = json.loads(wm.with_suffix(".json").read_text())
+    assert manifest["base_policy"]["kind"] == "bc" and manifest["agent_steps"] == 240
+    scene = load_scene(scene_path, [f"agent.world_model={wm}"])
+    session = Session(scene, controller="identify", seed=0)
     records = []
     assert run(session, 30, [records.append]) == 30
     assert all(np.isfinite(r.a0).all() and np.abs(r.a0).max() <= 2.0 for r in records)

@@ -23,8 +23,8 @@ def _session(overrides=FAST, seed: int = 0):
 def test_scene_builds_and_acts_within_the_bound() -> None:
     session = _session()
     assert isinstance(session.agent, MPPIAgent)
-    assert session.env.control_dt == pytest.approx(0.05)  # 2 control steps of 25 ms
-    assert session.agent.planner.substeps == 5  # the planner's 10 ms steps per agent step
+    assert session.env.control_dt == pytest.approx(0.025)  # one control step of 25 ms
+    assert session.agent.planner.substeps == 2  # the planner's 12.5 ms steps per agent step
     for _ in range(3):
         record = session.step()
         assert record.a0.shape == (session.env.action_dim,)
@@ -65,19 +65,20 @@ def test_spline_interpolates_and_holds() -> None:
 
 def test_settings_are_validated() -> None:
     with pytest.raises(SceneError, match="mppi_knots"):
-        load_scene("humanoid-walk-mppi", ["agent.mppi_knots=11"])
+        load_scene("humanoid-walk-mppi", ["agent.mppi_knots=29"])  # > the horizon, 28
     with pytest.raises(SceneError, match="kind=.mppi. needs world_model"):
         load_scene("humanoid-walk-mppi", ["agent.world_model="])
     with pytest.raises(SessionBuildError, match="mppi_timestep"):
         _session(["agent.mppi_timestep=0.03"])
 
 
+@pytest.mark.slow
 def test_walks_forward_upright() -> None:
-    """40 agent steps (2 s) of the shipped planner: the head stays above the fall
+    """80 agent steps (2 s) of the shipped planner: the head stays above the fall
     height and the centre of mass moves forward on average."""
     session = _session(["perturbation.mode=off"])
     heads, speeds = [], []
-    for _ in range(40):
+    for _ in range(80):
         record = session.step()
         assert not record.done
         heads.append(record.task["head_height"])

@@ -199,7 +199,7 @@ def train(run: Path, cfg: DaggerConfig, resume: bool, command: list[str]) -> dic
         end = min((iteration + 1) * cfg.iteration_steps, cfg.steps)
         obs = env.reset(seed=cfg.seed * 1_000_003 + state["episode"])
         planner.reset()
-        ret, length, fell = 0.0, 0, False
+        ret, length, fell, upright, speed = 0.0, 0, False, 0, 0.0
         while length < cfg.episode_steps and state["step"] < end:
             t0 = time.perf_counter()
             label = planner.act(obs)
@@ -215,11 +215,17 @@ def train(run: Path, cfg: DaggerConfig, resume: bool, command: list[str]) -> dic
                 fell = True
                 break
             ret += r
+            upright += env.head_height() > UPRIGHT_HEAD_HEIGHT
+            speed += env.forward_speed()
             if done:
                 fell = bool(info.get("fell"))
                 break
-        loop.end_episode({}, **{"return": ret, "length": length, "fell": fell,
-                                "iteration": iteration, "p_planner": p_planner})  # fmt: skip
+        loop.end_episode(
+            {},
+            **{"return": ret, "length": length, "fell": fell, "iteration": iteration,
+               "p_planner": p_planner, "upright_frac": upright / max(length, 1),
+               "mean_forward_speed": speed / max(length, 1)},
+        )  # fmt: skip
         if state["step"] >= end or out_of_time():
             if state["step"] >= end:  # an iteration's labels are in: fit and evaluate
                 t0 = time.perf_counter()

@@ -357,11 +357,11 @@ def cli(argv: list[str] | None = None) -> int:
     except (SceneError, ValueError) as exc:
         print(f"rwm-lab train world-model: error: {exc}", file=sys.stderr)
         return 2
-    if scene.agent.kind not in ("lqr", "sac") or scene.env.obs_mode != "state":
+    if scene.agent.kind not in ("lqr", "sac", "mppi", "bc") or scene.env.obs_mode != "state":
         print(
             f"rwm-lab train world-model: error: scene {scene.name!r} has agent.kind="
-            f"{scene.agent.kind!r}, env.obs_mode={scene.env.obs_mode!r}; accepted: an lqr or "
-            "sac agent on a state-observation humanoid",
+            f"{scene.agent.kind!r}, env.obs_mode={scene.env.obs_mode!r}; accepted: an lqr, "
+            "sac, mppi or bc agent on a state-observation humanoid",
             file=sys.stderr,
         )
         return 2
@@ -444,7 +444,23 @@ def _base_policy(scene, env) -> tuple:
     the scene's base policy (none for lqr, so humanoid-stand's manifest is unchanged)."""
     if scene.agent.kind == "lqr":
         return None, {}
+    if scene.agent.kind == "mppi":  # the planner (slow: ~0.1-0.3 s an agent step)
+        from rwm_lab.agents.mppi import MPPIPlanner
+
+        ref = compute_standing_lqr(env)
+        planner = MPPIPlanner(scene.agent, env, ref.q_ref, ref.u_ref, scene.run.seed)
+        return planner.act, {"base_policy": {"kind": "mppi"}}
     path = load_checked_path(scene)
+    if scene.agent.kind == "bc":
+        from rwm_lab.agents.bc import BCPolicy
+
+        bc = BCPolicy.load(path)
+
+        @torch.no_grad()
+        def distilled(obs: np.ndarray) -> np.ndarray:
+            return bc(torch.from_numpy(obs).float()).numpy().astype(np.float64)
+
+        return distilled, {"base_policy": {"kind": "bc", "checkpoint": scene.agent.checkpoint}}
     agent = HumanoidWalkAgent.load(path, env=env)
     if agent.obs_dim != env.obs_dim:
         raise ValueError(
