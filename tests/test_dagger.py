@@ -97,3 +97,27 @@ def test_the_fit_learns_the_labels():
     mse = learner.fit(rng)
     held_out = ((np.stack([learner.act(o) for o in obs[1500:]]) - labels[1500:]) ** 2).mean()
     assert mse < 0.2 * labels.var() and held_out < 0.4 * labels.var(), (mse, held_out)
+
+
+def test_an_interrupt_keeps_every_label_taken(tmp_path, monkeypatch):
+    """Ctrl-C (or SIGTERM, which the CLI turns into it) in the middle of an episode: the run
+    folder holds every label so far, and --resume goes on from them."""
+    from rwm_lab.agents.mppi import MPPIPlanner
+
+    act, calls = MPPIPlanner.act, [0]
+
+    def interrupted(self, obs):
+        calls[0] += 1
+        if calls[0] == 13:
+            raise KeyboardInterrupt
+        return act(self, obs)
+
+    monkeypatch.setattr(MPPIPlanner, "act", interrupted)
+    run_dir = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        cli(["--dagger", "--smoke", "--out", str(run_dir)])
+    assert _state(run_dir)["step"] == 12  # mid-episode (15 steps each), none lost
+    monkeypatch.setattr(MPPIPlanner, "act", act)
+    assert cli(["--dagger", "--resume", "--out", str(run_dir)]) == 0
+    state = _state(run_dir)
+    assert state["step"] == 40 and [e["labels"] for e in state["evals"]] == [20, 40]

@@ -193,40 +193,40 @@ def train(run: Path, cfg: DaggerConfig, resume: bool, command: list[str]) -> dic
     def export(path: Path) -> None:
         learner.policy.export(path, {"teacher_scene": cfg.scene})
 
-    while state["step"] < cfg.steps and not out_of_time():
-        iteration = state["step"] // cfg.iteration_steps
-        p_planner = cfg.beta**iteration
-        end = min((iteration + 1) * cfg.iteration_steps, cfg.steps)
-        obs = env.reset(seed=cfg.seed * 1_000_003 + state["episode"])
-        planner.reset()
-        ret, length, fell, upright, speed = 0.0, 0, False, 0, 0.0
-        while length < cfg.episode_steps and state["step"] < end:
-            t0 = time.perf_counter()
-            label = planner.act(obs)
-            state["label_time_s"] += time.perf_counter() - t0
-            learner.obs.append(obs.copy())
-            learner.labels.append(label.astype(np.float32))
-            a = label if rng.random() < p_planner else learner.act(obs)
-            loop.step()
-            length += 1
-            try:
-                obs, r, done, info = env.step(a)
-            except SimulationDiverged:
-                fell = True
-                break
-            ret += r
-            upright += env.head_height() > UPRIGHT_HEAD_HEIGHT
-            speed += env.forward_speed()
-            if done:
-                fell = bool(info.get("fell"))
-                break
-        loop.end_episode(
-            {},
-            **{"return": ret, "length": length, "fell": fell, "iteration": iteration,
-               "p_planner": p_planner, "upright_frac": upright / max(length, 1),
-               "mean_forward_speed": speed / max(length, 1)},
-        )  # fmt: skip
-        if state["step"] >= end or out_of_time():
+    try:
+        while state["step"] < cfg.steps and not out_of_time():
+            iteration = state["step"] // cfg.iteration_steps
+            p_planner = cfg.beta**iteration
+            end = min((iteration + 1) * cfg.iteration_steps, cfg.steps)
+            obs = env.reset(seed=cfg.seed * 1_000_003 + state["episode"])
+            planner.reset()
+            ret, length, fell, upright, speed = 0.0, 0, False, 0, 0.0
+            while length < cfg.episode_steps and state["step"] < end:
+                t0 = time.perf_counter()
+                label = planner.act(obs)
+                state["label_time_s"] += time.perf_counter() - t0
+                learner.obs.append(obs.copy())
+                learner.labels.append(label.astype(np.float32))
+                a = label if rng.random() < p_planner else learner.act(obs)
+                loop.step()
+                length += 1
+                try:
+                    obs, r, done, info = env.step(a)
+                except SimulationDiverged:
+                    fell = True
+                    break
+                ret += r
+                upright += env.head_height() > UPRIGHT_HEAD_HEIGHT
+                speed += env.forward_speed()
+                if done:
+                    fell = bool(info.get("fell"))
+                    break
+            loop.end_episode(
+                {},
+                **{"return": ret, "length": length, "fell": fell, "iteration": iteration,
+                   "p_planner": p_planner, "upright_frac": upright / max(length, 1),
+                   "mean_forward_speed": speed / max(length, 1)},
+            )  # fmt: skip
             if state["step"] >= end:  # an iteration's labels are in: fit and evaluate
                 t0 = time.perf_counter()
                 mse = learner.fit(rng)
@@ -242,7 +242,10 @@ def train(run: Path, cfg: DaggerConfig, resume: bool, command: list[str]) -> dic
                     f"{ev['mean_upright_frac']:.2f}, v_x {ev['mean_forward_speed']:.2f} m/s, "
                     f"falls {ev['falls']}/{ev['episodes']}"
                 )
-            loop.checkpoint(learner, rng, lambda _: None)
+            loop.checkpoint(learner, rng, lambda _: None)  # every episode end: labels are dear
+    except KeyboardInterrupt:  # Ctrl-C, SIGTERM, SIGHUP: keep every label taken so far
+        loop.checkpoint(learner, rng, lambda _: None)
+        raise
     return loop.close(learner, rng, lambda _: None)
 
 
