@@ -54,6 +54,7 @@ def test_dagger_trains_resumes_exports_and_the_scene_runs_it(tmp_path):
                 "learning_curve", "goal_upright_0.95_at_0.5_m_per_s"):  # fmt: skip
         assert key in manifest
     assert manifest["labels"] == 60 and len(manifest["learning_curve"]) == 3
+    assert (tmp_path / "walk-bc-learning-curve.png").stat().st_size > 10_000
 
     policy = BCPolicy.load(dest)
     obs = torch.randn(4, 55)

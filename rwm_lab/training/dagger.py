@@ -282,7 +282,44 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
         "learning_curve": [{k: e[k] for k in CURVE_KEYS} for e in state["evals"]],
     }
     write_manifest(dest, manifest)
+    if manifest["learning_curve"]:
+        plot_learning_curve(manifest, dest.with_name(dest.stem + "-learning-curve.png"))
     return manifest
+
+
+def plot_learning_curve(manifest: dict, path: Path) -> None:
+    """The policy alone after each iteration: upright fraction, forward speed and falls per
+    evaluation episode against the labels so far."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curve = manifest["learning_curve"]
+    labels = [e["labels"] / 1e3 for e in curve]
+    episodes = manifest["evaluation"].get("episodes", 1) or 1
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+    series = (("mean_upright_frac", "upright fraction (head > 1 m)", 0.95),
+              ("mean_forward_speed", "forward speed (m/s)", 0.5),
+              ("falls", "falls per evaluation episode", None))  # fmt: skip
+    for ax, (key, label, aim) in zip(axes, series, strict=True):
+        values = [e[key] / episodes if key == "falls" else e[key] for e in curve]
+        ax.plot(labels, values, marker="o")
+        if aim is not None:
+            ax.axhline(aim, color="grey", ls="--", lw=1, label=f"aim {aim:g}")
+            ax.legend(loc="best", fontsize=8)
+        ax.set_xlabel("planner labels (thousands)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    fig.suptitle(
+        f"humanoid walk: MPPI distilled by DAgger ({manifest['teacher_scene']}), the policy alone "
+        f"from standing starts, {episodes} episode{'s' * (episodes != 1)} of {manifest['train_config']['eval_steps']} "
+        "steps per point",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 COMMAND = TrainerCommand(
