@@ -122,3 +122,13 @@ def test_an_interrupt_keeps_every_label_taken(tmp_path, monkeypatch):
     assert cli(["--dagger", "--resume", "--out", str(run_dir)]) == 0
     state = _state(run_dir)
     assert state["step"] == 40 and [e["labels"] for e in state["evals"]] == [20, 40]
+
+
+@pytest.mark.parametrize(
+    "option", [["--eval-episodes", "0"], ["--batch-size", "0"], ["--lr", "0"], ["--beta", "2"]]
+)
+def test_bad_settings_are_refused_before_any_label(tmp_path, option, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli(["--dagger", *option, "--out", str(tmp_path / "run")])
+    assert exc.value.code == 2 and option[0][2:].replace("-", "_") in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()

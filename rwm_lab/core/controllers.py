@@ -297,10 +297,12 @@ class RWMController:
         for step in steps:  # torch's _foreach_add_ costs ~40 us on these six scalars
             step.add_(1)
         # Adam's moments of a weight whose gradient stays 0 (a dead ReLU unit) decay into
-        # subnormal floats, which x86 computes ~100x slower (the kernel took 570 us a step
-        # instead of 190 on the paper's 2x512 controller). Flushed to zero for the kernel only
-        # (this thread's FTZ/DAZ, restored at once): a moment below 1.2e-38 moves no weight
-        # (lr * m / eps < 1e-33), so the weights are the same, bit for bit.
+        # subnormal floats, which x86 computes ~100x slower (with synthetic gradients that do
+        # this, the kernel took 570 us a step instead of 190 on the paper's 2x512 controller).
+        # Flushed to zero for the kernel only (this thread's FTZ/DAZ): a moment below 1.2e-38
+        # moves no weight (lr * m / eps < 1e-33), so the weights are the same, bit for bit.
+        # Afterwards it is switched off, not restored: torch has no getter, and only the
+        # trainers, which step no controller, turn it on for a whole process.
         torch.set_flush_denormal(True)
         try:
             torch._fused_adam_(

@@ -83,8 +83,15 @@ class DaggerConfig:
     """Seed of the planner, the rollouts' starts and mixing, and the fits."""
 
     def __post_init__(self):
-        if min(self.steps, self.iteration_steps, self.episode_steps, self.epochs) < 1:
-            raise ValueError("steps, iteration_steps, episode_steps and epochs must be >= 1")
+        counts = ("steps", "iteration_steps", "episode_steps", "epochs", "batch_size",
+                  "eval_episodes", "eval_steps")  # fmt: skip
+        low = [f"{name}={getattr(self, name)}" for name in counts if getattr(self, name) < 1]
+        if low:
+            raise ValueError(f"{', '.join(low)}: accepted: integers >= 1")
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"hidden={self.hidden!r}: accepted: one or more widths >= 1")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr!r}")
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"beta must be in [0, 1], got {self.beta!r}")
 
@@ -313,8 +320,8 @@ def plot_learning_curve(manifest: dict, path: Path) -> None:
         ax.grid(alpha=0.3)
     fig.suptitle(
         f"humanoid walk: MPPI distilled by DAgger ({manifest['teacher_scene']}), the policy alone "
-        f"from standing starts, {episodes} episode{'s' * (episodes != 1)} of {manifest['train_config']['eval_steps']} "
-        "steps per point",
+        f"from standing starts, {episodes} episode{'s' * (episodes != 1)} of "
+        f"{manifest['train_config']['eval_steps']} steps per point",
         fontsize=10,
     )
     fig.tight_layout()
