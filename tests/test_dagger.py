@@ -107,11 +107,11 @@ def test_an_interrupt_keeps_every_label_taken(tmp_path, monkeypatch):
 
     act, calls = MPPIPlanner.act, [0]
 
-    def interrupted(self, obs):
+    def interrupted(self, obs, warm=None):
         calls[0] += 1
         if calls[0] == 13:
             raise KeyboardInterrupt
-        return act(self, obs)
+        return act(self, obs, warm)
 
     monkeypatch.setattr(MPPIPlanner, "act", interrupted)
     run_dir = tmp_path / "run"
@@ -125,10 +125,43 @@ def test_an_interrupt_keeps_every_label_taken(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize(
-    "option", [["--eval-episodes", "0"], ["--batch-size", "0"], ["--lr", "0"], ["--beta", "2"]]
+    "option",
+    [
+        ["--eval-episodes", "0"],
+        ["--batch-size", "0"],
+        ["--lr", "0"],
+        ["--beta", "2"],
+        ["--warm-start", "teacher"],
+    ],
 )
 def test_bad_settings_are_refused_before_any_label(tmp_path, option, capsys):
     with pytest.raises(SystemExit) as exc:
         cli(["--dagger", *option, "--out", str(tmp_path / "run")])
     assert exc.value.code == 2 and option[0][2:].replace("-", "_") in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_the_learner_warm_starts_the_planner_once_it_is_fitted(tmp_path, monkeypatch):
+    """--warm-start learner: every label after the first fit starts the planner from the
+    learner's own plan (none before it, when there is no learner yet); the curve says so."""
+    from rwm_lab.agents.mppi import MPPIPlanner
+
+    policy_knots, act, warmed = MPPIPlanner.policy_knots, MPPIPlanner.act, []
+
+    def counted_knots(self, obs, policy):
+        knots = policy_knots(self, obs, policy)
+        assert knots.shape == self.knots.shape and np.abs(knots).max() <= self.bound
+        return knots
+
+    def counted_act(self, obs, warm=None):
+        warmed.append(warm is not None)
+        return act(self, obs, warm)
+
+    monkeypatch.setattr(MPPIPlanner, "policy_knots", counted_knots)
+    monkeypatch.setattr(MPPIPlanner, "act", counted_act)
+    run_dir = tmp_path / "run"
+    assert cli(["--dagger", "--smoke", "--warm-start", "learner", "--out", str(run_dir)]) == 0
+    assert warmed == [False] * 20 + [True] * 20  # the smoke run: 2 iterations of 20 labels
+    state = _state(run_dir)
+    assert [e["warm_start"] for e in state["evals"]] == ["learner", "learner"]
+    assert [e["p_planner"] for e in state["evals"]] == [1.0, 0.5]

@@ -37,3 +37,50 @@ def test_variants_and_seeds_parse():
     ]
     with pytest.raises(ValueError, match="unknown condition"):
         parse_condition("bogus")
+
+
+def _long_run(seed, falls_on, steps_on=400, reward_on=0.4):
+    return {"seed": seed, "falls": falls_on + 1, "episodes": falls_on + 3, "falls_on": falls_on,
+            "steps_on": steps_on, "falls_off": 1, "steps_off": 400, "reward_per_step_on": reward_on,
+            "reward_per_step_off": 0.5, "ac_abs_max": 0.0, "resets": 0, "wall_s": 1.0,
+            "ac_norm_at_off_ends": [0.0]}  # fmt: skip
+
+
+def test_long_results_on_other_seeds_combine_into_one_comparison(tmp_path, capsys):
+    import json
+
+    from rwm_lab.studies.humanoid import main, rate_ratio
+
+    a = {"scene": "s", "steps": 800, "variants": {
+        "none": [_long_run(0, 6), _long_run(1, 4)],
+        "identify": [_long_run(0, 3, reward_on=0.45), _long_run(1, 2, reward_on=0.45)],
+        "oracle": [_long_run(0, 0), _long_run(1, 0)]}}  # fmt: skip
+    b = {"scene": "s", "steps": 800, "variants": {
+        "none": [_long_run(2, 5)], "identify": [_long_run(2, 1, reward_on=0.5)]}}  # fmt: skip
+    files = [tmp_path / "a.json", tmp_path / "b.json"]
+    for f, part in zip(files, (a, b), strict=True):
+        f.write_text(json.dumps(part))
+    out = tmp_path / "ab.json"
+    figure = tmp_path / "ab.png"
+    args = ["combine", *map(str, files), "--variants", "none,identify", "--out", str(out),
+            "--figure", str(figure)]  # fmt: skip
+    assert main(args) == 0 and figure.stat().st_size > 10_000
+    merged = json.loads(out.read_text())
+    assert [r["seed"] for r in merged["variants"]["identify"]] == [0, 1, 2]
+    assert "oracle" not in merged["variants"]
+    on = merged["on_fall_rate_ratio_identify_vs_none"]
+    assert on["ratio"] == pytest.approx(6 / 15) and on["ci95"][0] <= 0.4 <= on["ci95"][1]
+    reward = merged["on_reward_ratio_identify_vs_none"]["ratio"]
+    assert reward == pytest.approx((0.45 + 0.45 + 0.5) / 1.2)  # the same ON steps per seed
+    norm = merged["normalised_on_reward_identify"]
+    assert norm["per_seed"] == pytest.approx([0.5, 0.5, 1.0]) and norm["median"] == 0.5
+    assert rate_ratio(a["variants"]["none"], a["variants"]["none"])["ratio"] == 1.0
+    # oracle ran on seeds 0, 1 only: kept, it cannot be compared on none's 0-2; a seed twice
+    assert main(["combine", *map(str, files)]) == 2
+    assert "oracle" in capsys.readouterr().err
+    assert main(["combine", str(files[0]), str(files[0])]) == 2
+    assert "in an earlier file too" in capsys.readouterr().err
+    b["steps"] = 500
+    files[1].write_text(json.dumps(b))
+    assert main(["combine", *map(str, files)]) == 2
+    assert "steps 500 differs" in capsys.readouterr().err

@@ -58,6 +58,21 @@ def test_warm_start_restarts_on_a_new_episode(monkeypatch) -> None:
     assert restarts == [1]
 
 
+def test_policy_knots_are_the_policys_own_plan() -> None:
+    planner = _session().agent.planner
+    obs = np.concatenate([planner.q_ref, np.zeros(planner.model.nv)])
+    u = np.linspace(-0.5, 3.0, planner.model.nu)  # beyond the bound at the end
+    knots = planner.policy_knots(obs, lambda o: u)
+    np.testing.assert_allclose(knots, np.tile(np.clip(u, -2.0, 2.0), (planner.cfg.mppi_knots, 1)))
+    assert planner.policy_knots(obs, lambda o: np.full_like(u, np.nan)) is None
+    rng = planner.rng.bit_generator.state
+    own = planner.act(obs)
+    planner.reset()
+    planner.rng.bit_generator.state = rng
+    warmed = planner.act(obs, warm=knots)  # the same samples' noise about another plan
+    assert np.abs(warmed).max() <= 2.0 and not np.allclose(own, warmed)
+
+
 def test_spline_interpolates_and_holds() -> None:
     B = interpolation(np.array([0.0, 0.5, 1.0, 3.0]), np.array([0.0, 1.0, 2.0]))
     np.testing.assert_allclose(B, [[1, 0, 0], [0.5, 0.5, 0], [0, 1, 0], [0, 0, 1]])

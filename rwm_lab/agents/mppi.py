@@ -132,20 +132,25 @@ class MPPIPlanner:
         self._initial = np.empty(nstate)
         self.knots = np.tile(self.u_ref, (K, 1))
         self._root: np.ndarray | None = None
+        self._policy_data = mujoco.MjData(self.model)
+        self._spline_fit = np.linalg.pinv(self.spline)  # (K, H): least-squares knots
 
     def reset(self) -> None:
         """Forget the plan: the next call starts from the holding controls."""
         self.knots = np.tile(self.u_ref, (self.cfg.mppi_knots, 1))
         self._root = None
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        """(nq + nv,) state obs -> (nu,) the planned action, within the action bound."""
+    def act(self, obs: np.ndarray, warm: np.ndarray | None = None) -> np.ndarray:
+        """(nq + nv,) state obs -> (nu,) the planned action, within the action bound. `warm`
+        (K, nu) knots replace the plan's own warm start (see `policy_knots`)."""
         obs = np.asarray(obs, dtype=np.float64)
         model, data = self.model, self.datas[0]
         root = obs[:3]
         if self._root is not None and np.abs(root - self._root).max() > JUMP:
             self.reset()
         self._root = root.copy()
+        if warm is not None:
+            self.knots = np.asarray(warm, dtype=float).copy()
         data.qpos[:], data.qvel[:] = obs[: model.nq], obs[model.nq :]
         data.time = 0.0
         mujoco.mj_getState(model, data, self._initial, mujoco.mjtState.mjSTATE_FULLPHYSICS)
@@ -165,6 +170,23 @@ class MPPIPlanner:
         action = self.knots[0].copy()
         self.knots = self.shift @ self.knots  # warm start of the next call
         return action
+
+    def policy_knots(self, obs: np.ndarray, policy) -> np.ndarray | None:
+        """(K, nu) knots of `policy`'s own plan from the state obs: `policy` (state obs -> action)
+        acts in closed loop on the planning model over the horizon and the spline is fitted to
+        its actions by least squares; None if that rollout diverges."""
+        model, data = self.model, self._policy_data
+        data.qpos[:], data.qvel[:] = obs[: model.nq], obs[model.nq :]
+        data.time = 0.0
+        actions = np.empty((self.cfg.mppi_horizon, model.nu))
+        for h in range(len(actions)):
+            actions[h] = policy(np.concatenate([data.qpos, data.qvel]))
+            data.ctrl[:] = actions[h]
+            for _ in range(self.substeps):
+                mujoco.mj_step(model, data)
+        if not (np.isfinite(actions).all() and np.isfinite(data.qpos).all()):
+            return None
+        return np.clip(self._spline_fit @ actions, -self.bound, self.bound)
 
     def controls(self, knots: np.ndarray) -> np.ndarray:
         """(S, K, nu) knots -> (S, H * substeps, nu) per physics step, held over agent steps."""

@@ -4,6 +4,7 @@ Session, so that the lab reproduces every number.
     python -m rwm_lab.studies.humanoid episodes --variants none,rwm,jacobian --seeds 0-19
     python -m rwm_lab.studies.humanoid long --variants none,rwm --seeds 0-2 --steps 5000
     python -m rwm_lab.studies.humanoid models --checkpoints A.safetensors,B.safetensors
+    python -m rwm_lab.studies.humanoid combine A.json B.json --out AB.json
 
 `episodes`: one Session per seed (the scene's perturbation, the seed's gains and initial state),
 run until its first episode ends (500 agent steps or a fall); the same seed meets the same
@@ -12,6 +13,8 @@ optionally with controller fields: `rwm[key=value;key=value]`. `--swap A,B` exch
 actuators while the perturbation is ON (the scene's `perturbation.swap`).
 `long`: one Session per seed over the scene's ON/OFF schedule (many episodes; the controller is
 never reset): falls and reward in ON and OFF periods, |a_c| at the end of each OFF period.
+`combine`: `long` results of the same scene, steps and overrides on other seeds, reported as one
+(the comparisons to `none` take every seed).
 `models`: the world models' k-step prediction errors on fresh held-out rollouts, and their latent
 error with and without the scene's perturbation (how visible the perturbation is to F).
 """
@@ -30,7 +33,7 @@ from rwm_lab.agents.lqr import compute_standing_lqr
 from rwm_lab.agents.world_models import load_world_model
 from rwm_lab.config.process import configure_process
 from rwm_lab.config.scene import Scene, load_scene
-from rwm_lab.core.metrics import binomial_ci
+from rwm_lab.core.metrics import binomial_ci, normalise_reward, seed_bootstrap_ci
 from rwm_lab.envs.registry import build_env
 from rwm_lab.sim.conditions import CONDITIONS, condition_session, split_conditions
 from rwm_lab.sim.run import run
@@ -182,7 +185,10 @@ def run_long(scene: Scene, condition: str, seed: int, steps: int) -> dict:
     """One Session over `steps` agent steps of the scene's ON/OFF schedule, many episodes, through
     `run` (the episode-end rule of every run: the controller keeps what it learned)."""
     session = condition_session(scene, condition, seed)
-    stats = {p: {"steps": 0, "reward": 0.0, "falls": 0, "episodes": 0} for p in ("on", "off")}
+    stats = {
+        p: {"steps": 0, "reward": 0.0, "falls": 0, "episodes": 0, "speed": 0.0, "upright": 0}
+        for p in ("on", "off")
+    }
     ac_off_end: list[float] = []
     last = {"period": None, "ac": 0.0, "ac_max": 0.0}
 
@@ -193,6 +199,8 @@ def run_long(scene: Scene, condition: str, seed: int, steps: int) -> dict:
         st = stats[period]
         st["steps"] += 1
         st["reward"] += r.reward
+        st["speed"] += r.task.get("forward_speed", np.nan)
+        st["upright"] += int(r.task.get("head_height", np.nan) > UPRIGHT_HEAD_HEIGHT)
         st["falls"] += int(r.done and (r.task.get("fell", False) or "diverged" in r.events))
         st["episodes"] += int(r.done)
         last["period"], last["ac"] = period, float(np.linalg.norm(r.ac))
@@ -203,8 +211,11 @@ def run_long(scene: Scene, condition: str, seed: int, steps: int) -> dict:
     out = {"seed": seed, "wall_s": time.perf_counter() - t0}
     for p, st in stats.items():
         out[f"falls_{p}"] = st["falls"]
+        out[f"steps_{p}"] = st["steps"]
         out[f"episodes_{p}"] = st["episodes"]
         out[f"reward_per_step_{p}"] = st["reward"] / max(st["steps"], 1)
+        out[f"forward_speed_{p}"] = st["speed"] / max(st["steps"], 1)  # CoM v_x (NaN: none)
+        out[f"upright_frac_{p}"] = st["upright"] / max(st["steps"], 1)  # head above 1 m
     # an episode still running at the end counts as one (not fallen)
     out["falls"] = stats["on"]["falls"] + stats["off"]["falls"]
     out["episodes"] = stats["on"]["episodes"] + stats["off"]["episodes"] + 1
@@ -214,13 +225,19 @@ def run_long(scene: Scene, condition: str, seed: int, steps: int) -> dict:
     return out
 
 
-def fall_share_ratio(
-    first: list[dict], second: list[dict], n_resamples: int = 10000, seed: int = 0
+def rate_ratio(
+    first: list[dict],
+    second: list[dict],
+    count: str = "falls",
+    per: str = "episodes",
+    n_resamples: int = 10000,
+    seed: int = 0,
 ) -> dict:
-    """Seeds as the unit: the second's summed fall share (falls / episodes over all seeds)
-    over the first's, and a bootstrap interval that resamples seeds (the pair of runs)."""
-    f = np.array([[r["falls"], r["episodes"]] for r in first], dtype=float)
-    g = np.array([[r["falls"], r["episodes"]] for r in second], dtype=float)
+    """Seeds as the unit: the second's summed rate (`count` / `per` over all seeds) over the
+    first's, and a bootstrap interval that resamples seeds (the pair of runs). The default is
+    the fall share, falls per episode; `falls_on` per `steps_on` is the fall rate while ON."""
+    f = np.array([[r[count], r[per]] for r in first], dtype=float)
+    g = np.array([[r[count], r[per]] for r in second], dtype=float)
 
     def ratio(i):
         a, b = f[i].sum(0), g[i].sum(0)
@@ -233,47 +250,192 @@ def fall_share_ratio(
     return {"ratio": float(ratio(np.arange(n))), "ci95": [float(lo), float(hi)]}
 
 
+def normalised_on_reward(none: list[dict], other: list[dict]) -> dict:
+    """Per seed, the variant's ON reward per step with that seed's No Adaptation ON -> 0 and
+    OFF -> 1 (paper section 5.3); the median over seeds and a seed-bootstrap interval."""
+    values = [
+        normalise_reward(o["reward_per_step_on"], n["reward_per_step_on"], n["reward_per_step_off"])
+        for n, o in zip(none, other, strict=True)
+    ]
+    median, lo, hi = seed_bootstrap_ci([[v] for v in values])
+    return {"per_seed": values, "median": median, "ci95": [lo, hi]}
+
+
+def print_variant(label: str, runs: list[dict]) -> None:
+    """One variant's seeds: totals, then a line per seed."""
+    keys = ("falls_on", "falls_off", "falls", "episodes", "steps_on", "steps_off")
+    tot = {k: sum(r[k] for r in runs) for k in keys}
+    mean = {
+        k: float(np.mean([r.get(k, np.nan) for r in runs]))
+        for k in ("reward_per_step_on", "reward_per_step_off", "forward_speed_on",
+                  "forward_speed_off")
+    }  # fmt: skip
+    ac = [a for r in runs for a in r["ac_norm_at_off_ends"]]
+    print(
+        f"{label:40s} falls {tot['falls']}/{tot['episodes']} episodes (ON {tot['falls_on']} "
+        f"in {tot['steps_on']} steps, OFF {tot['falls_off']} in {tot['steps_off']})  "
+        f"reward/step ON {mean['reward_per_step_on']:.3f} OFF "
+        f"{mean['reward_per_step_off']:.3f}  v_x ON {mean['forward_speed_on']:.2f} OFF "
+        f"{mean['forward_speed_off']:.2f} m/s  max|ac_i| "
+        f"{max(r['ac_abs_max'] for r in runs):.2f}  guard events "
+        f"{sum(r['resets'] for r in runs)}  |ac| at OFF ends {np.round(ac, 2).tolist()}",
+        flush=True,
+    )
+    for r in runs:
+        print(
+            f"  seed {r['seed']}: falls {r['falls']}/{r['episodes']} (ON {r['falls_on']})  "
+            f"reward/step ON {r['reward_per_step_on']:.3f} OFF {r['reward_per_step_off']:.3f}  "
+            f"max|ac_i| {r['ac_abs_max']:.2f}  resets {r['resets']}  ({r['wall_s']:.0f} s)",
+            flush=True,
+        )
+
+
+def compare_to_none(results: dict) -> None:
+    """With `none` the first variant: every other's fall share, ON fall rate, ON reward per step
+    and normalised ON reward against it, seeds as the unit (added to `results` and printed)."""
+    variants = results["variants"]
+    labels = list(variants)
+    if not labels or labels[0] != "none":
+        return
+    for label in labels[1:]:
+        share = rate_ratio(variants["none"], variants[label])
+        results[f"fall_share_ratio_{label}_vs_none"] = share
+        line = (
+            f"{label} vs none (seed bootstrap): fall share ratio {share['ratio']:.3f} "
+            f"[{share['ci95'][0]:.3f}, {share['ci95'][1]:.3f}]"
+        )
+        if all("steps_on" in r for r in variants["none"] + variants[label]):
+            on = rate_ratio(variants["none"], variants[label], "falls_on", "steps_on")
+            norm = normalised_on_reward(variants["none"], variants[label])
+
+            def totals(runs):  # the ON reward summed, as a count for the ratio of rates
+                return [{**r, "reward_on": r["reward_per_step_on"] * r["steps_on"]} for r in runs]
+
+            reward = rate_ratio(totals(variants["none"]), totals(variants[label]), "reward_on",
+                                "steps_on")  # fmt: skip
+            results[f"on_fall_rate_ratio_{label}_vs_none"] = on
+            results[f"on_reward_ratio_{label}_vs_none"] = reward
+            results[f"normalised_on_reward_{label}"] = norm
+            line += (
+                f"; ON fall rate ratio {on['ratio']:.3f} [{on['ci95'][0]:.3f}, "
+                f"{on['ci95'][1]:.3f}]; ON reward ratio {reward['ratio']:.3f} "
+                f"[{reward['ci95'][0]:.3f}, {reward['ci95'][1]:.3f}]; normalised ON reward "
+                f"{norm['median']:.3f} [{norm['ci95'][0]:.3f}, {norm['ci95'][1]:.3f}]"
+            )
+        print(line, flush=True)
+
+
+def plot_long(results: dict, path: Path) -> None:
+    """Per variant, one dot per seed: falls per 1,000 agent steps while ON and OFF, and the task
+    reward per agent step while ON and OFF (the walk reward on the walk scenes)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    variants = results["variants"]
+    labels = list(variants)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    panels = (("falls per 1,000 agent steps", lambda r, p: 1e3 * r[f"falls_{p}"] / max(r[f"steps_{p}"], 1)),
+              ("task reward per agent step", lambda r, p: r[f"reward_per_step_{p}"]))  # fmt: skip
+    rng = np.random.default_rng(0)
+    for ax, (ylabel, value) in zip(axes, panels, strict=True):
+        for offset, period, color in ((-0.17, "on", "tab:red"), (0.17, "off", "tab:blue")):
+            for i, label in enumerate(labels):
+                v = np.array([value(r, period) for r in variants[label]])
+                x = i + offset + rng.uniform(-0.05, 0.05, len(v))
+                ax.scatter(x, v, s=22, color=color, alpha=0.8,
+                           label=f"perturbation {period.upper()}" if i == 0 else None)  # fmt: skip
+                ax.hlines(np.mean(v), i + offset - 0.12, i + offset + 0.12, color=color, lw=2)
+        ax.set_xticks(range(len(labels)), labels)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].legend(loc="best", fontsize=9)
+    n = len(next(iter(variants.values()))) if variants else 0
+    overrides = " ".join(results.get("overrides") or [])
+    fig.suptitle(
+        f"{results['scene']}: {n} seeds, {results['steps']} agent steps each (dots: seeds, "
+        "bars: means)" + (f"\n{overrides}" if overrides else ""),
+        fontsize=10,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_results(results: dict, out: Path | None) -> None:
+    if out:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(results, indent=1) + "\n")
+
+
 def cmd_long(args) -> int:
     base = load_scene(args.scene, args.overrides)
     if args.checkpoint:
         base = base.replace("agent", checkpoint=args.checkpoint)
-    results = {"scene": base.name, "steps": args.steps, "variants": {}}
+    results = {"scene": base.name, "steps": args.steps, "overrides": args.overrides,
+               "variants": {}}  # fmt: skip
     for label in split_conditions(args.variants):
         runs = [run_long(base, label, s, args.steps) for s in parse_seeds(args.seeds)]
         results["variants"][label] = runs
-        tot = {k: sum(r[k] for r in runs) for k in ("falls_on", "falls_off", "falls", "episodes")}
-        rew = {
-            k: float(np.mean([r[k] for r in runs]))
-            for k in ("reward_per_step_on", "reward_per_step_off")
-        }
-        ac = [a for r in runs for a in r["ac_norm_at_off_ends"]]
-        print(
-            f"{label:40s} falls {tot['falls']}/{tot['episodes']} episodes (ON {tot['falls_on']} "
-            f"OFF {tot['falls_off']})  reward/step ON {rew['reward_per_step_on']:.3f} OFF "
-            f"{rew['reward_per_step_off']:.3f}  max|ac_i| "
-            f"{max(r['ac_abs_max'] for r in runs):.2f}  guard events "
-            f"{sum(r['resets'] for r in runs)}  |ac| at OFF ends {np.round(ac, 2).tolist()}",
-            flush=True,
-        )
-        for r in runs:
-            print(
-                f"  seed {r['seed']}: falls {r['falls']}/{r['episodes']}  max|ac_i| "
-                f"{r['ac_abs_max']:.2f}  resets {r['resets']}  ({r['wall_s']:.0f} s)",
-                flush=True,
-            )
+        print_variant(label, runs)
+    compare_to_none(results)
+    write_results(results, args.out)
+    if args.figure:
+        plot_long(results, args.figure)
+    return 0
+
+
+def combine(parts: list[dict], names: list[str], keep: list[str] | None = None) -> dict:
+    """`long` results of the same scene, steps and overrides on different seeds, as one (only
+    the variants in `keep`, if given)."""
+    first = parts[0]
+    results = {k: first.get(k) for k in ("scene", "steps", "overrides")}
+    results["variants"] = {}
+    for part, name in zip(parts, names, strict=True):
+        for key in ("scene", "steps", "overrides"):
+            if part.get(key) != first.get(key):
+                raise ValueError(
+                    f"{name}: {key} {part.get(key)!r} differs from {names[0]}'s "
+                    f"{first.get(key)!r}; accepted: results of one scene, steps and overrides"
+                )
+        for label, runs in part["variants"].items():
+            if keep and label not in keep:
+                continue
+            merged = results["variants"].setdefault(label, [])
+            seen = {r["seed"] for r in merged}
+            twice = sorted(seen & {r["seed"] for r in runs})
+            if twice:
+                raise ValueError(f"{name}: {label} seeds {twice} are in an earlier file too")
+            merged += runs
     labels = list(results["variants"])
-    if labels and labels[0] == "none":
-        for label in labels[1:]:
-            res = fall_share_ratio(results["variants"]["none"], results["variants"][label])
-            results[f"fall_share_ratio_{label}_vs_none"] = res
-            print(
-                f"{label} vs none: fall share ratio {res['ratio']:.3f} "
-                f"[{res['ci95'][0]:.3f}, {res['ci95'][1]:.3f}] (seed bootstrap)",
-                flush=True,
+    counts = {label: sorted(r["seed"] for r in results["variants"][label]) for label in labels}
+    if "none" in counts:
+        missing = {k: v for k, v in counts.items() if v != counts["none"]}
+        if missing:
+            raise ValueError(
+                f"seeds differ from none's {counts['none']}: {missing}; accepted: every "
+                "variant compared to none on the same seeds (drop one with --variants)"
             )
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(results, indent=1) + "\n")
+    return results
+
+
+def cmd_combine(args) -> int:
+    """`long` results from several files (seeds run apart) reported as one."""
+    try:
+        parts = [json.loads(Path(f).read_text()) for f in args.files]
+        keep = split_conditions(args.variants) if args.variants else None
+        results = combine(parts, args.files, keep)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        print(f"combine: {exc}", file=sys.stderr)
+        return 2
+    for label, runs in results["variants"].items():
+        runs.sort(key=lambda r: r["seed"])
+        print_variant(label, runs)
+    compare_to_none(results)
+    write_results(results, args.out)
+    if args.figure:
+        plot_long(results, args.figure)
     return 0
 
 
@@ -322,6 +484,7 @@ def parser() -> argparse.ArgumentParser:
     g = sub.add_parser("long", help="one long Session per seed over the ON/OFF schedule")
     g.add_argument("--variants", default="none,rwm,jacobian", help="as for `episodes`")
     g.add_argument("--steps", type=int, default=5000, help="agent steps per seed")
+    g.add_argument("--figure", type=Path, default=None, help="PNG: falls and reward per seed")
     m = sub.add_parser("models", help="world-model accuracy and perturbation visibility")
     m.add_argument("--checkpoints", required=True, help="comma-separated world-model files")
     m.add_argument("--steps", type=int, default=10_000, help="agent steps of held-out rollouts")
@@ -338,13 +501,20 @@ def parser() -> argparse.ArgumentParser:
         q.add_argument("--out", type=Path, default=None, help="JSON results file")
     for q in (e, g):
         q.add_argument("--checkpoint", default="", help="world model (default: the scene's)")
+    c = sub.add_parser("combine", help="`long` results of the same settings on other seeds as one")
+    c.add_argument("files", nargs="+", help="JSON files written by `long --out`")
+    c.add_argument("--variants", default="", help="keep only these (default: all)")
+    c.add_argument("--out", type=Path, default=None, help="JSON results file")
+    c.add_argument("--figure", type=Path, default=None, help="PNG: falls and reward per seed")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     configure_process()
     args = parser().parse_args(argv)
-    return {"episodes": cmd_episodes, "long": cmd_long, "models": cmd_models}[args.command](args)
+    commands = {"episodes": cmd_episodes, "long": cmd_long, "models": cmd_models,
+                "combine": cmd_combine}  # fmt: skip
+    return commands[args.command](args)
 
 
 if __name__ == "__main__":

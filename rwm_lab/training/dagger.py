@@ -10,6 +10,11 @@ evaluated alone: `eval_episodes` episodes of `eval_steps` agent steps from the s
 starts (seeds fixed), reporting the task return, the upright fraction (head above 1 m; a fall
 ends the episode and counts its remaining steps as not upright) and the mean forward speed.
 
+The planner's action depends on its warm start (its own plan of the step before) as much as on
+the state, which the policy cannot see. `--warm-start learner` starts every label after the
+first fit from the learner's own plan instead, so that the labels are a function of the state
+(and the learner), as the policy is.
+
 The planner costs ~100-350 ms a label on one CPU thread, so runs are long: they go in the
 background in chunks (`--max-wall-s`, then `--resume`), checkpointed at episode ends with the
 labels (`data.npz`) in the run folder (default `runs/humanoid-walk-dagger/`), laid out as
@@ -45,9 +50,14 @@ from rwm_lab.training.runfolder import (
 
 UPRIGHT_HEAD_HEIGHT = 1.0
 """An evaluation step counts as upright while the head is above this height (m)."""
+WARM_STARTS = ("planner", "learner")
+"""`DaggerConfig.warm_start`'s choices."""
 CURVE_KEYS = ("iteration", "labels", "mean_return", "mean_upright_frac", "mean_forward_speed",
               "falls", "wall_time_s")  # fmt: skip
 """An evaluation's entries in the manifest's learning curve."""
+OPTIONAL_CURVE_KEYS = ("p_planner", "warm_start")
+"""Entries that evaluations before `warm_start` existed lack."""
+CURVE_KEYS += OPTIONAL_CURVE_KEYS
 
 
 @dataclass(frozen=True)
@@ -63,6 +73,11 @@ class DaggerConfig:
     beta: float = 0.5
     """Iteration k executes the planner's action with probability `beta` ** k (else the
     learner's)."""
+    warm_start: str = "planner"
+    """The planner's warm start for each label: "planner", its own plan of the step before,
+    shifted (the scene's planner); "learner", once a policy is fitted, the policy's own plan
+    from the labelled state (`MPPIPlanner.policy_knots`), so that a label is a function of the
+    state and the learner, not of the planner's history."""
     episode_steps: int = 500
     """Agent steps per rollout episode at most (a fall ends it sooner)."""
     hidden: tuple[int, ...] = (256, 256)
@@ -92,6 +107,10 @@ class DaggerConfig:
             raise ValueError(f"hidden={self.hidden!r}: accepted: one or more widths >= 1")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr!r}")
+        if self.warm_start not in WARM_STARTS:
+            raise ValueError(
+                f"warm_start={self.warm_start!r}: accepted: {', '.join(map(repr, WARM_STARTS))}"
+            )
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"beta must be in [0, 1], got {self.beta!r}")
 
@@ -210,7 +229,10 @@ def train(run: Path, cfg: DaggerConfig, resume: bool, command: list[str]) -> dic
             ret, length, fell, upright, speed = 0.0, 0, False, 0, 0.0
             while length < cfg.episode_steps and state["step"] < end:
                 t0 = time.perf_counter()
-                label = planner.act(obs)
+                warm = None
+                if cfg.warm_start == "learner" and state["iteration"] > 0:
+                    warm = planner.policy_knots(obs, learner.act)
+                label = planner.act(obs, warm)
                 state["label_time_s"] += time.perf_counter() - t0
                 learner.obs.append(obs.copy())
                 learner.labels.append(label.astype(np.float32))
@@ -241,7 +263,8 @@ def train(run: Path, cfg: DaggerConfig, resume: bool, command: list[str]) -> dic
                 state["updates"] += 1
                 state["iteration"] = iteration + 1
                 ev = evaluate(learner, eval_env, cfg.eval_episodes, cfg.eval_steps, 20_000)
-                ev.update(iteration=iteration + 1, labels=len(learner.labels), fit_mse=mse)
+                ev.update(iteration=iteration + 1, labels=len(learner.labels), fit_mse=mse,
+                          p_planner=p_planner, warm_start=cfg.warm_start)  # fmt: skip
                 loop.evaluated(ev, export)
                 tqdm.write(
                     f"iteration {iteration + 1}: {len(learner.labels)} labels, fit mse "
@@ -286,7 +309,10 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
             f"the policy alone; upright = head above {UPRIGHT_HEAD_HEIGHT} m, a fall counts "
             "the episode's remaining steps as not upright; forward speed = mean CoM v_x"
         ),
-        "learning_curve": [{k: e[k] for k in CURVE_KEYS} for e in state["evals"]],
+        "learning_curve": [
+            {k: e[k] for k in CURVE_KEYS if k in e or k not in OPTIONAL_CURVE_KEYS}
+            for e in state["evals"]
+        ],
     }
     write_manifest(dest, manifest)
     if manifest["learning_curve"]:
@@ -335,7 +361,7 @@ COMMAND = TrainerCommand(
     out="runs/humanoid-walk-dagger",
     export_to="checkpoints/humanoid-walk-bc.safetensors",
     configs={"train_config": DaggerConfig},
-    resumable=("steps", "max_wall_s", "eval_episodes"),
+    resumable=("steps", "max_wall_s", "eval_episodes", "beta", "warm_start"),
     smoke={
         DaggerConfig: {
             "steps": 40,
