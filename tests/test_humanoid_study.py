@@ -80,6 +80,11 @@ def test_long_results_on_other_seeds_combine_into_one_comparison(tmp_path, capsy
     assert "oracle" in capsys.readouterr().err
     assert main(["combine", str(files[0]), str(files[0])]) == 2
     assert "in an earlier file too" in capsys.readouterr().err
+    assert main(["combine", *map(str, files), "--variants", "none,idnetify"]) == 2
+    assert "idnetify: not in the files" in capsys.readouterr().err
+    (tmp_path / "other.json").write_text("[1, 2]")
+    assert main(["combine", str(tmp_path / "other.json")]) == 2
+    assert "not a results file" in capsys.readouterr().err
     b["steps"] = 500
     files[1].write_text(json.dumps(b))
     assert main(["combine", *map(str, files)]) == 2

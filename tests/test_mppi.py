@@ -71,6 +71,8 @@ def test_policy_knots_are_the_policys_own_plan() -> None:
     planner.rng.bit_generator.state = rng
     warmed = planner.act(obs, warm=knots)  # the same samples' noise about another plan
     assert np.abs(warmed).max() <= 2.0 and not np.allclose(own, warmed)
+    with pytest.raises(ValueError, match="warm: knots of shape"):
+        planner.act(obs, warm=u)  # one action is not a plan
 
 
 def test_spline_interpolates_and_holds() -> None:

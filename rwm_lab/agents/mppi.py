@@ -150,6 +150,8 @@ class MPPIPlanner:
             self.reset()
         self._root = root.copy()
         if warm is not None:
+            if np.shape(warm) != self.knots.shape:
+                raise ValueError(f"warm: knots of shape {self.knots.shape}, got {np.shape(warm)}")
             self.knots = np.asarray(warm, dtype=float).copy()
         data.qpos[:], data.qvel[:] = obs[: model.nq], obs[model.nq :]
         data.time = 0.0

@@ -379,16 +379,24 @@ def cmd_long(args) -> int:
         runs = [run_long(base, label, s, args.steps) for s in parse_seeds(args.seeds)]
         results["variants"][label] = runs
         print_variant(label, runs)
-    compare_to_none(results)
-    write_results(results, args.out)
-    if args.figure:
-        plot_long(results, args.figure)
+    finish_long(results, args.out, args.figure)
     return 0
+
+
+def finish_long(results: dict, out: Path | None, figure: Path | None) -> None:
+    """The comparisons to none (printed), then the JSON and the figure if asked for."""
+    compare_to_none(results)
+    write_results(results, out)
+    if figure:
+        plot_long(results, figure)
 
 
 def combine(parts: list[dict], names: list[str], keep: list[str] | None = None) -> dict:
     """`long` results of the same scene, steps and overrides on different seeds, as one (only
     the variants in `keep`, if given)."""
+    for part, name in zip(parts, names, strict=True):
+        if not isinstance(part, dict) or not isinstance(part.get("variants"), dict):
+            raise TypeError(f"{name}: not a results file of `long --out` (no variants)")
     first = parts[0]
     results = {k: first.get(k) for k in ("scene", "steps", "overrides")}
     results["variants"] = {}
@@ -408,6 +416,12 @@ def combine(parts: list[dict], names: list[str], keep: list[str] | None = None) 
             if twice:
                 raise ValueError(f"{name}: {label} seeds {twice} are in an earlier file too")
             merged += runs
+    unknown = sorted(set(keep or ()) - set(results["variants"]))
+    if unknown:
+        found = sorted({label for part in parts for label in part["variants"]})
+        raise ValueError(f"--variants {', '.join(unknown)}: not in the files; they hold {found}")
+    for runs in results["variants"].values():
+        runs.sort(key=lambda r: r["seed"])  # none and the others pair up seed by seed
     labels = list(results["variants"])
     counts = {label: sorted(r["seed"] for r in results["variants"][label]) for label in labels}
     if "none" in counts:
@@ -430,12 +444,8 @@ def cmd_combine(args) -> int:
         print(f"combine: {exc}", file=sys.stderr)
         return 2
     for label, runs in results["variants"].items():
-        runs.sort(key=lambda r: r["seed"])
         print_variant(label, runs)
-    compare_to_none(results)
-    write_results(results, args.out)
-    if args.figure:
-        plot_long(results, args.figure)
+    finish_long(results, args.out, args.figure)
     return 0
 
 

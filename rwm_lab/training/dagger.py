@@ -53,11 +53,9 @@ UPRIGHT_HEAD_HEIGHT = 1.0
 WARM_STARTS = ("planner", "learner")
 """`DaggerConfig.warm_start`'s choices."""
 CURVE_KEYS = ("iteration", "labels", "mean_return", "mean_upright_frac", "mean_forward_speed",
-              "falls", "wall_time_s")  # fmt: skip
-"""An evaluation's entries in the manifest's learning curve."""
-OPTIONAL_CURVE_KEYS = ("p_planner", "warm_start")
-"""Entries that evaluations before `warm_start` existed lack."""
-CURVE_KEYS += OPTIONAL_CURVE_KEYS
+              "falls", "wall_time_s", "p_planner", "warm_start")  # fmt: skip
+"""An evaluation's entries in the manifest's learning curve (evaluations from before
+`warm_start` existed lack the last two)."""
 
 
 @dataclass(frozen=True)
@@ -309,10 +307,7 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
             f"the policy alone; upright = head above {UPRIGHT_HEAD_HEIGHT} m, a fall counts "
             "the episode's remaining steps as not upright; forward speed = mean CoM v_x"
         ),
-        "learning_curve": [
-            {k: e[k] for k in CURVE_KEYS if k in e or k not in OPTIONAL_CURVE_KEYS}
-            for e in state["evals"]
-        ],
+        "learning_curve": [{k: e[k] for k in CURVE_KEYS if k in e} for e in state["evals"]],
     }
     write_manifest(dest, manifest)
     if manifest["learning_curve"]:
