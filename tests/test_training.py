@@ -132,7 +132,13 @@ def test_shipped_world_model_commands_rebuild_their_configs(name) -> None:
     manifest = json.loads((CHECKPOINTS / f"{name}.json").read_text())
     args = fit_world_model.parser().parse_args(manifest["command"][3:])
     cfg = json.loads(json.dumps(dataclasses.asdict(build(fit_world_model.FitConfig, args))))
-    assert cfg == manifest["config"]
+    stored = manifest["config"]
+    assert {k: cfg[k] for k in stored} == stored
+    # Fields added since the checkpoint was fitted keep what it was fitted with: their defaults.
+    default = json.loads(json.dumps(dataclasses.asdict(fit_world_model.FitConfig())))
+    assert {k: cfg[k] for k in cfg.keys() - stored.keys()} == {
+        k: default[k] for k in cfg.keys() - stored.keys()
+    }
 
 
 def test_tuple_fields_are_comma_separated() -> None:

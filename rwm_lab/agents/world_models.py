@@ -39,6 +39,19 @@ class FitConfig:
     """Per-step correlation of the noise (AR(1)); episodes cycle through levels x correlations."""
     episode_steps: int = 0
     """Agent steps per rollout episode at most; 0 = the task's (500) or a fall."""
+    gain_levels: tuple[float, ...] = (1.0,)
+    """Episodes cycle through these too (after the levels and correlations): at a level g < 1
+    each actuator's executed action is scaled by a gain drawn from U[g, 1] for the episode, as
+    a weakened body's would be; the data record the executed action (1 = no scaling)."""
+    branches: int = 0
+    """State latent only: extra `horizon`-step segments per training transition, simulated on
+    the nominal body from its recorded state with the recorded actions times per-actuator gains
+    from U[`branch_gain_low`, 1] plus Gaussian noise `branch_noise` (cheap data around an
+    expensive base policy's states)."""
+    branch_noise: float = 0.2
+    """Standard deviation of the branches' action noise."""
+    branch_gain_low: float = 0.3
+    """Lowest per-actuator gain of a branch's actions."""
     hidden_dim: int = 256
     """Hidden units of the dynamics (and reward) MLPs, two layers each."""
     whiten: float = 0.01
@@ -72,6 +85,18 @@ class FitConfig:
             raise ValueError(f"latent={self.latent!r}; accepted: {', '.join(LATENTS)}")
         if self.latent_dim % 8:
             raise ValueError(f"latent_dim={self.latent_dim}; accepted: a multiple of 8")
+        if not all(0.0 < g <= 1.0 for g in self.gain_levels):
+            raise ValueError(f"gain_levels={self.gain_levels}; accepted: levels in (0, 1]")
+        if self.branches < 0 or self.branch_noise < 0 or not 0.0 < self.branch_gain_low <= 1.0:
+            raise ValueError(
+                f"branches={self.branches}, branch_noise={self.branch_noise}, branch_gain_low="
+                f"{self.branch_gain_low}; accepted: branches >= 0, noise >= 0, gain in (0, 1]"
+            )
+        if self.branches and self.latent != "state":
+            raise ValueError(
+                f"branches={self.branches} with latent={self.latent!r}; accepted: "
+                "branches with the state latent only (branches have no reward)"
+            )
         if self.steps < 2 * (self.horizon + 1) or self.epochs <= 0:
             raise ValueError(
                 f"steps={self.steps}, epochs={self.epochs}: need steps > 2 (H+1), epochs > 0"

@@ -24,10 +24,12 @@ import argparse
 import dataclasses
 import json
 import platform
+import signal
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Self
 
 import mujoco
 import numpy as np
@@ -99,6 +101,9 @@ class Rollouts:
     """(E,) agent steps per episode."""
     fell: np.ndarray
     """(E,) whether the episode ended in a fall."""
+    states: np.ndarray | None = None
+    """(sum T_i + 1, nq + nv) the observed states [qpos, qvel] beside the features (branches
+    start from them), or None."""
 
     def starts(self, horizon: int) -> tuple[np.ndarray, np.ndarray]:
         """(feature index, action index) of every subsequence of `horizon` steps in an episode."""
@@ -125,7 +130,67 @@ class Rollouts:
             pick(self.rewards, a_off, 0),
             self.lengths[episodes],
             self.fell[episodes],
+            None if self.states is None else pick(self.states, f_off, 1),
         )
+
+    @staticmethod
+    def join(parts: list[Rollouts]) -> Rollouts:
+        """One set of episodes from several (states kept only if every part has them)."""
+        states = [p.states for p in parts]
+        return Rollouts(
+            np.concatenate([p.features for p in parts]),
+            np.concatenate([p.actions for p in parts]),
+            np.concatenate([p.rewards for p in parts]),
+            np.concatenate([p.lengths for p in parts]),
+            np.concatenate([p.fell for p in parts]),
+            None if any(x is None for x in states) else np.concatenate(states),
+        )
+
+
+def episode_settings(cfg: FitConfig, episode: int) -> tuple[float, float, float]:
+    """(noise std, noise correlation, gain level) of an episode: episodes cycle through
+    noise_levels, then noise_corr, then gain_levels."""
+    L, C = len(cfg.noise_levels), len(cfg.noise_corr)
+    return (
+        cfg.noise_levels[episode % L],
+        cfg.noise_corr[(episode // L) % C],
+        cfg.gain_levels[(episode // (L * C)) % len(cfg.gain_levels)],
+    )
+
+
+def rollout_episode(
+    env, controller, policy, cfg: FitConfig, episode: int, rng, steps: int, stop=None, reset=None
+) -> Rollouts:
+    """One base-policy episode (at most `steps` agent steps) from the standing state of seed
+    `cfg.seed` and this episode index, with `episode_settings`' action noise and gains;
+    `stop()` true ends it early (an interrupted episode is kept, not a fall); `reset()`, if
+    given, starts the policy afresh (the planner's plan)."""
+    sigma, corr, level = episode_settings(cfg, episode)
+    obs = reset_to_standing(env, cfg.seed * 100_003 + episode, controller.q_ref)
+    if hasattr(policy, "reset"):
+        policy.reset()
+    gains = rng.uniform(level, 1.0, env.action_dim) if level < 1.0 else None
+    ep_s, ep_a, ep_r = [obs], [], []
+    noise = rng.normal(0.0, sigma, env.action_dim)
+    done, limit, bound = False, min(cfg.episode_steps or env.episode_steps, steps), env.action_bound
+    while not done and len(ep_a) < limit and not (stop and stop()):
+        a = np.clip(policy(obs) + noise, -bound, bound)
+        if gains is not None:
+            a = gains * a
+        obs, r, done, _ = env.step(a)
+        ep_s.append(obs)
+        ep_a.append(a)
+        ep_r.append(r)
+        noise = corr * noise + np.sqrt(1 - corr**2) * rng.normal(0.0, sigma, env.action_dim)
+    states = np.asarray(ep_s)
+    return Rollouts(
+        state_features(controller, states).astype(np.float32),
+        np.asarray(ep_a, dtype=np.float32).reshape(-1, env.action_dim),
+        np.asarray(ep_r, dtype=np.float32),
+        np.asarray([len(ep_a)]),
+        np.asarray([bool(getattr(env, "fell", False))]),
+        states.astype(np.float32),
+    )
 
 
 def collect_rollouts(
@@ -138,46 +203,158 @@ def collect_rollouts(
     episode_steps: int = 0,
     progress=None,
     policy=None,
+    gain_levels=(1.0,),
+    reset=None,
 ) -> Rollouts:
     """Base-policy episodes from standing initial states with AR(1) Gaussian action noise; the
-    episodes cycle through noise_levels x noise_corr. No perturbation.
+    episodes cycle through noise_levels x noise_corr (x gain_levels). No perturbation.
 
     `controller` (an `LQRStandController`) gives the standing pose and the features' reference;
-    `policy` (state obs -> action, NumPy) is the base policy, by default `controller.act`."""
+    `policy` (state obs -> action, NumPy) is the base policy, by default `controller.act`. One
+    random stream runs through every episode (`EpisodeStore` gives each its own)."""
+    cfg = FitConfig(
+        steps=max(steps, 8),
+        noise_levels=tuple(noise_levels),
+        noise_corr=tuple(noise_corr),
+        gain_levels=tuple(gain_levels),
+        episode_steps=episode_steps,
+        seed=seed,
+    )
     policy = policy or controller.act
     rng = np.random.default_rng([seed, 17])
-    feats, acts, rews, lengths, fell = [], [], [], [], []
-    done_steps, episode = 0, 0
-    bound = env.action_bound
+    parts, done_steps = [], 0
     while done_steps < steps:
-        sigma = noise_levels[episode % len(noise_levels)]
-        corr = noise_corr[(episode // len(noise_levels)) % len(noise_corr)]
-        obs = reset_to_standing(env, seed * 100_003 + episode, controller.q_ref)
-        ep_f, ep_a, ep_r = [state_features(controller, obs)], [], []
-        noise = rng.normal(0.0, sigma, env.action_dim)
-        done, limit = False, episode_steps or env.episode_steps
-        while not done and done_steps < steps and len(ep_a) < limit:
-            a = np.clip(policy(obs) + noise, -bound, bound)
-            obs, r, done, _ = env.step(a)
-            ep_f.append(state_features(controller, obs))
-            ep_a.append(a)
-            ep_r.append(r)
-            noise = corr * noise + np.sqrt(1 - corr**2) * rng.normal(0.0, sigma, env.action_dim)
-            done_steps += 1
-            if progress is not None:
-                progress(1)
-        feats.append(np.asarray(ep_f))
-        acts.append(np.asarray(ep_a))
-        rews.append(np.asarray(ep_r))
-        lengths.append(len(ep_a))
-        fell.append(bool(getattr(env, "fell", False)))
-        episode += 1
+        part = rollout_episode(
+            env, controller, policy, cfg, len(parts), rng, steps - done_steps, reset=reset
+        )
+        parts.append(part)
+        done_steps += int(part.lengths[0])
+        if progress is not None:
+            progress(int(part.lengths[0]))
+    return Rollouts.join(parts)
+
+
+class EpisodeStore:
+    """Rollout episodes kept one file each in a folder (`--data DIR`): `DIR/episodes/
+    s{seed}-e{episode}.npz`, each written whole (atomically) as it ends, so that a collection
+    stopped at any time keeps every finished episode, and a new one with the same seed goes on
+    from the next episode. Each episode draws its noise and gains from its own random stream."""
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder) / "episodes"
+
+    def files(self, seed: int | None = None) -> list[Path]:
+        pattern = "s*-e*.npz" if seed is None else f"s{seed}-e*.npz"
+        return sorted(self.folder.glob(pattern))
+
+    def load(self, seed: int | None = None) -> Rollouts | None:
+        """Every stored episode (of one seed), or None if there is none."""
+        parts = []
+        for path in self.files(seed):
+            try:
+                with np.load(path, allow_pickle=False) as f:
+                    parts.append(
+                        Rollouts(
+                            f["features"],
+                            f["actions"],
+                            f["rewards"],
+                            f["lengths"],
+                            f["fell"],
+                            f["states"],
+                        )
+                    )
+            except (OSError, KeyError, ValueError) as exc:
+                raise ValueError(
+                    f"episode file {str(path)!r} is unreadable ({exc}); accepted: files that "
+                    "`rwm-lab train world-model --data` wrote (delete this one to go on)"
+                ) from exc
+        return Rollouts.join(parts) if parts else None
+
+    def collect(self, env, controller, policy, cfg: FitConfig, say, stop, reset=None) -> None:
+        """Episodes of seed `cfg.seed` until this seed has `cfg.steps` agent steps stored."""
+        done = self.load(cfg.seed)
+        steps = 0 if done is None else int(done.lengths.sum())
+        episode = len(self.files(cfg.seed))
+        if steps:
+            say(f"data: {steps} agent steps of seed {cfg.seed} stored in {episode} episodes")
+        while steps < cfg.steps and not stop():
+            t0 = time.perf_counter()
+            rng = np.random.default_rng([cfg.seed, 17, episode])
+            part = rollout_episode(
+                env, controller, policy, cfg, episode, rng, cfg.steps - steps, stop, reset
+            )
+            if part.lengths[0] > 0:
+                path = self.folder / f"s{cfg.seed}-e{episode:05d}.npz"
+                atomic_write(path, lambda tmp, part=part: _save_npz(tmp, part))
+                episode += 1
+                steps += int(part.lengths[0])
+                say(
+                    f"episode {episode}: {int(part.lengths[0])} steps"
+                    f"{' (fell)' if part.fell[0] else ''} in {time.perf_counter() - t0:.0f} s; "
+                    f"{steps}/{cfg.steps} steps stored"
+                )
+
+
+def _save_npz(tmp: Path, part: Rollouts) -> None:
+    with open(tmp, "wb") as f:
+        np.savez(
+            f,
+            features=part.features,
+            actions=part.actions,
+            rewards=part.rewards,
+            lengths=part.lengths,
+            fell=part.fell,
+            states=part.states,
+        )
+
+
+def branch(env, controller, data: Rollouts, cfg: FitConfig) -> Rollouts:
+    """`cfg.branches` segments of `cfg.horizon` steps per transition of `data`, simulated on the
+    nominal body (raw MuJoCo, the env's own model and steps per agent step) from the recorded
+    state, with the recorded actions times per-actuator gains U[branch_gain_low, 1] plus
+    N(0, branch_noise); segments that diverge are dropped. Rewards are 0 (not simulated)."""
+    if data.states is None:
+        raise ValueError(
+            "branches need the rollouts' states; accepted: data collected by this "
+            "version of `rwm-lab train world-model`"
+        )
+    model, H = env.model, cfg.horizon
+    sim = mujoco.MjData(model)
+    substeps = env._env._n_sub_steps * env.action_repeat
+    nq, bound = model.nq, env.action_bound
+    rng = np.random.default_rng([cfg.seed, 47])
+    f_idx, a_idx = data.starts(H)
+    states, actions = [], []
+    for fi, ai in zip(np.repeat(f_idx, cfg.branches), np.repeat(a_idx, cfg.branches)):
+        s0 = data.states[fi].astype(np.float64)
+        sim.qpos[:], sim.qvel[:] = s0[:nq], s0[nq:]
+        sim.qacc_warmstart[:] = 0.0
+        gains = rng.uniform(cfg.branch_gain_low, 1.0, model.nu)
+        seg_s, seg_a = [s0], []
+        for k in range(H):
+            a = np.clip(
+                gains * data.actions[ai + k] + rng.normal(0, cfg.branch_noise, model.nu),
+                -bound,
+                bound,
+            )
+            sim.ctrl[:] = a
+            for _ in range(substeps):
+                mujoco.mj_step(model, sim)
+            seg_s.append(np.concatenate([sim.qpos, sim.qvel]))
+            seg_a.append(a)
+        seg_s = np.asarray(seg_s)
+        if np.isfinite(seg_s).all() and np.abs(seg_s).max() < 1e4:
+            states.append(seg_s)
+            actions.append(np.asarray(seg_a))
+    n = len(states)
+    states = np.concatenate(states) if n else np.zeros((0, data.states.shape[1]))
     return Rollouts(
-        np.concatenate(feats).astype(np.float32),
-        np.concatenate(acts).astype(np.float32),
-        np.concatenate(rews).astype(np.float32),
-        np.asarray(lengths),
-        np.asarray(fell),
+        state_features(controller, states).astype(np.float32),
+        np.concatenate(actions).astype(np.float32) if n else np.zeros((0, model.nu), np.float32),
+        np.zeros(n * H, np.float32),
+        np.full(n, H),
+        np.zeros(n, bool),
+        states.astype(np.float32),
     )
 
 
@@ -338,6 +515,21 @@ def parser() -> argparse.ArgumentParser:
         help="weights path (default: the scene's agent.checkpoint for lqr, "
         "agent.world_model for sac); the manifest goes to the same path with .json",
     )
+    p.add_argument(
+        "--data",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="keep the rollouts in DIR/episodes, one file per episode as it ends: a collection "
+        "stopped (SIGTERM, Ctrl-C) keeps every episode, and one run again with the same --seed "
+        "goes on until that seed has --steps; the fit reads every seed's episodes in DIR",
+    )
+    p.add_argument("--collect-only", action="store_true", help="with --data: collect, do not fit")
+    p.add_argument(
+        "--no-collect",
+        action="store_true",
+        help="with --data: fit on the episodes already in DIR, collect nothing",
+    )
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     for cls in CONFIGS:
@@ -376,27 +568,64 @@ def cli(argv: list[str] | None = None) -> int:
     env = build_env(scene, cfg.seed)
     controller = compute_standing_lqr(env)
     try:
-        policy, base = _base_policy(scene, env)
+        policy, base, reset = _base_policy(scene, env)
     except (CheckpointError, ValueError) as exc:
         print(f"rwm-lab train world-model: error: {exc}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    data = collect_rollouts(
-        env,
-        controller,
-        cfg.steps,
-        cfg.noise_levels,
-        cfg.noise_corr,
-        cfg.seed,
-        cfg.episode_steps,
-        policy=policy,
-    )
+    if args.data is None:
+        data = collect_rollouts(
+            env,
+            controller,
+            cfg.steps,
+            cfg.noise_levels,
+            cfg.noise_corr,
+            cfg.seed,
+            cfg.episode_steps,
+            policy=policy,
+            gain_levels=cfg.gain_levels,
+            reset=reset,
+        )
+    else:
+        store = EpisodeStore(args.data)
+        try:
+            if not args.no_collect:
+                with StopOnSignal() as stop:
+                    store.collect(env, controller, policy or controller.act, cfg, say, stop, reset)
+                if stop.signal is not None:
+                    say(
+                        f"stopped by signal {stop.signal}: every finished episode is in {store.folder}"
+                    )
+                    return 130
+            if args.collect_only:
+                return 0
+            data = store.load()
+        except ValueError as exc:
+            print(f"rwm-lab train world-model: error: {exc}", file=sys.stderr)
+            return 2
+        if data is None or len(data.lengths) < 2:
+            print(
+                f"rwm-lab train world-model: error: {str(store.folder)!r} holds "
+                f"{0 if data is None else len(data.lengths)} episodes; accepted: at least 2 "
+                "(collect them without --no-collect)",
+                file=sys.stderr,
+            )
+            return 2
     t_collect = time.perf_counter() - t0
     train, val = split(data, 0.1, cfg.seed)
     say(
-        f"rollouts: {cfg.steps} agent steps, {len(data.lengths)} episodes "
+        f"rollouts: {int(data.lengths.sum())} agent steps, {len(data.lengths)} episodes "
         f"({int(data.fell.sum())} falls) in {t_collect:.0f} s"
     )
+    n_branch = 0
+    if cfg.branches:
+        t_b = time.perf_counter()
+        extra = branch(env, controller, train, cfg)
+        n_branch = len(extra.lengths)
+        say(
+            f"branches: {n_branch} segments of {cfg.horizon} steps in {time.perf_counter() - t_b:.0f} s"
+        )
+        train = Rollouts.join([train, extra])
     model = build_model(cfg, data.features.shape[1], data.actions.shape[1])
     t1 = time.perf_counter()
     history = fit(model, train, cfg)
@@ -415,10 +644,12 @@ def cli(argv: list[str] | None = None) -> int:
         "scene": scene.name,
         "latent": cfg.latent,
         "seed": cfg.seed,
-        "agent_steps": cfg.steps,
+        "agent_steps": int(data.lengths.sum()),
         "episodes": len(data.lengths),
+        "data": None if args.data is None else str(args.data),
+        "branch_segments": n_branch,
         "falls_in_data": int(data.fell.sum()),
-        "train_transitions": int(train.lengths.sum()),
+        "train_transitions": int(train.lengths.sum()) - n_branch * cfg.horizon,
         "validation_transitions": int(val.lengths.sum()),
         "updates": history[-1]["update"] + 1,
         "wall_time_s": {"rollouts": round(t_collect, 1), "fit": round(t_fit, 1)},
@@ -439,17 +670,40 @@ def cli(argv: list[str] | None = None) -> int:
     return 0
 
 
+class StopOnSignal:
+    """A context in which SIGTERM and SIGINT set a flag (the caller stops at its next step)
+    instead of killing the process; calling it says whether one came."""
+
+    def __init__(self):
+        self.signal: int | None = None
+
+    def __call__(self) -> bool:
+        return self.signal is not None
+
+    def __enter__(self) -> Self:
+        def handler(signum, frame):
+            self.signal = signum
+
+        self._old = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, old in self._old.items():
+            signal.signal(s, old)
+
+
 def _base_policy(scene, env) -> tuple:
-    """(policy: state obs -> action in NumPy, or None for the LQR's own; manifest entries) of
-    the scene's base policy (none for lqr, so humanoid-stand's manifest is unchanged)."""
+    """(policy: state obs -> action in NumPy, or None for the LQR's own; manifest entries; a
+    reset between episodes or None) of the scene's base policy (no manifest entries for lqr, so
+    humanoid-stand's manifest is unchanged)."""
     if scene.agent.kind == "lqr":
-        return None, {}
+        return None, {}, None
     if scene.agent.kind == "mppi":  # the planner (slow: ~0.1-0.3 s an agent step)
         from rwm_lab.agents.mppi import MPPIPlanner
 
         ref = compute_standing_lqr(env)
         planner = MPPIPlanner(scene.agent, env, ref.q_ref, ref.u_ref, scene.run.seed)
-        return planner.act, {"base_policy": {"kind": "mppi"}}
+        return planner.act, {"base_policy": {"kind": "mppi"}}, planner.reset
     path = load_checked_path(scene)
     if scene.agent.kind == "bc":
         from rwm_lab.agents.bc import BCPolicy
@@ -460,7 +714,11 @@ def _base_policy(scene, env) -> tuple:
         def distilled(obs: np.ndarray) -> np.ndarray:
             return bc(torch.from_numpy(obs).float()).numpy().astype(np.float64)
 
-        return distilled, {"base_policy": {"kind": "bc", "checkpoint": scene.agent.checkpoint}}
+        return (
+            distilled,
+            {"base_policy": {"kind": "bc", "checkpoint": scene.agent.checkpoint}},
+            None,
+        )
     agent = HumanoidWalkAgent.load(path, env=env)
     if agent.obs_dim != env.obs_dim:
         raise ValueError(
@@ -472,13 +730,17 @@ def _base_policy(scene, env) -> tuple:
     def policy(obs: np.ndarray) -> np.ndarray:
         return agent.base_action(torch.from_numpy(obs)).numpy()
 
-    return policy, {
-        "base_policy": {
-            "kind": "sac",
-            "checkpoint": scene.agent.checkpoint,
-            "residual_scale": agent.residual.scale if agent.residual else None,
-        }
-    }
+    return (
+        policy,
+        {
+            "base_policy": {
+                "kind": "sac",
+                "checkpoint": scene.agent.checkpoint,
+                "residual_scale": agent.residual.scale if agent.residual else None,
+            }
+        },
+        None,
+    )
 
 
 if __name__ == "__main__":
