@@ -62,8 +62,14 @@ def test_gain_levels_scale_each_actuator_for_an_episode(stand) -> None:
     env, controller = stand
     cfg = FitConfig(steps=20, noise_levels=(0.0,), noise_corr=(0.0,), gain_levels=(1.0, 0.4))
     rng = np.random.default_rng(0)
-    full = fwm.rollout_episode(env, controller, _ones, cfg, 0, rng, 6)
-    weak = fwm.rollout_episode(env, controller, _ones, cfg, 1, rng, 6)
+    resets = []
+    full = fwm.rollout_episode(
+        env, controller, _ones, cfg, 0, rng, 6, reset=lambda: resets.append(0)
+    )
+    weak = fwm.rollout_episode(
+        env, controller, _ones, cfg, 1, rng, 6, reset=lambda: resets.append(1)
+    )
+    assert resets == [0, 1]  # the policy starts each episode afresh
     np.testing.assert_array_equal(full.actions, 1.0)
     gains = weak.actions[0]
     np.testing.assert_array_equal(weak.actions, np.tile(gains, (6, 1)))  # one gain per episode
@@ -133,3 +139,10 @@ def test_a_signal_keeps_every_finished_episode(tmp_path) -> None:
     kept = store.load()
     assert kept is not None and len(kept.lengths) >= 2 and (kept.lengths <= 5).all()
     assert not list(store.folder.glob("*.tmp"))
+
+
+def test_the_planner_is_reset_between_collected_episodes() -> None:
+    scene = load_scene("humanoid-walk-mppi")
+    policy, base, reset = fwm._base_policy(scene, build_env(scene, 0))
+    assert base == {"base_policy": {"kind": "mppi"}}
+    assert reset.__func__.__qualname__ == "MPPIPlanner.reset" and reset.__self__ is policy.__self__

@@ -167,8 +167,8 @@ def rollout_episode(
     given, starts the policy afresh (the planner's plan)."""
     sigma, corr, level = episode_settings(cfg, episode)
     obs = reset_to_standing(env, cfg.seed * 100_003 + episode, controller.q_ref)
-    if hasattr(policy, "reset"):
-        policy.reset()
+    if reset is not None:
+        reset()
     gains = rng.uniform(level, 1.0, env.action_dim) if level < 1.0 else None
     ep_s, ep_a, ep_r = [obs], [], []
     noise = rng.normal(0.0, sigma, env.action_dim)
