@@ -89,3 +89,33 @@ def test_long_results_on_other_seeds_combine_into_one_comparison(tmp_path, capsy
     files[1].write_text(json.dumps(b))
     assert main(["combine", *map(str, files)]) == 2
     assert "steps 500 differs" in capsys.readouterr().err
+
+
+def test_combine_takes_variants_per_file_and_refuses_two_world_models(tmp_path, capsys):
+    import json
+
+    from rwm_lab.studies.humanoid import main
+
+    def part(wm, **variants):
+        return {"scene": "s", "steps": 800, "overrides": [], "world_model": wm,
+                "variants": variants}  # fmt: skip
+
+    old = part("stand.safetensors", none=[_long_run(0, 6)], oracle=[_long_run(0, 1)],
+               rwm=[_long_run(0, 9)])  # fmt: skip
+    new = part("walk.safetensors", rwm=[_long_run(0, 2)], identify=[_long_run(0, 3)])
+    files = [tmp_path / "old.json", tmp_path / "new.json"]
+    for f, p in zip(files, (old, new), strict=True):
+        f.write_text(json.dumps(p))
+    out = tmp_path / "both.json"
+    assert main(["combine", f"{files[0]}:none,oracle", str(files[1]), "--out", str(out)]) == 0
+    merged = json.loads(out.read_text())
+    assert sorted(merged["variants"]) == ["identify", "none", "oracle", "rwm"]
+    assert merged["variants"]["rwm"][0]["falls_on"] == 2  # the walk-fitted one
+    assert merged["world_model"] == "walk.safetensors"
+    capsys.readouterr()
+    # rwm from both files: the seed twice; rwm from the old file with identify from the new: two Fs
+    assert main(["combine", str(files[0]), f"{files[1]}:identify"]) == 2
+    err = capsys.readouterr().err
+    assert "different world models" in err and "stand.safetensors" in err
+    assert main(["combine", f"{files[0]}:none,jacobian", str(files[1])]) == 2
+    assert "jacobian: not in the files" in capsys.readouterr().err

@@ -374,6 +374,7 @@ def cmd_long(args) -> int:
     if args.checkpoint:
         base = base.replace("agent", checkpoint=args.checkpoint)
     results = {"scene": base.name, "steps": args.steps, "overrides": args.overrides,
+               "world_model": base.agent.world_model or base.agent.checkpoint,
                "variants": {}}  # fmt: skip
     for label in split_conditions(args.variants):
         runs = [run_long(base, label, s, args.steps) for s in parse_seeds(args.seeds)]
@@ -391,15 +392,22 @@ def finish_long(results: dict, out: Path | None, figure: Path | None) -> None:
         plot_long(results, figure)
 
 
+F_FREE = ("none", "oracle")
+"""Conditions whose actions never read the world model: their results hold for any F."""
+
+
 def combine(parts: list[dict], names: list[str], keep: list[str] | None = None) -> dict:
     """`long` results of the same scene, steps and overrides on different seeds, as one (only
-    the variants in `keep`, if given)."""
+    the variants in `keep`, if given). A name may end in `:VARIANTS` (comma-separated): only
+    those are taken from that file. Variants that read F must all come from one world model
+    (`none` and `oracle` do not read it)."""
     for part, name in zip(parts, names, strict=True):
         if not isinstance(part, dict) or not isinstance(part.get("variants"), dict):
             raise TypeError(f"{name}: not a results file of `long --out` (no variants)")
     first = parts[0]
     results = {k: first.get(k) for k in ("scene", "steps", "overrides")}
     results["variants"] = {}
+    models: dict[str, set] = {}
     for part, name in zip(parts, names, strict=True):
         for key in ("scene", "steps", "overrides"):
             if part.get(key) != first.get(key):
@@ -407,19 +415,30 @@ def combine(parts: list[dict], names: list[str], keep: list[str] | None = None) 
                     f"{name}: {key} {part.get(key)!r} differs from {names[0]}'s "
                     f"{first.get(key)!r}; accepted: results of one scene, steps and overrides"
                 )
+        only = part.get("_only")
         for label, runs in part["variants"].items():
-            if keep and label not in keep:
+            if (keep and label not in keep) or (only and label not in only):
                 continue
+            if label.split("[")[0] not in F_FREE:
+                models.setdefault(str(part.get("world_model")), set()).add(f"{name}: {label}")
             merged = results["variants"].setdefault(label, [])
             seen = {r["seed"] for r in merged}
             twice = sorted(seen & {r["seed"] for r in runs})
             if twice:
                 raise ValueError(f"{name}: {label} seeds {twice} are in an earlier file too")
             merged += runs
-    unknown = sorted(set(keep or ()) - set(results["variants"]))
+    if len(models) > 1:
+        raise ValueError(
+            f"variants that read F come from different world models {sorted(models)}: "
+            f"{ {m: sorted(v) for m, v in models.items()} }; accepted: one world model (take "
+            "variants from a file with FILE:VARIANTS)"
+        )
+    results["world_model"] = next(iter(models)) if models else first.get("world_model")
+    wanted = set(keep or ()) | {v for part in parts for v in part.get("_only") or ()}
+    unknown = sorted(wanted - set(results["variants"]))
     if unknown:
         found = sorted({label for part in parts for label in part["variants"]})
-        raise ValueError(f"--variants {', '.join(unknown)}: not in the files; they hold {found}")
+        raise ValueError(f"variants {', '.join(unknown)}: not in the files; they hold {found}")
     for runs in results["variants"].values():
         runs.sort(key=lambda r: r["seed"])  # none and the others pair up seed by seed
     labels = list(results["variants"])
@@ -434,10 +453,19 @@ def combine(parts: list[dict], names: list[str], keep: list[str] | None = None) 
     return results
 
 
+def _read_part(spec: str) -> dict:
+    """`FILE` or `FILE:VARIANTS`: the results file, with the variants to take from it."""
+    path, _, only = spec.partition(":") if not Path(spec).exists() else (spec, "", "")
+    part = json.loads(Path(path).read_text())
+    if only and isinstance(part, dict):
+        part["_only"] = split_conditions(only)
+    return part
+
+
 def cmd_combine(args) -> int:
     """`long` results from several files (seeds run apart) reported as one."""
     try:
-        parts = [json.loads(Path(f).read_text()) for f in args.files]
+        parts = [_read_part(f) for f in args.files]
         keep = split_conditions(args.variants) if args.variants else None
         results = combine(parts, args.files, keep)
     except (OSError, ValueError, KeyError, TypeError) as exc:
@@ -512,7 +540,12 @@ def parser() -> argparse.ArgumentParser:
     for q in (e, g):
         q.add_argument("--checkpoint", default="", help="world model (default: the scene's)")
     c = sub.add_parser("combine", help="`long` results of the same settings on other seeds as one")
-    c.add_argument("files", nargs="+", help="JSON files written by `long --out`")
+    c.add_argument(
+        "files",
+        nargs="+",
+        help="JSON files written by `long --out`, each optionally FILE:VARIANTS (only those "
+        "variants from it)",
+    )
     c.add_argument("--variants", default="", help="keep only these (default: all)")
     c.add_argument("--out", type=Path, default=None, help="JSON results file")
     c.add_argument("--figure", type=Path, default=None, help="PNG: falls and reward per seed")
