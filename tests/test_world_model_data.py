@@ -80,14 +80,13 @@ def test_gain_levels_scale_each_actuator_for_an_episode(stand) -> None:
 def test_branches_at_unit_gain_reproduce_the_recorded_steps(stand) -> None:
     env, controller = stand
     data = fwm.collect_rollouts(env, controller, 30, (0.1,), (0.0,), seed=3, episode_steps=15)
-    exact = fwm.branch(env, controller, data, FitConfig(branches=1, horizon=2, branch_noise=0.0,
-                                                        branch_gain_low=1.0))  # fmt: skip
+    exact = fwm.branch(env, controller, data, 1, 2, 0.0, (1.0, 1.0), seed=0)
     f_idx, _ = data.starts(2)
     recorded = np.stack([data.features[f_idx + k] for k in range(3)], 1)
     simulated = exact.features.reshape(len(f_idx), 3, -1)
     assert np.abs(simulated - recorded).max() < 1e-3
     step = np.abs(recorded[:, 1] - recorded[:, 0]).mean()
-    varied = fwm.branch(env, controller, data, FitConfig(branches=2, horizon=2))
+    varied = fwm.branch_for_fit(env, controller, data, FitConfig(branches=2, horizon=2))
     assert len(varied.lengths) == 2 * len(f_idx) and (varied.lengths == 2).all()
     moved = varied.features.reshape(len(f_idx), 2, 3, -1)
     np.testing.assert_array_equal(moved[:, :, 0], recorded[:, None, 0].repeat(2, 1))

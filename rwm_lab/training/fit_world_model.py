@@ -295,6 +295,13 @@ class EpisodeStore:
                 )
 
 
+def branch_for_fit(env, controller, data: Rollouts, cfg: FitConfig) -> Rollouts:
+    """The fit's `branch`es: `cfg.branches` per transition, `cfg.horizon` steps, noise
+    `cfg.branch_noise`, gains U[`cfg.branch_gain_low`, 1]."""
+    return branch(env, controller, data, cfg.branches, cfg.horizon, cfg.branch_noise,
+                  (cfg.branch_gain_low, 1.0), cfg.seed)  # fmt: skip
+
+
 def _save_npz(tmp: Path, part: Rollouts) -> None:
     with open(tmp, "wb") as f:
         np.savez(
@@ -308,32 +315,43 @@ def _save_npz(tmp: Path, part: Rollouts) -> None:
         )
 
 
-def branch(env, controller, data: Rollouts, cfg: FitConfig) -> Rollouts:
-    """`cfg.branches` segments of `cfg.horizon` steps per transition of `data`, simulated on the
-    nominal body (raw MuJoCo, the env's own model and steps per agent step) from the recorded
-    state, with the recorded actions times per-actuator gains U[branch_gain_low, 1] plus
-    N(0, branch_noise); segments that diverge are dropped. Rewards are 0 (not simulated)."""
+def branch(
+    env,
+    controller,
+    data: Rollouts,
+    per_step: int,
+    horizon: int,
+    noise: float,
+    gains: tuple[float, float],
+    seed: int,
+) -> Rollouts:
+    """`per_step` segments of `horizon` steps per transition of `data`, simulated on the nominal
+    body (raw MuJoCo, the env's own model and steps per agent step) from the recorded state,
+    with the recorded actions times per-actuator gains drawn from U[gains] (one draw per
+    segment) plus N(0, noise); segments that diverge are dropped. Rewards are 0 (not
+    simulated). `fit`'s branches: `cfg.branches`, `cfg.horizon`, `cfg.branch_noise`,
+    U[`cfg.branch_gain_low`, 1]."""
     if data.states is None:
         raise ValueError(
             "branches need the rollouts' states; accepted: data collected by this "
             "version of `rwm-lab train world-model`"
         )
-    model, H = env.model, cfg.horizon
+    model, H = env.model, horizon
     sim = mujoco.MjData(model)
     substeps = env._env._n_sub_steps * env.action_repeat
     nq, bound = model.nq, env.action_bound
-    rng = np.random.default_rng([cfg.seed, 47])
+    rng = np.random.default_rng([seed, 47])
     f_idx, a_idx = data.starts(H)
     states, actions = [], []
-    for fi, ai in zip(np.repeat(f_idx, cfg.branches), np.repeat(a_idx, cfg.branches)):
+    for fi, ai in zip(np.repeat(f_idx, per_step), np.repeat(a_idx, per_step)):
         s0 = data.states[fi].astype(np.float64)
         sim.qpos[:], sim.qvel[:] = s0[:nq], s0[nq:]
         sim.qacc_warmstart[:] = 0.0
-        gains = rng.uniform(cfg.branch_gain_low, 1.0, model.nu)
+        g = rng.uniform(*gains, model.nu)
         seg_s, seg_a = [s0], []
         for k in range(H):
             a = np.clip(
-                gains * data.actions[ai + k] + rng.normal(0, cfg.branch_noise, model.nu),
+                g * data.actions[ai + k] + rng.normal(0, noise, model.nu),
                 -bound,
                 bound,
             )
@@ -620,7 +638,7 @@ def cli(argv: list[str] | None = None) -> int:
     n_branch = 0
     if cfg.branches:
         t_b = time.perf_counter()
-        extra = branch(env, controller, train, cfg)
+        extra = branch_for_fit(env, controller, train, cfg)
         n_branch = len(extra.lengths)
         say(
             f"branches: {n_branch} segments of {cfg.horizon} steps in {time.perf_counter() - t_b:.0f} s"
