@@ -127,7 +127,9 @@ def test_shipped_commands_rebuild_their_configs(name, trainer, configs) -> None:
         assert fields == manifest[key], key
 
 
-@pytest.mark.parametrize("name", ["humanoid-stand-wm", "humanoid-walk-wm"])
+@pytest.mark.parametrize(
+    "name", ["humanoid-stand-wm", "humanoid-walk-wm", "humanoid-walk-mppi-wm-walk"]
+)
 def test_shipped_world_model_commands_rebuild_their_configs(name) -> None:
     manifest = json.loads((CHECKPOINTS / f"{name}.json").read_text())
     args = fit_world_model.parser().parse_args(manifest["command"][3:])

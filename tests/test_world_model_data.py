@@ -49,7 +49,7 @@ def test_a_collection_resumed_is_the_collection_made_at_once(tmp_path) -> None:
     assert sum(len(x["actions"]) for x in a.values()) == 35
     # A resumed episode starts afresh: only the cut one differs from the collection at once.
     for name in ("s0-e00000.npz", "s0-e00002.npz"):
-        for key in a[name]:
+        for key in a[name].keys() - {"info"}:  # info: the seconds it took differ
             np.testing.assert_array_equal(a[name][key], b[name][key])
     assert len(b["s0-e00001.npz"]["actions"]) == 5
 
@@ -104,6 +104,10 @@ def test_the_fit_reads_every_seed_and_says_what_it_used(tmp_path) -> None:
     assert manifest["agent_steps"] == 40 and manifest["episodes"] == 4
     assert manifest["branch_segments"] == 2 * 8 * 3  # 2 per start of 3 training episodes
     assert manifest["train_transitions"] == 30 and manifest["data"] == str(data)
+    settings = manifest["collection"]["settings"]  # what each episode was collected with
+    assert sorted((s["seed"], s["noise"], s["episodes"]) for s in settings) == [
+        (0, 0.0, 1), (0, 0.05, 1), (1, 0.0, 1), (1, 0.05, 1)]  # fmt: skip
+    assert sum(s["agent_steps"] for s in settings) == 40
 
 
 def test_bad_data_is_refused_naming_it(tmp_path, capsys) -> None:

@@ -353,9 +353,12 @@ def plot_long(results: dict, path: Path) -> None:
     axes[0].legend(loc="best", fontsize=9)
     n = len(next(iter(variants.values()))) if variants else 0
     overrides = " ".join(results.get("overrides") or [])
+    model = results.get("world_model")
     fig.suptitle(
         f"{results['scene']}: {n} seeds, {results['steps']} agent steps each (dots: seeds, "
-        "bars: means)" + (f"\n{overrides}" if overrides else ""),
+        "bars: means)"
+        + (f"; F = {Path(model).name}" if model else "")
+        + (f"\n{overrides}" if overrides else ""),
         fontsize=10,
     )
     fig.tight_layout()

@@ -247,6 +247,27 @@ class EpisodeStore:
         pattern = "s*-e*.npz" if seed is None else f"s{seed}-e*.npz"
         return sorted(self.folder.glob(pattern))
 
+    def collection(self) -> dict:
+        """How the stored episodes were collected: episodes and agent steps per (seed, noise,
+        correlation, gain level), the base policy, and the collection's seconds in all."""
+        groups: dict[str, dict] = {}
+        wall, policies = 0.0, set()
+        for path in self.files():
+            with np.load(path, allow_pickle=False) as f:
+                info = json.loads(str(f["info"])) if "info" in f.files else {}
+                steps = int(f["lengths"].sum())
+            key = json.dumps({k: info.get(k) for k in ("seed", "noise", "corr", "gain_level")})
+            g = groups.setdefault(key, {**json.loads(key), "episodes": 0, "agent_steps": 0})
+            g["episodes"] += 1
+            g["agent_steps"] += steps
+            wall += info.get("wall_s", 0.0)
+            policies.add(json.dumps(info.get("base_policy")))
+        return {
+            "settings": list(groups.values()),
+            "base_policy": [json.loads(x) for x in sorted(policies)],
+            "wall_s": round(wall, 1),
+        }
+
     def load(self, seed: int | None = None) -> Rollouts | None:
         """Every stored episode (of one seed), or None if there is none."""
         parts = []
@@ -270,8 +291,13 @@ class EpisodeStore:
                 ) from exc
         return Rollouts.join(parts) if parts else None
 
-    def collect(self, env, controller, policy, cfg: FitConfig, say, stop, reset=None) -> None:
-        """Episodes of seed `cfg.seed` until this seed has `cfg.steps` agent steps stored."""
+    def collect(
+        self, env, controller, policy, cfg: FitConfig, say, stop, reset=None, base=None
+    ) -> None:
+        """Episodes of seed `cfg.seed` until this seed has `cfg.steps` agent steps stored; each
+        file keeps how it was collected (`info`: seed, episode, noise, gain level, seconds, and
+        the manifest entries `base` of the base policy)."""
+        base = base or {}
         done = self.load(cfg.seed)
         steps = 0 if done is None else int(done.lengths.sum())
         episode = len(self.files(cfg.seed))
@@ -285,7 +311,11 @@ class EpisodeStore:
             )
             if part.lengths[0] > 0:
                 path = self.folder / f"s{cfg.seed}-e{episode:05d}.npz"
-                atomic_write(path, lambda tmp, part=part: _save_npz(tmp, part))
+                sigma, corr, level = episode_settings(cfg, episode)
+                info = {"seed": cfg.seed, "episode": episode, "noise": sigma, "corr": corr,
+                        "gain_level": level, "wall_s": round(time.perf_counter() - t0, 1),
+                        **base}  # fmt: skip
+                atomic_write(path, lambda tmp, part=part, info=info: _save_npz(tmp, part, info))
                 episode += 1
                 steps += int(part.lengths[0])
                 say(
@@ -302,10 +332,11 @@ def branch_for_fit(env, controller, data: Rollouts, cfg: FitConfig) -> Rollouts:
                   (cfg.branch_gain_low, 1.0), cfg.seed)  # fmt: skip
 
 
-def _save_npz(tmp: Path, part: Rollouts) -> None:
+def _save_npz(tmp: Path, part: Rollouts, info: dict) -> None:
     with open(tmp, "wb") as f:
         np.savez(
             f,
+            info=np.array(json.dumps(info)),
             features=part.features,
             actions=part.actions,
             rewards=part.rewards,
@@ -609,7 +640,9 @@ def cli(argv: list[str] | None = None) -> int:
         try:
             if not args.no_collect:
                 with StopOnSignal() as stop:
-                    store.collect(env, controller, policy or controller.act, cfg, say, stop, reset)
+                    store.collect(
+                        env, controller, policy or controller.act, cfg, say, stop, reset, base
+                    )
                 if stop.signal is not None:
                     say(
                         f"stopped by signal {stop.signal}: every finished episode is in {store.folder}"
@@ -665,6 +698,7 @@ def cli(argv: list[str] | None = None) -> int:
         "agent_steps": int(data.lengths.sum()),
         "episodes": len(data.lengths),
         "data": None if args.data is None else str(args.data),
+        "collection": None if args.data is None else store.collection(),
         "branch_segments": n_branch,
         "falls_in_data": int(data.fell.sum()),
         "train_transitions": int(train.lengths.sum()) - n_branch * cfg.horizon,
