@@ -99,8 +99,7 @@ def plot(
     vmax = max(float(m.max()) for m in maps.values())
     positive = [float(m[m > 0].min()) for m in maps.values() if (m > 0).any()]
     vmin = max(min(positive) if positive else 1e-6, vmax * 1e-4)
-    cmap = matplotlib.colormaps["viridis"].copy()
-    cmap.set_bad("#eeeeee")
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="#eeeeee")
     image = None
     for ax, cond in zip(axes[0], conds, strict=True):
         s = summary["conditions"][cond]
