@@ -37,12 +37,24 @@ SWEEP = (0.2, 0.4, 0.6, 0.8, 1.0, 1.2)
 """Uniform gains at which F's upright error is also measured."""
 
 
+def _gain_range(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}; accepted: LO,HI, two numbers") from None
+    if not 0.0 <= lo <= hi:
+        raise argparse.ArgumentTypeError(f"{text!r}; accepted: 0 <= LO <= HI")
+    return lo, hi
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("data", type=Path, help="folder of `train world-model --data`")
     p.add_argument("checkpoints", help="comma-separated world-model files")
     p.add_argument("--scene", default="humanoid-walk-mppi")
-    p.add_argument("--gains", default="", help="LO,HI (default: the scene's perturbation)")
+    p.add_argument(
+        "--gains", type=_gain_range, default=None, help="LO,HI (default: the scene's perturbation)"
+    )
     p.add_argument("--seed", type=int, default=0, help="the fit's --seed (its split)")
     p.add_argument(
         "--upright-root-z", type=float, default=1.1, help="root height (m) of an upright step"
@@ -50,10 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None, help="JSON results")
     args = p.parse_args(argv)
     scene = load_scene(args.scene)
-    if args.gains:
-        gains = tuple(float(x) for x in args.gains.split(","))
-    else:
-        gains = (1 + scene.perturbation.gain_low, 1 + scene.perturbation.gain_high)
+    gains = args.gains or (1 + scene.perturbation.gain_low, 1 + scene.perturbation.gain_high)
     env = build_env(scene, 0)
     controller = compute_standing_lqr(env)
     data = EpisodeStore(args.data).load()

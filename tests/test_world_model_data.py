@@ -111,6 +111,11 @@ def test_the_fit_reads_every_seed_and_says_what_it_used(tmp_path) -> None:
 
 
 def test_bad_data_is_refused_naming_it(tmp_path, capsys) -> None:
+    assert fwm.cli(["humanoid-stand", "--no-collect", *SMALL]) == 2
+    assert "need --data DIR" in capsys.readouterr().err
+    both = ["humanoid-stand", "--data", str(tmp_path), "--collect-only", "--no-collect"]
+    assert fwm.cli([*both, *SMALL]) == 2
+    assert "accepted: one of them" in capsys.readouterr().err
     empty = ["humanoid-stand", "--data", str(tmp_path / "none"), "--no-collect", *SMALL]
     assert fwm.cli(empty) == 2
     assert "holds 0 episodes; accepted: at least 2" in capsys.readouterr().err
@@ -128,7 +133,7 @@ def test_bad_data_is_refused_naming_it(tmp_path, capsys) -> None:
 
 def test_a_signal_keeps_every_finished_episode(tmp_path) -> None:
     data = tmp_path / "data"
-    cmd = [sys.executable, "-m", "rwm_lab.training.fit_world_model", "humanoid-stand",
+    cmd = [sys.executable, "-m", "rwm_lab.cli", "train", "world-model", "humanoid-stand",
            "--data", str(data), "--steps", "100000", "--episode-steps", "5"]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     store = fwm.EpisodeStore(data)
@@ -137,8 +142,8 @@ def test_a_signal_keeps_every_finished_episode(tmp_path) -> None:
         time.sleep(0.2)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
-    assert "stopped by signal" in out
+    assert proc.returncode == 128 + signal.SIGTERM, err  # the lab's rule for every command
+    assert "stopped: every finished episode is in" in out and "interrupted (SIGTERM)" in err
     kept = store.load()
     assert kept is not None and len(kept.lengths) >= 2 and (kept.lengths <= 5).all()
     assert not list(store.folder.glob("*.tmp"))
@@ -149,3 +154,19 @@ def test_the_planner_is_reset_between_collected_episodes() -> None:
     policy, base, reset = fwm._base_policy(scene, build_env(scene, 0))
     assert base == {"base_policy": {"kind": "mppi"}}
     assert reset.__func__.__qualname__ == "MPPIPlanner.reset" and reset.__self__ is policy.__self__
+
+
+def test_an_interrupted_episode_keeps_its_whole_steps(stand) -> None:
+    env, controller = stand
+    calls = []
+
+    def policy(obs: np.ndarray) -> np.ndarray:
+        calls.append(0)
+        if len(calls) == 4:
+            raise KeyboardInterrupt  # as SIGTERM arrives through rwm-lab
+        return controller.act(obs)
+
+    with pytest.raises(fwm.EpisodeInterrupted) as stopped:
+        fwm.rollout_episode(env, controller, policy, FitConfig(), 0, np.random.default_rng(0), 50)
+    part = stopped.value.part
+    assert part.lengths.tolist() == [3] and len(part.features) == 4 and not part.fell[0]

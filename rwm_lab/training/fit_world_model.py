@@ -24,12 +24,10 @@ import argparse
 import dataclasses
 import json
 import platform
-import signal
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Self
 
 import mujoco
 import numpy as np
@@ -158,13 +156,22 @@ def episode_settings(cfg: FitConfig, episode: int) -> tuple[float, float, float]
     )
 
 
+class EpisodeInterrupted(KeyboardInterrupt):
+    """Ctrl-C (or SIGTERM / SIGHUP, which `rwm-lab` turns into it) during an episode: `part` is
+    the episode up to its last whole step."""
+
+    def __init__(self, part: Rollouts):
+        super().__init__()
+        self.part = part
+
+
 def rollout_episode(
-    env, controller, policy, cfg: FitConfig, episode: int, rng, steps: int, stop=None, reset=None
+    env, controller, policy, cfg: FitConfig, episode: int, rng, steps: int, reset=None
 ) -> Rollouts:
     """One base-policy episode (at most `steps` agent steps) from the standing state of seed
     `cfg.seed` and this episode index, with `episode_settings`' action noise and gains;
-    `stop()` true ends it early (an interrupted episode is kept, not a fall); `reset()`, if
-    given, starts the policy afresh (the planner's plan)."""
+    `reset()`, if given, starts the policy afresh (the planner's plan). An interrupt raises
+    `EpisodeInterrupted` with the steps done (not a fall)."""
     sigma, corr, level = episode_settings(cfg, episode)
     obs = reset_to_standing(env, cfg.seed * 100_003 + episode, controller.q_ref)
     if reset is not None:
@@ -173,22 +180,31 @@ def rollout_episode(
     ep_s, ep_a, ep_r = [obs], [], []
     noise = rng.normal(0.0, sigma, env.action_dim)
     done, limit, bound = False, min(cfg.episode_steps or env.episode_steps, steps), env.action_bound
-    while not done and len(ep_a) < limit and not (stop and stop()):
-        a = np.clip(policy(obs) + noise, -bound, bound)
-        if gains is not None:
-            a = gains * a
-        obs, r, done, _ = env.step(a)
-        ep_s.append(obs)
-        ep_a.append(a)
-        ep_r.append(r)
-        noise = corr * noise + np.sqrt(1 - corr**2) * rng.normal(0.0, sigma, env.action_dim)
-    states = np.asarray(ep_s)
+    try:
+        while not done and len(ep_a) < limit:
+            a = np.clip(policy(obs) + noise, -bound, bound)
+            if gains is not None:
+                a = gains * a
+            obs, r, done, _ = env.step(a)
+            ep_s.append(obs)
+            ep_a.append(a)
+            ep_r.append(r)
+            noise = corr * noise + np.sqrt(1 - corr**2) * rng.normal(0.0, sigma, env.action_dim)
+    except KeyboardInterrupt as exc:
+        n = min(len(ep_a), len(ep_r), len(ep_s) - 1)  # the steps recorded whole
+        part = _episode(controller, ep_s[: n + 1], ep_a[:n], ep_r[:n], False, env.action_dim)
+        raise EpisodeInterrupted(part) from exc
+    return _episode(controller, ep_s, ep_a, ep_r, bool(getattr(env, "fell", False)), env.action_dim)
+
+
+def _episode(controller, states, actions, rewards, fell: bool, action_dim: int) -> Rollouts:
+    states = np.asarray(states)
     return Rollouts(
         state_features(controller, states).astype(np.float32),
-        np.asarray(ep_a, dtype=np.float32).reshape(-1, env.action_dim),
-        np.asarray(ep_r, dtype=np.float32),
-        np.asarray([len(ep_a)]),
-        np.asarray([bool(getattr(env, "fell", False))]),
+        np.asarray(actions, dtype=np.float32).reshape(-1, action_dim),
+        np.asarray(rewards, dtype=np.float32),
+        np.asarray([len(actions)]),
+        np.asarray([fell]),
         states.astype(np.float32),
     )
 
@@ -212,8 +228,7 @@ def collect_rollouts(
     `controller` (an `LQRStandController`) gives the standing pose and the features' reference;
     `policy` (state obs -> action, NumPy) is the base policy, by default `controller.act`. One
     random stream runs through every episode (`EpisodeStore` gives each its own)."""
-    cfg = FitConfig(
-        steps=max(steps, 8),
+    cfg = FitConfig(  # the episodes' settings (rollout_episode reads no `steps`)
         noise_levels=tuple(noise_levels),
         noise_corr=tuple(noise_corr),
         gain_levels=tuple(gain_levels),
@@ -291,31 +306,31 @@ class EpisodeStore:
                 ) from exc
         return Rollouts.join(parts) if parts else None
 
-    def collect(
-        self, env, controller, policy, cfg: FitConfig, say, stop, reset=None, base=None
-    ) -> None:
+    def collect(self, env, controller, policy, cfg: FitConfig, say, reset=None, base=None) -> None:
         """Episodes of seed `cfg.seed` until this seed has `cfg.steps` agent steps stored; each
         file keeps how it was collected (`info`: seed, episode, noise, gain level, seconds, and
-        the manifest entries `base` of the base policy)."""
+        the manifest entries `base` of the base policy). An interrupt keeps the episode it cut,
+        then goes on up (`rwm-lab` exits 128 + the signal's number)."""
         base = base or {}
         done = self.load(cfg.seed)
         steps = 0 if done is None else int(done.lengths.sum())
         episode = len(self.files(cfg.seed))
         if steps:
             say(f"data: {steps} agent steps of seed {cfg.seed} stored in {episode} episodes")
-        while steps < cfg.steps and not stop():
-            t0 = time.perf_counter()
-            rng = np.random.default_rng([cfg.seed, 17, episode])
-            part = rollout_episode(
-                env, controller, policy, cfg, episode, rng, cfg.steps - steps, stop, reset
-            )
-            if part.lengths[0] > 0:
-                path = self.folder / f"s{cfg.seed}-e{episode:05d}.npz"
-                sigma, corr, level = episode_settings(cfg, episode)
-                info = {"seed": cfg.seed, "episode": episode, "noise": sigma, "corr": corr,
-                        "gain_level": level, "wall_s": round(time.perf_counter() - t0, 1),
-                        **base}  # fmt: skip
-                atomic_write(path, lambda tmp, part=part, info=info: _save_npz(tmp, part, info))
+        pending = None  # an episode ended or cut and not yet in its file
+        try:
+            while steps < cfg.steps:
+                t0 = time.perf_counter()
+                rng = np.random.default_rng([cfg.seed, 17, episode])
+                try:
+                    pending = rollout_episode(
+                        env, controller, policy, cfg, episode, rng, cfg.steps - steps, reset
+                    )
+                except EpisodeInterrupted as stopped:
+                    pending = stopped.part
+                    raise
+                self._save(pending, cfg, episode, base, time.perf_counter() - t0)
+                part, pending = pending, None
                 episode += 1
                 steps += int(part.lengths[0])
                 say(
@@ -323,6 +338,18 @@ class EpisodeStore:
                     f"{' (fell)' if part.fell[0] else ''} in {time.perf_counter() - t0:.0f} s; "
                     f"{steps}/{cfg.steps} steps stored"
                 )
+        except KeyboardInterrupt:
+            if pending is not None and pending.lengths[0] > 0:
+                self._save(pending, cfg, episode, base, time.perf_counter() - t0)
+            say(f"stopped: every finished episode is in {self.folder}")
+            raise
+
+    def _save(self, part: Rollouts, cfg: FitConfig, episode: int, base: dict, wall: float):
+        sigma, corr, level = episode_settings(cfg, episode)
+        info = {"seed": cfg.seed, "episode": episode, "noise": sigma, "corr": corr,
+                "gain_level": level, "wall_s": round(wall, 1), **base}  # fmt: skip
+        path = self.folder / f"s{cfg.seed}-e{episode:05d}.npz"
+        atomic_write(path, lambda tmp: _save_npz(tmp, part, info))
 
 
 def branch_for_fit(env, controller, data: Rollouts, cfg: FitConfig) -> Rollouts:
@@ -570,7 +597,7 @@ def parser() -> argparse.ArgumentParser:
         default=None,
         metavar="DIR",
         help="keep the rollouts in DIR/episodes, one file per episode as it ends: a collection "
-        "stopped (SIGTERM, Ctrl-C) keeps every episode, and one run again with the same --seed "
+        "stopped (Ctrl-C; SIGTERM or SIGHUP through rwm-lab) keeps every episode, and one run again with the same --seed "
         "goes on until that seed has --steps; the fit reads every seed's episodes in DIR",
     )
     p.add_argument("--collect-only", action="store_true", help="with --data: collect, do not fit")
@@ -592,6 +619,14 @@ def cli(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
+    if (args.collect_only or args.no_collect) and args.data is None:
+        print("rwm-lab train world-model: error: --collect-only and --no-collect need --data DIR",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    if args.collect_only and args.no_collect:
+        print("rwm-lab train world-model: error: --collect-only with --no-collect does nothing; "
+              "accepted: one of them", file=sys.stderr)  # fmt: skip
+        return 2
     try:
         scene = load_scene(args.scene, args.overrides)
         cfg = build(FitConfig, args)
@@ -639,15 +674,7 @@ def cli(argv: list[str] | None = None) -> int:
         store = EpisodeStore(args.data)
         try:
             if not args.no_collect:
-                with StopOnSignal() as stop:
-                    store.collect(
-                        env, controller, policy or controller.act, cfg, say, stop, reset, base
-                    )
-                if stop.signal is not None:
-                    say(
-                        f"stopped by signal {stop.signal}: every finished episode is in {store.folder}"
-                    )
-                    return 130
+                store.collect(env, controller, policy or controller.act, cfg, say, reset, base)
             if args.collect_only:
                 return 0
             data = store.load()
@@ -720,28 +747,6 @@ def cli(argv: list[str] | None = None) -> int:
     }
     say(f"wrote {out} and {write_manifest(Path(out), manifest)}")
     return 0
-
-
-class StopOnSignal:
-    """A context in which SIGTERM and SIGINT set a flag (the caller stops at its next step)
-    instead of killing the process; calling it says whether one came."""
-
-    def __init__(self):
-        self.signal: int | None = None
-
-    def __call__(self) -> bool:
-        return self.signal is not None
-
-    def __enter__(self) -> Self:
-        def handler(signum, frame):
-            self.signal = signum
-
-        self._old = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for s, old in self._old.items():
-            signal.signal(s, old)
 
 
 def _base_policy(scene, env) -> tuple:
