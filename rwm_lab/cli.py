@@ -27,6 +27,9 @@ from rwm_lab.config.scene import (
 )
 
 DEFAULT_SCENE = "pointmass-aftereffect"
+BENCH_SCENES = ("pointmass-aftereffect", "walker-step", "humanoid-stand", "humanoid-walk")
+BENCH_UNTRAINED = "walker-untrained"
+"""`bench` only: walker-step with an untrained network of the walker's sizes (not a scene)."""
 
 
 def _count(low: int):
@@ -107,23 +110,52 @@ def _host(text: str) -> str:
 RECORDINGS_DIR = PROJECT_DIR / "recordings"
 
 
-def _conditions():
+def _conditions_of(text: str | None) -> list[str] | None:
+    """The conditions a --controller / --controllers value names, each checked (name, fields,
+    the form of their values); UsageError (one line) otherwise. None stays None."""
+    if text is None:
+        return None
+    from rwm_lab.sim.conditions import check_conditions
+
+    try:
+        return check_conditions(text)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def _on_scene(scene, labels: list[str] | str | None) -> list[str] | None:
+    """The conditions `labels` names (a --controller / --controllers value or a list), checked
+    on `scene` with their values; UsageError (one line) before any work otherwise."""
+    from rwm_lab.sim.conditions import check_condition
+
+    if isinstance(labels, str):
+        labels = _conditions_of(labels)
+    if labels is None:
+        return None
+    try:
+        for label in labels:
+            check_condition(label, scene)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    return labels
+
+
+def _names_help() -> str:
     from rwm_lab.sim.conditions import CONDITIONS
 
-    return CONDITIONS
+    return ", ".join(CONDITIONS)
 
 
-class _LazyHelp(str):
-    """Help text computed only when help is shown (the condition registry imports torch, which
-    a command line that fails on its options need not pay for)."""
+def _registry_help() -> str:
+    """Every condition with what it is (the experiment's --help)."""
+    from rwm_lab.sim.conditions import CONDITIONS
 
-    def __new__(cls, make):
-        self = super().__new__(cls, "(computed)")
-        self.make = make
-        return self
+    return "; ".join(f"{n} ({c.help})" for n, c in CONDITIONS.items()).replace("%", "%%")
 
-    def __mod__(self, params):
-        return self.make() % params
+
+CONDITION_FORM = (
+    "`name[field=value;...]` sets [controller] fields on top, e.g. rwm[lr=1e-3;hidden=[64,64]]"
+)
 
 
 def _add_scene_args(p: argparse.ArgumentParser, default: str | None = None) -> None:
@@ -165,19 +197,23 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
         default=None,
         help="agent steps to run (default: the scene's run.steps)",
     )
-    p.add_argument(
-        "--controller",
-        choices=("none", "rwm", "jacobian", "identify", "oracle"),
-        default=None,
-        help="adaptive controller (default: the scene's; identify: F's Jacobian identifies a "
-        "gain per actuator and a_c cancels it; oracle: told the perturbation, the ceiling of any "
-        "correction within the action bound)",
-    )
+    _add_controller_arg(p)
     p.add_argument(
         "--perturbation",
-        choices=("scene", "off", "step", "drift", "rotation"),
+        choices=("scene", "off", "step", "drift", "rotation", "curl"),
         default="scene",
-        help="perturbation mode; `scene` keeps the scene's schedule",
+        help="perturbation mode (rotation and curl: point mass); `scene` keeps the scene's "
+        "schedule",
+    )
+
+
+def _add_controller_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--controller",
+        default=None,
+        metavar="CONDITION",
+        help=f"a condition of `rwm-lab conditions`: {_names_help()}; {CONDITION_FORM} "
+        "(default: the scene's [controller])",
     )
 
 
@@ -198,6 +234,12 @@ def build_parser() -> argparse.ArgumentParser:
         "scenes",
         help="list the scenes with a one-line description each",
         description="List the scenes shipped in scenes/.",
+    )
+    sub.add_parser(
+        "conditions",
+        help="list the conditions (--controller, --controllers) with a one-line description each",
+        description="List the conditions of rwm_lab/sim/conditions.py that every command's "
+        "--controller / --controllers accepts, and the scenes that cannot run one.",
     )
 
     p = sub.add_parser(
@@ -221,6 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=8080,
         help="port, 0..65535 (default 8080; a port in use is an error; 0 picks a free one)",
     )
+    _add_controller_arg(p)
 
     p = sub.add_parser(
         "record",
@@ -256,20 +299,17 @@ def build_parser() -> argparse.ArgumentParser:
         description="Point-mass scenes: the after-effect protocol (baseline -> "
         "perturbation -> washout), a learning-curve PNG and a JSON summary. "
         "dm_control scenes: the step protocol of the paper's section 5.3, "
-        "per-cycle normalised ON reward and control error with bootstrapped 95%% "
+        "per-cycle normalised ON reward and control error with bootstrapped 95% "
         "intervals, a per-cycle figure and a JSON summary.",
     )
     _add_scene_args(p, default=DEFAULT_SCENE)
     p.add_argument(
         "--controllers",
         default=None,
-        help=_LazyHelp(
-            lambda: (
-                "comma-separated conditions to compare: "
-                + "; ".join(f"{n} ({c.help})" for n, c in _conditions().items())
-                + ". Default: rwm,none,jacobian (point mass) or none,rwm,rwm-paper,online"
-            )
-        ),
+        metavar="CONDITIONS",
+        help=f"comma-separated conditions to compare: {_registry_help()}. {CONDITION_FORM}. "
+        "Default: rwm,none,jacobian (point mass) or none,rwm,rwm-paper,online (online only "
+        "with a TD-MPC2 agent)",
     )
     p.add_argument(
         "--steps",
@@ -319,7 +359,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--controllers",
         default="rwm",
-        help="comma-separated controllers besides none (default rwm)",
+        metavar="CONDITIONS",
+        help=f"comma-separated conditions besides none (`rwm-lab conditions`): {_names_help()}; "
+        f"{CONDITION_FORM} (default rwm)",
     )
     p.add_argument(
         "--steps",
@@ -338,7 +380,7 @@ def build_parser() -> argparse.ArgumentParser:
         "sweep",
         help="conditions x seeds x grid points on Ray (local, or a cluster with --address)",
         description="One Ray task per (condition, seed, grid point), each one Session through "
-        "the lab's loop; the experiment's tables per grid point with 95%% intervals over "
+        "the lab's loop; the experiment's tables per grid point with 95% intervals over "
         "seeds (a bootstrap that resamples seeds), written as <scene>-sweep.json and "
         "<scene>-sweep.png. Each finished trace is stored in --out-dir/traces under a "
         "fingerprint of its settings and the lab's code: it is never rerun, and a killed "
@@ -349,8 +391,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--controllers",
         default=None,
-        help="comma-separated conditions (see `rwm-lab experiment --help`); default: "
-        "rwm,none,jacobian (point mass) or none,rwm (none is always added for dm_control)",
+        metavar="CONDITIONS",
+        help=f"comma-separated conditions (`rwm-lab conditions`): {_names_help()}; "
+        f"{CONDITION_FORM}; default: rwm,none,jacobian (point mass) or none,rwm (none is "
+        "always added for dm_control)",
     )
     p.add_argument(
         "--seeds",
@@ -400,8 +444,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "bench",
         help="measure agent steps per second per controller",
-        description="Agent steps/s for none vs rwm vs jacobian, side by side in "
-        "one run, with ratios to none.",
+        description="Agent steps/s per condition (by default none, rwm variants, jacobian and, "
+        "on walker-step, online), side by side in interleaved rounds, with ratios to none.",
     )
     p.add_argument("--steps", type=_count(1), default=2000, help="agent steps per measurement")
     p.add_argument(
@@ -412,9 +456,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--scenes",
-        default="pointmass-aftereffect,walker-untrained,walker-step,humanoid-stand,humanoid-walk",
-        help="comma-separated scenes (walker-untrained: the walker wrapper with an "
-        "untrained network of the walker's sizes)",
+        default=",".join(BENCH_SCENES),
+        help=f"comma-separated scenes of `rwm-lab scenes` (default {','.join(BENCH_SCENES)}); "
+        f"also {BENCH_UNTRAINED!r}, not a scene: walker-step's body with an untrained "
+        "network of the walker's sizes (no checkpoint needed)",
+    )
+    p.add_argument(
+        "--controllers",
+        default=None,
+        metavar="CONDITIONS",
+        help=f"comma-separated conditions to measure instead of the default set (none is "
+        f"always added): {_names_help()}; {CONDITION_FORM}",
     )
     p.add_argument(
         "--breakdown",
@@ -540,6 +592,22 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _serve(args) -> int:
+    overrides = list(args.overrides)
+    if args.controller is not None:  # checked on the scene before the port or the loop
+        from rwm_lab.sim.conditions import condition_names, condition_overrides
+
+        labels = _conditions_of(args.controller)
+        if len(labels) != 1:
+            raise UsageError(f"--controller {args.controller!r}: accepted: one condition")
+        scene = load_scene(args.scene, overrides)
+        (cond,) = _on_scene(scene, labels)
+        if cond.split("[")[0].strip() == "online":
+            live = [n for n in condition_names(scene) if n != "online"]
+            raise UsageError(
+                "--controller online: the panel starts on a fixed agent; pick 'online' in its "
+                f"Controller list once it runs; accepted by serve: {', '.join(live)}"
+            )
+        overrides += condition_overrides(cond)
     from rwm_lab.panel import serve
     from rwm_lab.panel.app import check_bind
 
@@ -552,7 +620,7 @@ def _serve(args) -> int:
     from rwm_lab.config.process import configure_process
 
     configure_process()
-    serve(args.scene, host=args.host, port=args.port, overrides=args.overrides, seed=args.seed)
+    serve(args.scene, host=args.host, port=args.port, overrides=overrides, seed=args.seed)
     return 128 + _signal_seen[0] if _signal_seen else 0
 
 
@@ -566,6 +634,23 @@ def _scenes(args) -> int:
     return 0
 
 
+def _list_conditions(args) -> int:
+    from rwm_lab.sim.conditions import CONDITIONS, condition_names
+
+    scenes = {}
+    for name, path in available_scenes().items():
+        try:
+            scenes[name] = load_scene(path)
+        except SceneError:
+            continue
+    for name, cond in CONDITIONS.items():
+        cannot = [n for n, sc in scenes.items() if name not in condition_names(sc)]
+        note = f" (not on: {', '.join(cannot)})" if cannot else ""
+        print(f"{name:16s} {cond.help}{note}")
+    print(f"\n{CONDITION_FORM.replace('`', '')}")
+    return 0
+
+
 def _load(args):
     from rwm_lab.config.process import configure_process
 
@@ -575,7 +660,12 @@ def _load(args):
 
 
 def _record(args) -> int:
+    labels = _conditions_of(args.controller)
+    if labels is not None and len(labels) != 1:
+        raise UsageError(f"--controller {args.controller!r}: accepted: one condition")
     scene = _load(args)  # first: a bad scene costs no heavy import
+    _on_scene(scene, labels)
+    args.controller = labels[0] if labels else None
     from rwm_lab.sim.preflight import build_session
     from rwm_lab.sim.run import run, run_lockstep
     from rwm_lab.sinks.progress import ProgressBar
@@ -595,9 +685,8 @@ def _record(args) -> int:
         twin = build_session(
             scene, controller="none", perturbation=args.perturbation, seed=args.seed
         )
-    session = build_session(
-        scene, controller=args.controller, perturbation=args.perturbation, seed=args.seed
-    )
+    session = _condition_build(scene, args.controller, args.perturbation, args.seed)
+    label = args.controller or session.controller.name
     stop: list[int] = []
 
     def on_signal(signum, frame):  # stop between steps, so every written step is whole
@@ -655,7 +744,7 @@ def _record(args) -> int:
     if reaches is not None and reaches.collector.errors:
         png = out.with_suffix(".reaches.png")
         extra = [(twin_reaches, "none (twin)")] if twin_reaches is not None else []
-        reaches.write(png, session.controller.name, scene.name, extra)
+        reaches.write(png, label, scene.name, extra)
         print(f"reach learning curve: {png}")
     for message in session.messages:
         print(f"note: {message}", file=sys.stderr)
@@ -665,6 +754,26 @@ def _record(args) -> int:
         return 128 + int(stop[0])
     print(f"wrote {done} steps to {out}")
     return 0
+
+
+def _condition_build(scene, label: str | None, perturbation: str, seed: int | None):
+    """A checked session of `scene` running the condition `label` (None: the scene's own)."""
+    from rwm_lab.sim.conditions import condition_scene, condition_session, parse_condition
+    from rwm_lab.sim.preflight import build_session, check_agent, check_env
+
+    if label is None:
+        return build_session(scene, perturbation=perturbation, seed=seed)
+    cond = parse_condition(label)[0]
+    if cond.controller != "online":
+        return build_session(
+            condition_scene(scene, cond), cond.controller, perturbation=perturbation, seed=seed
+        )
+    if perturbation not in (None, "scene"):
+        scene = scene.replace("perturbation", mode=perturbation)
+    check_env(scene, seed)
+    session = condition_session(scene, cond, scene.run.seed if seed is None else seed)
+    check_agent(session)
+    return session
 
 
 class _ReachFigureSink:
@@ -711,45 +820,49 @@ def _preflight(scene, seeds: list[int]) -> None:
 
 
 def _experiment(args) -> int:
+    labels = _conditions_of(args.controllers)
     scene = _load(args)
+    from rwm_lab.sim.conditions import condition_names
+
+    if labels is not None:
+        conditions = _on_scene(scene, labels)
+    elif scene.env.kind == "pointmass":
+        conditions = ["rwm", "none", "jacobian"]
+    else:
+        runnable = condition_names(scene)
+        conditions = [c for c in ("none", "rwm", "rwm-paper", "online") if c in runnable]
     from rwm_lab.studies.aftereffect import run_experiment
 
     _check_out_dir(args.out_dir)
-    _preflight(scene, args.seeds or [args.seed if args.seed is not None else scene.run.seed])
+    seeds = args.seeds or [args.seed if args.seed is not None else scene.run.seed]
+    _preflight(scene, seeds)
     if scene.env.kind != "pointmass":
         from rwm_lab.studies.protocol import run_step_protocol
 
-        conditions = (args.controllers or "none,rwm,rwm-paper,online").split(",")
-        seeds = args.seeds or [args.seed if args.seed is not None else scene.run.seed]
         return run_step_protocol(
             scene,
-            [c.strip() for c in conditions],
+            conditions,
             seeds,
             args.steps or scene.run.steps,
             args.out_dir,
             args.reuse,
             args.unperturbed_steps,
         )
-    conditions = [c.strip() for c in (args.controllers or "rwm,none,jacobian").split(",")]
     run_experiment(scene, conditions, args.seed, args.out_dir)
     return 0
 
 
 def _density(args) -> int:
+    labels = _conditions_of(args.controllers)
     scene = _load(args)
+    conditions = _on_scene(scene, labels)
     from rwm_lab.studies.density import run_density
 
     seed = args.seed if args.seed is not None else scene.run.seed
     _check_out_dir(args.out_dir)
     _preflight(scene, [seed])
     try:
-        run_density(
-            scene,
-            [c.strip() for c in args.controllers.split(",") if c.strip()],
-            args.steps or scene.run.steps,
-            seed,
-            args.out_dir,
-        )
+        run_density(scene, conditions, args.steps or scene.run.steps, seed, args.out_dir)
     except ValueError as exc:
         print(f"rwm-lab: error: {exc}", file=sys.stderr)
         return 2
@@ -757,11 +870,12 @@ def _density(args) -> int:
 
 
 def _sweep(args) -> int:
-    from rwm_lab.sim.conditions import split_conditions
     from rwm_lab.studies.sweep import parse_seeds, run_sweep
 
+    labels = _conditions_of(args.controllers)
     scene = _load(args)
-    default = "rwm,none,jacobian" if scene.env.kind == "pointmass" else "none,rwm"
+    default = ["rwm", "none", "jacobian"] if scene.env.kind == "pointmass" else ["none", "rwm"]
+    conditions = _on_scene(scene, labels or default)
     try:
         seeds = (
             parse_seeds(args.seeds)
@@ -771,7 +885,7 @@ def _sweep(args) -> int:
         return run_sweep(
             args.scene,
             args.overrides,
-            split_conditions(args.controllers or default),
+            conditions,
             seeds,
             args.grid,
             args.steps,
@@ -787,6 +901,21 @@ def _sweep(args) -> int:
 
 
 def _bench(args) -> int:
+    labels = _conditions_of(args.controllers)
+    scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
+    known = available_scenes()
+    for name in scenes:  # before any torch import or session
+        if name != BENCH_UNTRAINED and name not in known:
+            raise UsageError(
+                f"--scenes: unknown scene {name!r}; accepted: {', '.join(known)} "
+                f"(or {BENCH_UNTRAINED})"
+            )
+        if labels is not None:
+            _on_scene(load_scene(known.get(name, known["walker-step"])), labels)
+            if name == BENCH_UNTRAINED and "online" in labels:
+                raise UsageError(f"condition 'online' needs a trained agent, not {name}")
+    if not scenes:
+        raise UsageError(f"--scenes: no scene; accepted: {', '.join(known)}")
     from rwm_lab.config.process import configure_process
 
     configure_process()
@@ -796,9 +925,9 @@ def _bench(args) -> int:
         update_times(args.repeats)
         return 0
     if args.breakdown:
-        run_breakdown([s.strip() for s in args.scenes.split(",")], args.steps, args.repeats)
+        run_breakdown(scenes, args.steps, args.repeats)
         return 0
-    run_bench([s.strip() for s in args.scenes.split(",")], args.steps, args.repeats)
+    run_bench(scenes, args.steps, args.repeats, labels)
     return 0
 
 
@@ -825,6 +954,7 @@ def _train(what: str, rest: list[str]) -> int:
 COMMANDS = {
     "serve": _serve,
     "scenes": _scenes,
+    "conditions": _list_conditions,
     "record": _record,
     "experiment": _experiment,
     "density": _density,

@@ -20,9 +20,10 @@ def _cell(rb, column: str):
 
 
 def read_views(path) -> dict[str, dict]:
-    """display name -> {kind, origin, contents, bounds} of every view in the file's blueprint."""
+    """display name -> {kind, origin, contents, bounds} of every view in the file's last
+    blueprint (the one written at `close`, which the viewer shows)."""
     reader = RrdReader(path)
-    chunks = reader.stream(store=reader.blueprints()[0]).to_chunks()
+    chunks = reader.stream(store=reader.blueprints()[-1]).to_chunks()
     views: dict[str, dict] = {}
     for c in chunks:
         parts = str(c.entity_path).strip("/").split("/")
@@ -93,7 +94,8 @@ def test_latent_error_has_its_own_plot_and_the_trajectory_is_framed(recording):
     (traj,) = [v for v in views.values() if v["kind"] == "2D"]
     x0, x1, y0, y1 = scene.run.density_extent
     b = traj["bounds"]
-    np.testing.assert_allclose([*b["x_range"], *b["y_range"]], [x0, x1, y0, y1], atol=1e-6)
+    # the task's frame is flipped (y up in rerun's y-down 2-D view)
+    np.testing.assert_allclose([*b["x_range"], *b["y_range"]], [x0, x1, -y1, -y0], atol=1e-6)
     assert any("/task/" in q for q in traj["contents"])
 
 

@@ -4,17 +4,25 @@ A condition is a controller (`none`, `rwm`, `jacobian`) with controller-field ov
 of the scene's `[controller]`, or the `online` baseline (the TD-MPC2 agent keeps training).
 `experiment`, `bench`, the studies and the panel all name conditions from here, so "the paper's
 setting" means one thing everywhere. A name may carry extra fields: `rwm[lr=0.01;leak=0.1]`.
+
+`check_condition` is the one door: the name, each field and its value (typed and validated like
+a scene file's `[controller]`), and whether the scene can run it (`online` needs a TD-MPC2
+agent); `condition_names(scene)` lists what a scene can run (the panel's choices). The registry
+imports no torch, so a command line refuses a bad name before any heavy import.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import tomllib
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-from rwm_lab.agents.checkpoint import load_checked_path
-from rwm_lab.config.scene import Scene
-from rwm_lab.sim.session import Session
+from rwm_lab.config.scene import SECTIONS, ControllerConfig, Scene, SceneError, scene_from_dict
+
+if TYPE_CHECKING:
+    from rwm_lab.sim.session import Session
 
 PAPER = {
     "hidden": (512, 512),
@@ -96,28 +104,76 @@ CONDITIONS: dict[str, Condition] = {
 }
 
 
-def parse_condition(text: str) -> tuple[Condition, str]:
-    """'name' or 'name[key=value;...]' -> (the condition with those fields added, label)."""
-    name, _, rest = text.strip().partition("[")
-    if name not in CONDITIONS:
-        raise ValueError(
-            f"unknown condition {name!r}; accepted: {', '.join(CONDITIONS)} "
-            "(optionally with [key=value;...])"
+class ConditionError(ValueError):
+    """A condition the registry does not accept: its name, a field, a value, or the scene."""
+
+
+FIELDS: tuple[str, ...] = tuple(
+    f.name for f in dataclasses.fields(ControllerConfig) if f.name != "name"
+)
+"""The controller fields a condition may set (`[controller]` of a scene file)."""
+
+FORM = "name or name[field=value;...]"
+
+
+def _needs(condition: Condition, scene: Scene) -> str | None:
+    """What `scene` lacks to run `condition`, or None."""
+    if condition.controller == "online" and scene.agent.kind != "tdmpc2":
+        return "needs a TD-MPC2 agent, agent.kind = 'tdmpc2'"
+    return None
+
+
+def condition_names(scene: Scene | None = None) -> tuple[str, ...]:
+    """The registry's names in order; with `scene`, only those it can run (the panel's list)."""
+    return tuple(n for n, c in CONDITIONS.items() if scene is None or _needs(c, scene) is None)
+
+
+def accepted(scene: Scene | None = None) -> str:
+    """What a condition may be, in one line: the names (those `scene` cannot run said apart)."""
+    names = condition_names(scene)
+    text = f"accepted: {', '.join(names)} (as {FORM})"
+    left = [n for n in CONDITIONS if n not in names]
+    if left and scene is not None:
+        text += f"; not on scene {scene.name!r}: " + ", ".join(
+            f"{n} ({_needs(CONDITIONS[n], scene)})" for n in left
         )
+    return text
+
+
+def parse_condition(text: str, scene: Scene | None = None) -> tuple[Condition, str]:
+    """'name' or 'name[key=value;...]' -> (the condition with those fields added, label).
+    ConditionError for an unknown name (listing those `scene` can run), a malformed form or an
+    unknown field."""
+    label = text.strip()
+    name, bracket, rest = label.partition("[")
+    name = name.strip()
+    if name not in CONDITIONS:
+        raise ConditionError(f"unknown condition {name or label!r}; {accepted(scene)}")
     cond = CONDITIONS[name]
-    if not rest:
-        return cond, text.strip()
+    if not bracket:
+        return cond, label
     if not rest.endswith("]"):
-        raise ValueError(f"condition {text!r}: accepted form name[key=value;key=value]")
+        raise ConditionError(f"condition {label!r}: accepted form {FORM}")
+    if cond.controller == "online":
+        raise ConditionError(f"condition {label!r}: 'online' takes no fields")
     fields = dict(cond.fields)
     for item in rest[:-1].split(";"):
-        key, _, value = item.partition("=")
+        key, eq, value = (part.strip() for part in item.partition("="))
+        if key not in FIELDS:
+            raise ConditionError(
+                f"condition {label!r}: unknown field {key!r}; accepted: {', '.join(FIELDS)}"
+            )
         try:
-            v = tomllib.loads(f"v = {value}")["v"]
+            v = tomllib.loads(f"v = {value}")["v"] if eq else None
         except tomllib.TOMLDecodeError:
-            raise ValueError(f"condition {text!r}: {value!r} is not a value") from None
-        fields[key.strip()] = tuple(v) if isinstance(v, list) else v
-    return Condition(cond.controller, fields, cond.help), text.strip()
+            v = None
+        if v is None:
+            raise ConditionError(
+                f"condition {label!r}: {key} = {value!r} is not a value; accepted: a number, "
+                "true/false, a quoted string or a list, e.g. lr=1e-3 or hidden=[64,64]"
+            )
+        fields[key] = tuple(v) if isinstance(v, list) else v
+    return Condition(cond.controller, fields, cond.help), label
 
 
 def split_conditions(text: str) -> list[str]:
@@ -126,17 +182,80 @@ def split_conditions(text: str) -> list[str]:
 
 
 def condition_scene(scene: Scene, condition: Condition | str) -> Scene:
-    """The scene with the condition's controller fields applied (validated)."""
+    """The scene with the condition's controller fields applied, typed and validated like the
+    scene file's `[controller]` (SceneError naming the field otherwise)."""
     if isinstance(condition, str):
         condition = parse_condition(condition)[0]
-    return scene.replace("controller", **condition.fields) if condition.fields else scene
+    if not condition.fields:
+        return scene
+    data = {"name": scene.name, "description": scene.description}
+    data |= {k: dataclasses.asdict(getattr(scene, k)) for k in SECTIONS}
+    data["controller"] |= {
+        k: list(v) if isinstance(v, tuple) else v for k, v in condition.fields.items()
+    }
+    return scene_from_dict(data, scene.path)
+
+
+def check_condition(text: str, scene: Scene | None = None) -> Condition:
+    """The condition `text` names, checked whole before anything is built: its name and fields
+    (parse_condition), and with `scene` their values and whether the scene can run it.
+    ConditionError with one line saying what is wrong and what is accepted."""
+    cond, label = parse_condition(text, scene)
+    if scene is None:
+        return cond
+    why = _needs(cond, scene)
+    if why:
+        raise ConditionError(
+            f"condition {label!r} {why}; scene {scene.name!r} has agent.kind = "
+            f"{scene.agent.kind!r}; accepted on it: {', '.join(condition_names(scene))}"
+        )
+    try:
+        condition_scene(scene, cond)
+    except SceneError as exc:
+        where = str(exc).removeprefix(f"{scene.path}: ")
+        raise ConditionError(f"condition {label!r}: {where}") from None
+    return cond
+
+
+def check_conditions(text: str, scene: Scene | None = None) -> list[str]:
+    """Comma-separated conditions (see `split_conditions`), each checked; their labels."""
+    labels = split_conditions(text)
+    if not labels:
+        raise ConditionError(f"no condition in {text!r}; {accepted(scene)}")
+    for label in labels:
+        check_condition(label, scene)
+    return labels
+
+
+def condition_overrides(condition: Condition | str) -> list[str]:
+    """The condition as `--set` overrides of a scene (`controller.name=...`, one per field):
+    how a command that loads the scene itself (the panel) starts on it. Not for `online`."""
+    if isinstance(condition, str):
+        condition = parse_condition(condition)[0]
+    if condition.controller == "online":
+        raise ConditionError("condition 'online' has no scene form (it replaces the agent)")
+
+    def toml(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, tuple | list):
+            return "[" + ", ".join(toml(x) for x in v) + "]"
+        return repr(v)
+
+    items = [f"controller.name={condition.controller}"]
+    return items + [f"controller.{k}={toml(v)}" for k, v in condition.fields.items()]
 
 
 def condition_session(scene: Scene, condition: Condition | str, seed: int) -> Session:
     """A session for one condition (the same scene and seed meet the same perturbation)."""
+    from rwm_lab.sim.session import Session
+
     if isinstance(condition, str):
         condition = parse_condition(condition)[0]
     if condition.controller == "online":
+        from rwm_lab.agents.checkpoint import load_checked_path
         from rwm_lab.agents.online import OnlineTDMPC2Agent
 
         if scene.agent.kind != "tdmpc2":

@@ -7,18 +7,26 @@ Layout (a public interface, documented in the README):
   `action/executed/<actuator>` (every step); `episode/return` (when an episode ends)
 - `perturbation/gain/<actuator>` (the factor 1 + p_j), `perturbation/rotation_deg` (planar
   bodies), `perturbation/on` (0/1)
-- point mass: `task/position`, `task/target` (2-D points, every step) and
-  `reach/directional_error_deg` per reach; dm_control: `task/head_height`,
-  `task/forward_speed` (the centre of mass's x velocity); humanoid: `episode/fell`
+- point mass: `task/position`, `task/target` (2-D points, m, every step) and
+  `reach/directional_error_deg` per reach; dm_control: `task/head_height` (m),
+  `task/forward_speed` (the centre of mass's x velocity, m/s); humanoid: `episode/fell`
+- `task/path` (a line strip every step): the trajectory over the last `trail_s` seconds, the
+  point mass's x-y (m), a dm_control body's (x relative to now, height) in m, x integrated from
+  `task/forward_speed`; `task/body` (dm_control): the body's (0, height); static references
+  `task/targets`, `task/scale_bar` (point mass), `task/ground`, `task/scale_bar` (dm_control);
+  `task` carries a static y-flip so that rerun's 2-D view (y down) shows y and height up
 - `theory/L`, `theory/alpha`, `theory/epsilon`, `theory/P`, `theory/bound`,
   `theory/error_norm`, `theory/assumption_holds`: Theorem 1's gauge, every step while
   `run.theory` is on (rwm_lab.core.theory)
-- `density/<condition>`: trajectory-density heatmaps, condition "unperturbed" or
+- `density/<condition>`: trajectory-density heatmaps, log(1 + steps per bin), dimensions named
+  by the scene's `run.density_labels` with their ranges, condition "unperturbed" or
   "perturbed-<controller>", refreshed every `run.density_every` steps
 - with a No-Adaptation twin (`RerunRecorder(..., twin=True)`, fed by `record_twin`): the twin's
   entities under `twin/` with the same paths (`twin/metrics/reward`, `twin/metrics/latent_error`,
   `twin/task/position`, `twin/reach/directional_error_deg`, ...), on the same timelines; its
   perturbed steps fill `density/perturbed-none`
+The layout (`rwm_lab.sinks.blueprint`) is written when the file opens and again at `close`,
+then with one density view per condition that got data.
 Scalars and events are buffered and sent with `send_columns` every `flush_every` steps or
 `flush_seconds` of wall time, whichever comes first (far cheaper than one call per value; rerun
 keeps an index entry per chunk in memory until the file is closed, ~+17% RSS over 1M steps,
@@ -36,6 +44,7 @@ where the reserve allows, so the file stays readable with every step up to the f
 from __future__ import annotations
 
 import errno
+import math
 import os
 import re
 import time
@@ -45,135 +54,66 @@ from pathlib import Path
 
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 
 from rwm_lab.config.scene import Scene
 from rwm_lab.core.metrics import TrajectoryDensity
 from rwm_lab.sim.session import StepRecord
+from rwm_lab.sinks.blueprint import (
+    COLOURS,
+    TWIN,
+    TWIN_COLOUR,
+    Layout,
+    actuator_colours,
+    blueprint,
+)
+from rwm_lab.sinks.labels import density_axis_labels
+
+POINTMASS_DT = 0.01
+"""The point mass's agent step, seconds (only for the length of its trail)."""
+DMC_TRAIL_S = 2.0
+"""Seconds of a dm_control body's path in `task/path`."""
+TRAIL_POINTS = 24
+"""Most points in one `task/path` strip (a longer window is thinned, the newest point kept):
+~200 bytes a step, so that a full disk still leaves room for the last buffer and the footer."""
 
 
-def density_conditions(scene: Scene) -> tuple[str, ...]:
-    """The density conditions a recording of `scene` fills: the unperturbed steps and the
-    perturbed ones of the scene's controller (and of No Adaptation, which a twin or a switch
-    in the panel adds)."""
+def density_conditions(scene: Scene, twin: bool = False) -> tuple[str, ...]:
+    """The density conditions a recording of `scene` is expected to fill: the unperturbed steps,
+    the perturbed ones of the scene's controller and, with a twin, of No Adaptation. The file's
+    final layout (at `close`) has exactly the conditions that got data."""
     conds = ["unperturbed", f"perturbed-{scene.controller.name}"]
-    if scene.controller.name != "none":
+    if twin and scene.controller.name != "none":
         conds.append("perturbed-none")
     return tuple(conds)
 
 
-def blueprint(
-    planar: bool,
-    conditions: tuple[str, ...] = ("unperturbed", "perturbed-rwm", "perturbed-none"),
-    extent: tuple[float, float, float, float] | None = None,
-    twin: bool = False,
-    theory: bool = False,
-) -> rrb.Blueprint:
-    """Time series on the left; trajectory, reaches and density on the right.
-
-    Each series has its own plot, so the latent error (~1e-5 on the point mass) is not flattened
-    by the reward's 0..1 scale; a twin's (`twin/...`) series share the plot of the same
-    quantity. One tensor view per density condition (`/density/<condition>`: a view shows one
-    tensor). The point mass's 2-D trajectory view is framed on the workspace (`extent`, the
-    density's: x_min, x_max, y_min, y_max)."""
-
-    def both(path: str) -> list[str]:
-        return [path, f"/twin{path}"] if twin else [path]
-
-    series = rrb.Vertical(
-        rrb.TimeSeriesView(
-            origin="/metrics/latent_error",
-            contents=both("/metrics/latent_error"),
-            name="latent error (mean squared, latent units)",
-        ),
-        rrb.TimeSeriesView(
-            origin="/metrics/reward", contents=both("/metrics/reward"), name="reward per step"
-        ),
-        rrb.TimeSeriesView(
-            origin="/controller",
-            contents=both("/controller/ac_norm"),
-            name="controller |a_c| (action units)",
-        ),
-        rrb.TimeSeriesView(
-            origin="/perturbation",
-            contents=["/perturbation/gain/**", "/perturbation/on"],
-            name="perturbation: gains (1 + p) and ON (0/1)",
-        ),
-        *(
-            [
-                rrb.TimeSeriesView(
-                    origin="/perturbation",
-                    contents=["/perturbation/rotation_deg"],
-                    name="perturbation: rotation (deg)",
-                )
-            ]
-            if planar
-            else []
-        ),
-        rrb.TimeSeriesView(origin="/episode", name="episodes"),
-        *(
-            [
-                rrb.TimeSeriesView(
-                    origin="/theory",
-                    contents=["/theory/bound", "/theory/error_norm"],
-                    name="Theorem 1: bound vs measured ||e|| (latent units)",
-                ),
-                rrb.TimeSeriesView(
-                    origin="/theory",
-                    contents=[
-                        "/theory/L",
-                        "/theory/alpha",
-                        "/theory/P",
-                        "/theory/epsilon",
-                        "/theory/assumption_holds",
-                    ],
-                    name="Theorem 1: L, alpha, P, epsilon, alpha > L P",
-                ),
-            ]
-            if theory
-            else []
-        ),
-    )
-    density = rrb.Tabs(
-        *(
-            rrb.TensorView(
-                origin=f"/density/{cond}", contents=f"/density/{cond}", name=f"density: {cond}"
-            )
-            for cond in conditions
-        ),
-        name="trajectory density",
-    )
-    right: list = [density]
-    if planar:
-        bounds = None
-        if extent is not None:
-            x0, x1, y0, y1 = extent
-            bounds = rrb.VisualBounds2D(x_range=[x0, x1], y_range=[y0, y1])
-        right.insert(
-            0,
-            rrb.Spatial2DView(
-                origin="/",
-                contents=["/task/**", *(["/twin/task/**"] if twin else [])],
-                name="trajectory (m)",
-                visual_bounds=bounds,
-            ),
-        )
-        right.append(
-            rrb.TimeSeriesView(
-                origin="/reach",
-                contents=both("/reach/directional_error_deg"),
-                name="reach directional error (deg)",
-            )
-        )
-    else:
-        right.append(rrb.TimeSeriesView(origin="/task", name="task"))
-    return rrb.Blueprint(
-        rrb.Horizontal(series, rrb.Vertical(*right), column_shares=[3, 2]), collapse_panels=True
+def layout(scene: Scene, twin: bool = False, conditions: tuple[str, ...] | None = None) -> Layout:
+    """The `Layout` of a recording of `scene`."""
+    run, env = scene.run, scene.env
+    planar = env.kind == "pointmass"
+    return Layout(
+        planar=planar,
+        conditions=density_conditions(scene, twin) if conditions is None else conditions,
+        extent=run.density_extent,
+        twin=twin,
+        theory=run.theory,
+        fell=env.kind == "dmc" and env.domain == "humanoid",
+        body="head" if env.domain == "humanoid" else "torso",
+        trail_s=trail_seconds(scene),
     )
 
 
-RESERVE_BYTES = 256 * 1024
-"""Free space kept on the recording's file system for the last buffer and the footer."""
+def trail_seconds(scene: Scene) -> float:
+    """Seconds of trajectory in `task/path`: one trial (out and back) for the point mass, else
+    DMC_TRAIL_S."""
+    if scene.env.kind == "pointmass":
+        return round(scene.env.trial_steps * POINTMASS_DT, 6)
+    return DMC_TRAIL_S
+
+
+RESERVE_BYTES = 384 * 1024
+"""Free space kept on the recording's file system for the last buffer and the footer, per
+session recorded (a twin doubles the buffer): ~200 kB measured at a full disk, with margin."""
 
 
 class RecordingWriteError(OSError):
@@ -239,8 +179,10 @@ def default_recording_path(
 
 SCALAR_TASK_VALUES = ("head_height", "forward_speed")
 """Task values recorded as `task/<key>` scalars when the environment reports them."""
-POINT_ENTITIES = ("task/position", "task/target")
-"""The point mass's 2-D points (every other buffered entity is a scalar series)."""
+POINT_ENTITIES = ("task/position", "task/target", "task/body")
+"""2-D points: the point mass's puck and goal, a dm_control body's (0, height)."""
+STRIP_ENTITIES = ("task/path",)
+"""2-D line strips: the trajectory over the last `trail_s` seconds."""
 
 
 class RerunRecorder:
@@ -265,16 +207,9 @@ class RerunRecorder:
         self.actuator_names = actuator_names
         self.planar = scene.env.kind == "pointmass"
         self.rec = rr.RecordingStream("rwm_lab", recording_id=str(uuid.uuid4()))
-        self.rec.save(
-            str(self.path),
-            default_blueprint=blueprint(
-                self.planar,
-                density_conditions(scene),
-                scene.run.density_extent,
-                twin=twin,
-                theory=scene.run.theory,
-            ),
-        )
+        self.rec.save(str(self.path), default_blueprint=blueprint(layout(scene, twin)))
+        self.trail_s = trail_seconds(scene)
+        self._trails: dict[str, _Trail] = {}
         self.flush_every = flush_every
         self.flush_seconds = flush_seconds
         self._last_flush = time.monotonic()
@@ -298,43 +233,147 @@ class RerunRecorder:
         return self._bufs[""]
 
     def _log_static(self) -> None:
+        """Series names (with units) and colours, the path views' frame and references."""
         rec = self.rec
+        names = {
+            "metrics/latent_error": "latent error",
+            "metrics/reward": "reward",
+            "controller/ac_norm": "|a_c|",
+            "controller/resets": "divergence-guard events",
+        }
+        lay = layout(self.scene)
+        if not self.planar:
+            names["task/forward_speed"] = "forward speed (m/s)"
+            names["task/head_height"] = f"{lay.body} height (m)"
+        if lay.fell:
+            names["episode/fell"] = "fell (0/1)"
+        points = {"episode/return": "episode return"}
+        if self.planar:
+            points["reach/directional_error_deg"] = "directional error (deg)"
         for p in self._prefixes:
-            twin = " (No-Adaptation twin)" if p else ""
+            tag = TWIN if p else ""
 
-            def colour(rgb, p=p):  # the twin's series in a lighter, translucent tone
-                return [*rgb, 110] if p else rgb
+            def colour(key, p=p):
+                return TWIN_COLOUR if p else COLOURS[key]
 
+            for key, name in names.items():
+                rec.log(
+                    f"{p}{key}",
+                    rr.SeriesLines(
+                        names=name + tag, colors=[colour(key)], widths=1.0 if p else 2.5
+                    ),
+                    static=True,
+                )
+            for key, name in points.items():
+                rec.log(
+                    f"{p}{key}",
+                    rr.SeriesPoints(
+                        names=name + tag, colors=[colour(key)], marker_sizes=3 if p else 4
+                    ),
+                    static=True,
+                )
+            # 2-D views draw y downwards: the task's frame is flipped so that y (or height) is up
+            rec.log(f"{p}task", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
             rec.log(
-                f"{p}metrics/latent_error",
-                rr.SeriesLines(names=f"latent error{twin}", colors=[colour([220, 60, 60])]),
+                f"{p}task/path",
+                rr.LineStrips2D.from_fields(
+                    colors=[colour("task/path")], radii=[0.0012 if self.planar else 0.012]
+                ),
                 static=True,
             )
+        if not self.planar:
+            for p in self._prefixes:
+                rec.log(
+                    f"{p}task/body",
+                    rr.Points2D.from_fields(
+                        colors=[TWIN_COLOUR if p else COLOURS["task/path"]], radii=[0.04]
+                    ),
+                    static=True,
+                )
+        colours = actuator_colours(len(self.actuator_names))
+        for name, rgb in zip(self.actuator_names, colours, strict=True):
             rec.log(
-                f"{p}metrics/reward",
-                rr.SeriesLines(names=f"reward{twin}", colors=[colour([40, 140, 60])]),
+                f"perturbation/gain/{name}",
+                rr.SeriesLines(names=f"gain {name}", colors=[rgb]),
                 static=True,
             )
-            rec.log(f"{p}controller/ac_norm", rr.SeriesLines(names=f"|a_c|{twin}"), static=True)
+        rec.log(
+            "perturbation/on",
+            rr.SeriesLines(names="ON (0/1)", colors=[COLOURS["perturbation/on"]], widths=2),
+            static=True,
+        )
+        if self.planar:
             rec.log(
-                f"{p}controller/resets",
-                rr.SeriesLines(names=f"divergence-guard events{twin}"),
+                "perturbation/rotation_deg",
+                rr.SeriesLines(
+                    names="rotation (deg)", colors=[COLOURS["perturbation/rotation_deg"]], widths=2
+                ),
                 static=True,
             )
+        for key in ("bound", "error_norm", "L", "alpha", "P", "epsilon", "assumption_holds"):
+            if not self.scene.run.theory:
+                break
             rec.log(
-                f"{p}episode/return",
-                rr.SeriesPoints(names=f"episode return{twin}", marker_sizes=4),
+                f"theory/{key}",
+                rr.SeriesLines(names=key, colors=[COLOURS[f"theory/{key}"]]),
                 static=True,
             )
-            rec.log(
-                f"{p}reach/directional_error_deg",
-                rr.SeriesPoints(names=f"directional error (deg){twin}", marker_sizes=3),
-                static=True,
-            )
+        self._log_references()
         rec.log(
             "scene",
             rr.TextDocument(
                 f"scene {self.scene.name}: {self.scene.description}\nfile: {self.scene.path}"
+            ),
+            static=True,
+        )
+
+    def _log_references(self) -> None:
+        """What the 2-D path view is read against: the point mass's 8 targets and a 5 cm bar;
+        a dm_control body's ground line and a 1 m bar."""
+        rec = self.rec
+        if self.planar:
+            from rwm_lab.envs.pointmass import target_positions
+
+            targets = target_positions(self.scene.env.target_radius)
+            rec.log(
+                "task/targets",
+                rr.Points2D(targets, radii=0.005, colors=[[200, 200, 200]]),
+                static=True,
+            )
+            x0, _, y0, _ = self.scene.run.density_extent
+            bx, by = x0 + 0.03, y0 + 0.04
+            rec.log(
+                "task/scale_bar",
+                rr.LineStrips2D(
+                    [[[bx, by], [bx + 0.05, by]]],
+                    radii=0.0008,
+                    colors=[[60, 60, 60]],
+                    labels=["5 cm"],
+                    show_labels=True,
+                ),
+                static=True,
+            )
+            return
+        x0, x1, _, _ = Layout(planar=False).path_extent
+        rec.log(
+            "task/ground",
+            rr.LineStrips2D(
+                [[[x0, 0.0], [x1, 0.0]]],
+                radii=0.01,
+                colors=[[120, 90, 60]],
+                labels=["ground (height 0)"],
+                show_labels=True,
+            ),
+            static=True,
+        )
+        rec.log(
+            "task/scale_bar",
+            rr.LineStrips2D(
+                [[[x1 - 0.25, 0.0], [x1 - 0.25, 1.0]]],
+                radii=0.008,
+                colors=[[60, 60, 60]],
+                labels=["1 m"],
+                show_labels=True,
             ),
             static=True,
         )
@@ -374,6 +413,12 @@ class RerunRecorder:
             b["perturbation/rotation_deg"].append(r.angle_deg)
             b["task/position"].append(r.task["position"])
             b["task/target"].append(r.task["target"])
+        trail = self._trails.setdefault(prefix, _Trail(self.trail_s, relative=not self.planar))
+        if self.planar:
+            b["task/path"].append(trail.add(r, *r.task["position"]))
+        elif "head_height" in r.task and "forward_speed" in r.task:
+            b["task/path"].append(trail.add(r, None, r.task["head_height"]))
+            b["task/body"].append((0.0, r.task["head_height"]))
         for key in SCALAR_TASK_VALUES:
             if key in r.task:
                 b[f"task/{key}"].append(float(r.task[key]))
@@ -417,6 +462,21 @@ class RerunRecorder:
             )
         self._events = defaultdict(list)
 
+    def density_margin(self) -> int:
+        """Empty bins around each density tensor: rerun's tensor view draws the dimension
+        names over the image's top rows and left columns, which would hide a body that stays
+        near the extent's edge."""
+        return max(2, self.density.bins // 4)
+
+    def density_dim_names(self) -> tuple[str, str]:
+        """The density tensors' (row, column) names: the y and x axes and the ranges they span,
+        margins included (rows run from the highest y down, columns from the lowest x)."""
+        x, y = density_axis_labels(self.scene.run, self.density)
+        x0, x1, y0, y1 = self.density.extent
+        m = self.density_margin() / self.density.bins
+        dx, dy = m * (x1 - x0), m * (y1 - y0)
+        return f"{y}: {y1 + dy:.3g} to {y0 - dy:.3g}", f"{x}: {x0 - dx:.3g} to {x1 + dx:.3g}"
+
     def _log_density(self, step: int) -> None:
         self.rec.set_time("step", sequence=step)
         axes = self.density.axis_labels(), self.density.extent
@@ -427,9 +487,13 @@ class RerunRecorder:
                 rr.TextDocument(f"x: {x}, {x0:.3g} to {x1:.3g}; y: {y}, {y0:.3g} to {y1:.3g}"),
             )
             self._density_axes = axes
-        for cond in self.density.counts:
+        dims, m = list(self.density_dim_names()), self.density_margin()
+        for cond, counts in self.density.counts.items():
+            # log(1 + steps per bin): a few dwelt-in bins no longer hide the rest of the path
+            image = np.pad(np.log1p(counts), m)
+            top = max(float(image.max()), 1e-6)  # the colour scale: 0 to this tensor's max
             self.rec.log(
-                f"density/{cond}", rr.Tensor(self.density.normalised(cond), dim_names=["y", "x"])
+                f"density/{cond}", rr.Tensor(image, dim_names=dims, value_range=[0.0, top])
             )
 
     def flush(self) -> None:
@@ -454,11 +518,12 @@ class RerunRecorder:
         except OSError:
             return
         free = st.f_bavail * st.f_frsize
-        if free < RESERVE_BYTES:
+        reserve = RESERVE_BYTES * len(self._prefixes)
+        if free < reserve:
             self._low_space = True
             self._fail(
                 f"disk full: {free // 1024} kB left on the file system (the recording keeps "
-                f"{RESERVE_BYTES // 1024} kB for its end); stopped after {self.steps_written} "
+                f"{reserve // 1024} kB for its end); stopped after {self.steps_written} "
                 "steps, the file is closed and readable",
                 errno.ENOSPC,
             )
@@ -496,19 +561,34 @@ class RerunRecorder:
             if key in ("step", "sim_time"):
                 continue
             path = f"{prefix}{key}"
-            if key in POINT_ENTITIES:
+            if key in STRIP_ENTITIES:
+                cols = rr.LineStrips2D.columns(strips=values)
+                self.rec.send_columns(path, indexes=idx, columns=cols.partition([1] * n))
+            elif key in POINT_ENTITIES:
                 pts = np.asarray(values, dtype=np.float32).reshape(n, 2)
-                radius = 0.004 if key == "task/position" else 0.008
-                kw = {"colors": np.tile([150, 150, 150, 120], (n, 1))} if prefix else {}
-                cols = rr.Points2D.columns(
-                    positions=pts, radii=np.full(n, radius, np.float32), **kw
-                )
+                if key == "task/body":  # colour and size are static
+                    cols = rr.Points2D.columns(positions=pts)
+                else:
+                    radius = 0.004 if key == "task/position" else 0.006
+                    rgb = COLOURS["task/path" if key == "task/position" else key]
+                    colour = TWIN_COLOUR if prefix else rgb
+                    cols = rr.Points2D.columns(
+                        positions=pts,
+                        radii=np.full(n, radius, np.float32),
+                        colors=np.tile(colour, (n, 1)).astype(np.uint8),
+                    )
                 self.rec.send_columns(path, indexes=idx, columns=cols.partition([1] * n))
             else:
                 self.rec.send_columns(
                     path, indexes=idx, columns=rr.Scalars.columns(scalars=np.asarray(values))
                 )
         self._bufs[prefix] = defaultdict(list)
+
+    def filled_conditions(self) -> tuple[str, ...]:
+        """The density conditions that hold data, in the layout's order."""
+        known = density_conditions(self.scene, twin=True)
+        have = set(self.density.counts)
+        return tuple(c for c in known if c in have) + tuple(sorted(have - set(known)))
 
     def close(self) -> None:
         """Flush everything buffered and finish the file with its footer (safe to call twice).
@@ -524,7 +604,51 @@ class RerunRecorder:
                     self._send()
                 if self.density.counts and self.failed is None:
                     self._log_density(self.steps_written - 1)
+                if self.failed is None:  # the final layout: a density view per filled condition
+                    rec.send_blueprint(
+                        blueprint(layout(self.scene, self.twin, self.filled_conditions()))
+                    )
             rec.flush(timeout_sec=30.0)
         finally:
             rec.disconnect()
             self.rec = None
+
+
+class _Trail:
+    """The last `seconds` of a body's 2-D trajectory, restarted at each episode.
+
+    `relative`: x is the integral of the forward speed over the trail, shown relative to now
+    (a dm_control body walks tens of metres an episode; the walker's observation holds no x);
+    otherwise (x, y) as given. Each `add` returns the strip to log: every `stride`-th step's
+    point (the same steps from one strip to the next, so the drawn path does not shimmer) and
+    the newest, at most TRAIL_POINTS points (a recording's size grows with them every step)."""
+
+    def __init__(self, seconds: float, relative: bool):
+        self.seconds, self.relative = seconds, relative
+        self.steps: list[int] = []
+        self.t: list[float] = []
+        self.xy: list[tuple[float, float]] = []
+        self.episode = -1
+        self.x = 0.0
+        self.stride = 0
+
+    def add(self, r: StepRecord, x: float | None, y: float) -> np.ndarray:
+        if r.episode != self.episode:
+            self.steps, self.t, self.xy, self.episode, self.x = [], [], [], r.episode, 0.0
+        else:
+            dt = r.sim_time - self.t[-1]
+            if not self.stride and dt > 0:  # from the agent step's length, once
+                self.stride = max(1, math.ceil(self.seconds / dt / (TRAIL_POINTS - 2)))
+            if self.relative:
+                self.x += float(r.task["forward_speed"]) * dt
+        self.steps.append(r.step)
+        self.t.append(r.sim_time)
+        self.xy.append((self.x if x is None else float(x), float(y)))
+        while self.t[0] < r.sim_time - self.seconds - 1e-9:
+            del self.steps[0], self.t[0], self.xy[0]
+        keep = np.asarray(self.steps) % max(self.stride, 1) == 0
+        keep[-1] = True
+        pts = np.asarray(self.xy, dtype=np.float32)[keep][-TRAIL_POINTS:]
+        if self.relative:
+            pts[:, 0] -= self.x
+        return pts

@@ -15,7 +15,7 @@ import numpy as np
 from rwm_lab.agents.tdmpc2 import TDMPC2, TDMPC2Agent, TDMPC2Config, world_model_kwargs
 from rwm_lab.config.scene import load_scene
 from rwm_lab.core.world_model import WorldModel
-from rwm_lab.sim.conditions import CONDITIONS, condition_scene, condition_session
+from rwm_lab.sim.conditions import condition_scene, condition_session, parse_condition
 from rwm_lab.sim.run import run
 from rwm_lab.sim.session import Session
 
@@ -41,7 +41,11 @@ SCENE_CONTROLLER = {
 """Bench label -> condition (rwm_lab.sim.conditions), per kind of scene."""
 
 
-def variants(scene_name: str) -> dict[str, str]:
+def variants(scene_name: str, conditions: list[str] | None = None) -> dict[str, str]:
+    """Bench label -> condition: the default set of the scene's kind, or `conditions` (each its
+    own label) beside none."""
+    if conditions is not None:
+        return {"none": "none", **{c: c for c in conditions if c != "none"}}
     if scene_name == "walker-step":
         return TRAINED_WALKER
     if scene_name.startswith("humanoid"):
@@ -51,10 +55,11 @@ def variants(scene_name: str) -> dict[str, str]:
 
 def _session(scene_name: str, condition: str) -> Session:
     if scene_name == "walker-untrained":
-        scene = condition_scene(load_scene("walker-step"), condition)
+        cond = parse_condition(condition)[0]
+        scene = condition_scene(load_scene("walker-step"), cond)
         cfg = TDMPC2Config()
         agent = TDMPC2Agent(WorldModel(24, 6, **world_model_kwargs(cfg)), cfg)
-        return Session(scene, controller=CONDITIONS[condition].controller, agent=agent)
+        return Session(scene, controller=cond.controller, agent=agent)
     scene = load_scene(scene_name)
     return condition_session(scene, condition, scene.run.seed)
 
@@ -112,10 +117,13 @@ def executed_actions(session: Session, steps: int) -> np.ndarray:
     return np.array(actions)
 
 
-def run_bench(scenes: list[str], steps: int, repeats: int) -> dict[str, dict[str, float]]:
+def run_bench(
+    scenes: list[str], steps: int, repeats: int, conditions: list[str] | None = None
+) -> dict[str, dict[str, float]]:
+    """Steps/s of each of `variants(scene, conditions)` per scene, printed with ratios to none."""
     results: dict[str, dict[str, float]] = {}
     for scene_name in scenes:
-        table = variants(scene_name)
+        table = variants(scene_name, conditions)
         sessions = {name: _session(scene_name, c) for name, c in table.items()}
         measures = {name: (lambda n, s=s: steps_per_second(s, n)) for name, s in sessions.items()}
         scene = sessions["none"].scene

@@ -19,7 +19,7 @@ import numpy as np
 
 from rwm_lab.config.scene import Scene
 from rwm_lab.core.metrics import TrajectoryDensity
-from rwm_lab.sim.conditions import condition_session, parse_condition
+from rwm_lab.sim.conditions import check_condition, condition_session
 from rwm_lab.sim.run import run
 from rwm_lab.sinks.labels import density_axis_labels
 from rwm_lab.sinks.progress import ProgressBar
@@ -35,7 +35,7 @@ def collect(
 ) -> tuple[TrajectoryDensity, dict[str, dict]]:
     """Run each controller `steps` agent steps on the scene's schedule; bin every step."""
     for c in controllers:  # before any run: refused at once, not after No Adaptation's
-        parse_condition(c)
+        check_condition(c, scene)
     # No Adaptation first: its OFF steps are the unperturbed reference (and fit the PCA).
     controllers = ["none", *[c for c in controllers if c != "none"]]
     density = TrajectoryDensity.from_config(scene.run)

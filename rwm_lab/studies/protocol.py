@@ -72,6 +72,15 @@ def _load_trace(path: Path, digest: str) -> Trace | None:
     return trace
 
 
+PROTOCOL_LEGEND = """\
+columns: (n) complete cycles pooled; reward: ON reward per cycle, 0 = No Adaptation's ON mean,
+  1 = its OFF mean (higher is better); control error: ON latent prediction error, 1 = No
+  Adaptation's ON, 0 = its OFF (lower is better); both medians [95% interval]; OFF/none: mean
+  reward in the OFF halves relative to No Adaptation's (1: what was adapted costs nothing there);
+  half-rec.: median agent steps after ON until half of No Adaptation's drop is recovered
+  (-: never); s/1k steps: wall-clock seconds per 1,000 agent steps"""
+"""What the step protocol's printed columns are."""
+
 MIN_DROP = 0.2
 """A cycle counts only if No Adaptation's mean reward per agent step drops by at least this
 much from OFF to ON (about 10% of the walker's OFF reward, ~1.9): below it the normalisation
@@ -204,6 +213,7 @@ def run_step_protocol(
             f"{e[2]:6.3f}] {p['off_reward_vs_none']:9.3f} "
             f"{'-' if rec is None else f'{rec:.0f}':>9s} {wall:10.1f}"
         )
+    print(PROTOCOL_LEGEND)
     for name, p in table.items():
         if name == "none":
             continue

@@ -552,12 +552,12 @@ def run_sweep(
     """Run (or reuse) every task, write `<scene>-sweep.json` and `<scene>-sweep.png`.
 
     Returns 0, or 1 when a task failed (reported; the others are in the tables)."""
-    from rwm_lab.sim.conditions import parse_condition
+    from rwm_lab.sim.conditions import check_condition
 
     t0 = time.perf_counter()
-    for c in controllers:  # refused before anything runs
-        parse_condition(c)
     base = load_scene(scene_arg, overrides)
+    for c in controllers:  # refused before anything runs (a name, its fields, the scene)
+        check_condition(c, base)
     controllers = list(controllers)
     if base.env.kind != "pointmass" and "none" not in controllers:
         controllers = ["none", *controllers]  # the step protocol normalises by it
