@@ -137,6 +137,232 @@ def test_toggle_rwm_and_inject_in_a_real_browser(lab, page):
     assert out.stat().st_size > 0
 
 
+# ---- the panel stays right across scenes ----------------------------------------------------------
+PLOTS_JS = """(uuids) => uuids.map(u => {
+    const c = window.__viserTestpoints?.uplots?.[u]?.chart;
+    if (!c) return null;
+    const ctx = document.createElement('canvas').getContext('2d');
+    const px = window.devicePixelRatio || 1;
+    const axes = c.axes.map(a => {
+        ctx.font = a.labelFont?.[0] ?? a.labelFont ?? '12px sans-serif';
+        const shown = (a._splits ?? []).map(v => new Intl.NumberFormat().format(v));
+        return {label: a.label ?? '', width: ctx.measureText(a.label ?? '').width,
+                ticks: shown.length, distinct: new Set(shown).size};
+    });
+    const ys = c.data.slice(1).flatMap(a => [...a]).filter(Number.isFinite);
+    const x = c.data[0];
+    return {x0: x[0], x1: x[x.length - 1], n: x.length, xmin: c.scales.x.min,
+            xmax: c.scales.x.max, ymin: c.scales.y.min, ymax: c.scales.y.max,
+            dmin: Math.min(...ys), dmax: Math.max(...ys), data: c.data.map(a => [...a]),
+            plot_w: c.bbox.width / px, plot_h: c.bbox.height / px, axes};
+})"""
+
+
+def _plots_read(page, handles: dict) -> dict:
+    out = page.evaluate(PLOTS_JS, [h._impl.uuid for h in handles.values()])
+    return dict(zip(handles, out))
+
+
+def _check_plots(page, lab, what: str) -> dict:
+    """Every live plot as the page has it: the x range covers its data (and not much more),
+    the y range its data, labels that fit the plot, at least two y ticks."""
+    handles = {**lab.plots, "reach": lab.reach_plot} if lab.demo_folder.visible else lab.plots
+    if lab._theory_sink is not None:
+        handles["theory"] = lab.theory_plot
+    got = {}
+
+    def ready() -> bool:
+        got.update(_plots_read(page, handles))
+        return all(v is not None and v["n"] > 1 for k, v in got.items() if k != "reach")
+
+    _wait(ready, timeout=60, what=f"every plot drawn ({what})")
+    for name, p in got.items():
+        if p is None or p["n"] <= 1:
+            continue
+        span = p["x1"] - p["x0"]
+        assert p["xmin"] <= p["x0"] and p["xmax"] >= p["x1"], (what, name, p["xmin"], p["xmax"])
+        assert p["xmax"] - p["xmin"] <= 1.5 * span + 10, (what, name, p["xmin"], p["xmax"], span)
+        assert p["ymin"] <= p["dmin"] and p["ymax"] >= p["dmax"], (what, name, p)
+        x_axis, y_axis = p["axes"]
+        assert y_axis["label"] and y_axis["width"] <= p["plot_h"], (what, name, y_axis, p["plot_h"])
+        assert x_axis["width"] <= p["plot_w"], (what, name, x_axis)
+        assert y_axis["ticks"] >= 2, (what, name, y_axis)
+        assert y_axis["distinct"] == y_axis["ticks"], (what, name, y_axis)  # no label twice
+    return got
+
+
+PROJECT_JS = """(names) => {
+    const m = window.__viserMutable, cam = m.camera;
+    cam.updateMatrixWorld();
+    const mul = (M, v) => [0, 1, 2, 3].map(r => M[r] * v[0] + M[4 + r] * v[1] + M[8 + r] * v[2]
+                                            + M[12 + r] * v[3]);
+    return names.map(n => {
+        const o = m.nodeRefFromName[n];
+        if (!o) return null;
+        o.updateWorldMatrix(true, false);
+        const e = o.matrixWorld.elements;
+        const c = mul(cam.projectionMatrix.elements,
+                      mul(cam.matrixWorldInverse.elements, [e[12], e[13], e[14], 1]));
+        return [c[0] / c[3], c[1] / c[3], c[3]];
+    });
+}"""
+
+
+def _switch_in_page(page, lab, name: str, timeout: float = 120) -> None:
+    before = lab.session
+    _wait(lambda: not lab._loading.locked(), timeout=timeout, what="no scene loading")
+    lab.switch_scene(name)  # what the Scene dropdown's callback does
+    _wait(lambda: lab.session is not before, timeout=timeout, what=f"scene {name}")
+    page.locator("p", has_text=f"{name}").first.wait_for()
+    time.sleep(10.0)  # the old page kept a wrong x range only after some seconds of updates
+
+
+@pytest.mark.slow
+def test_the_panel_stays_right_across_scenes(lab, page):
+    """Defects seen in headless chromium, each checked where a person sees it: plot ranges,
+    labels and ticks after every scene switch; no result or message from another scene; the
+    status in words for a slow loop; the mode in force after a manual inject; the controls
+    of the selected controller; the theory gauge before it has a bound; the walker's twin in
+    view; the density caption."""
+    errors = _console_errors(page)
+    page.goto(f"http://127.0.0.1:{lab.server.get_port()}/")
+    page.get_by_text("Connected").wait_for()
+    _wait(lambda: len(lab.server.get_clients()) > 0, what="a server-side client")
+    n = lab.session.step_count
+    _wait(lambda: lab.session.step_count > n + 100, timeout=60, what="steps")
+    _check_plots(page, lab, "point mass at start")
+
+    # The Controller dropdown lists the condition registry; identify shows no RWM field.
+    page.get_by_label("Controller", exact=True).click()
+    page.get_by_role("option", name="rwm-paper", exact=True).wait_for()
+    page.get_by_role("option", name="identify", exact=True).click()
+    _wait(lambda: lab.session.controller.name == "identify", what="identify")
+    page.locator("p", has_text="controller identify").wait_for()
+    page.get_by_text("RWM learning rate").wait_for(state="detached")
+    page.get_by_label("Controller", exact=True).click()
+    page.get_by_role("option", name="rwm", exact=True).click()
+    page.get_by_text("RWM learning rate").wait_for()
+
+    # Schedule stopped, a manual rotation: the mode shown is the one in force.
+    page.get_by_role("button", name="Remove perturbation").click()
+    page.locator("p", has_text="perturbation off").wait_for()
+    page.get_by_role("button", name="Inject perturbation").click()
+    page.locator("p", has_text="rotation 45 deg (manual)").wait_for()
+    mode = page.get_by_label("Perturbation mode", exact=True)
+    _wait(lambda: mode.input_value() == "rotation", what="the mode in force shown")
+    page.locator("p", has_text="in force: rotation 45 deg, set by hand").wait_for()
+    rotation = lambda: (_plot(page, lab.plots["rotation"]) or [[], []])[1]
+    _wait(lambda: 45.0 in rotation(), timeout=60, what="the rotation plotted")
+    got = _check_plots(page, lab, "point mass, rotated by hand")  # the line at 45 within range
+    assert got["rotation"]["ymax"] >= 45 and len(got["rotation"]["axes"]) == 2
+    # routine actions carry no warning sign, and the scene is named once
+    msgs = page.locator("p", has_text="schedule (rotation) stopped").inner_text()
+    assert "⚠" not in msgs and "[pointmass-aftereffect]" not in msgs, msgs
+
+    # Twin ticked: the controller and the stopped schedule are kept, and said so.
+    page.get_by_role("checkbox", name="RWM", exact=True).click()
+    _wait(lambda: lab.session.controller.name == "none", what="controller none")
+    before = lab.session
+    page.get_by_role("checkbox", name="No-Adaptation twin").click()
+    _wait(lambda: lab.session is not before and lab.runner.twin is not None, what="the twin")
+    page.locator("p", has_text="restarted with its No-Adaptation twin").wait_for()
+    assert lab.session.controller.name == "none"
+    assert lab.session.scene.perturbation.mode == "off"
+    assert not page.get_by_role("checkbox", name="RWM", exact=True).is_checked()
+    page.locator("p", has_text="controller none").wait_for()
+    page.get_by_role("checkbox", name="No-Adaptation twin").click()
+    _wait(lambda: lab.runner.twin is None, what="twin dropped")
+
+    # A slow loop: the real speed, in words (each step made to take 150 ms here).
+    real_step = lab.runner._step_records
+    lab.runner._step_records = lambda: (time.sleep(0.15), real_step())
+    try:
+        status = page.locator("p", has_text="sim speed")
+
+        def slowed() -> bool:  # the 3-s window and the step-cost average have caught up
+            m = re.search(r"sim speed ([\d.]+)x", status.inner_text())
+            return m is not None and float(m.group(1)) < 0.1
+
+        _wait(slowed, timeout=60, what="the slowed loop in the status")
+        text = status.inner_text()
+        assert "slower than real time" in text and "ms to compute" in text, text
+        assert "0.00x" not in text, text
+        fps = float(re.search(r"page (\d+) fps", text).group(1))
+        assert fps <= 31, text  # never above the 30 frames/s drawn (not "113 fps")
+    finally:
+        lab.runner._step_records = real_step
+    # Speed max says what it means
+    page.get_by_label("Speed", exact=True).click()
+    page.get_by_role("option", name="max", exact=True).click()
+    page.locator("p", has_text="set max: as fast as this machine allows").wait_for()
+
+    # A finished demo's result, then a walker: neither it nor the point mass's messages stay.
+    lab.result_md.content = "**Demo result** (rwm): stands in for a finished demo"
+    page.locator("p", has_text="Demo result").wait_for()
+    _switch_in_page(page, lab, "walker-step")
+    page.locator("p", has_text="Demo result").wait_for(state="detached")
+    assert page.locator("p", has_text="schedule (rotation) stopped").count() == 0
+    n = lab.session.step_count
+    _wait(lambda: lab.session.step_count > n + 300, timeout=120, what="walker steps")
+    _check_plots(page, lab, "walker-step after a switch")
+    assert lab.plots["gains"].series[1]["label"] == "gain right_hip"
+
+    # Theory gauge after an inject: says what it needs, never draws the floor as a bound.
+    page.get_by_role("button", name="Inject perturbation").click()
+    _wait(lambda: lab.session.perturbation.manual, what="manual gains")
+    page.get_by_text("Theorem 1 (live)", exact=True).click()  # the folder, collapsed
+    page.get_by_role("checkbox", name="Theory gauge").click()
+    page.locator("p", has_text="bound not known yet").wait_for(timeout=60_000)
+    assert page.locator("p", has_text="epsilon nan").count() == 0
+    _wait(
+        lambda: len((_plot(page, lab.theory_plot) or [[]])[0]) > 20, timeout=60, what="gauge steps"
+    )
+    drawn = _plot(page, lab.theory_plot)
+    assert len(drawn) == 2 and not np.any(np.isclose(drawn[1], -12.0)), drawn  # no bound drawn
+    page.get_by_role("button", name="Remove perturbation").click()
+    page.locator("p", has_text=re.compile(r"bound \d")).wait_for(timeout=60_000)  # epsilon known
+    _wait(lambda: len(_plot(page, lab.theory_plot)) == 3, timeout=60, what="the bound drawn")
+    bound = np.array(_plot(page, lab.theory_plot)[2])
+    assert np.all(np.isfinite(bound)) and not np.any(np.isclose(bound, -12.0)), bound
+    _check_plots(page, lab, "walker-step with the gauge")
+    page.get_by_role("checkbox", name="Theory gauge").click()
+
+    # Density caption with the scene's names for its axes.
+    _wait(lambda: "torso orientation" in lab.density_md.content, timeout=60, what="density")
+    assert "obs[0]" not in lab.density_md.content
+
+    # The walker's twin stays in view however far it falls behind.
+    page.get_by_role("button", name="Resume schedule").click()
+    before = lab.session
+    page.get_by_role("checkbox", name="No-Adaptation twin").click()
+    _wait(lambda: lab.session is not before and lab.runner.twin is not None, what="the twin")
+    lab.runner.submit("inject_perturbation", magnitude=0.6)  # weak actuators: the twin lags
+    b = lab._follow_body
+    names = [lab.nodes.frames[b].name, lab._ghost.frames[b].name]
+    t0 = time.perf_counter()
+    far = False
+    while time.perf_counter() - t0 < 150 and not far:
+        time.sleep(2.0)
+        far = abs(getattr(lab, "_twin_gap", 0.0)) > 2.0
+        for p in page.evaluate(PROJECT_JS, names):
+            assert p is not None and p[2] > 0 and abs(p[0]) < 1 and abs(p[1]) < 1, p
+    assert far, "the twin never fell 2 m behind: the test did not test anything"
+    page.locator("p", has_text="to stay in view").wait_for()
+    _check_plots(page, lab, "walker-step with its twin")
+    page.get_by_role("checkbox", name="No-Adaptation twin").click()
+    _wait(lambda: lab.runner.twin is None, what="twin dropped")
+
+    _switch_in_page(page, lab, "humanoid-stand")
+    n = lab.session.step_count
+    _wait(lambda: lab.session.step_count > n + 200, timeout=120, what="humanoid steps")
+    _check_plots(page, lab, "humanoid-stand after a switch")
+    _switch_in_page(page, lab, "pointmass-aftereffect")
+    n = lab.session.step_count
+    _wait(lambda: lab.session.step_count > n + 200, timeout=120, what="point-mass steps")
+    _check_plots(page, lab, "point mass after switching back")
+    assert not [e for e in errors if "non-existent component" in e], errors
+
+
 # ---- docs/lesson.md, click by click ---------------------------------------------------------------
 SHOTS = PROJECT_DIR / "recordings" / "lesson"
 
@@ -229,8 +455,8 @@ def test_the_lesson_in_a_real_browser(lab, page):
     assert "No-Adaptation twin" in text and twin_last8 > 20 and abs(twin_after) < 1, text
     assert "A_f" in text and "humans 0.92" in text, text
     reach = _plot(page, lab.reach_plot)
-    assert len(reach) == 4 and len(reach[0]) >= 112  # reach, RWM, rotation, twin (then 1x)
-    rwm, twin = np.array(reach[1][:112]), np.array(reach[3][:112])
+    assert len(reach) == 4 and len(reach[0]) == 112  # reach, rotation, twin, RWM (on top)
+    rwm, twin = np.array(reach[3]), np.array(reach[2])
     assert np.median(twin[16 + 56 : 80]) > 15 and abs(np.median(rwm[16 + 56 : 80])) < 10
     assert rwm[80] < -10 and abs(twin[80]) < 2  # the after-effect, RWM's only
     assert "sim speed -" not in page.locator("p", has_text="sim speed").inner_text()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 import math
 import time
 from pathlib import Path
@@ -13,7 +12,7 @@ import pytest
 import viser
 
 from rwm_lab.config.scene import load_scene
-from rwm_lab.panel.app import LabApp, Rolling, clamp, speed_from_slider
+from rwm_lab.panel.app import LabApp, Rolling, clamp
 from rwm_lab.panel.geometry import (
     GEOM_KINDS,
     BodyNodes,
@@ -23,6 +22,7 @@ from rwm_lab.panel.geometry import (
     mesh_arrays,
 )
 from rwm_lab.panel.runner import LabRunner
+from rwm_lab.panel.text import speed_from_choice
 
 ALL_GEOMS = """
 <mujoco>
@@ -257,7 +257,9 @@ def test_rolling_window_and_clamping():
     assert clamp("x", 0.0, 1.0, "m") == (0.0, "m='x' is not a number; set to 0 (accepted: [0, 1])")
     assert clamp(float("nan"), 1e-6, 1e-1, "lr")[0] == 1e-6
     assert clamp(0.5, 0.0, 1.0, "m") == (0.5, None)
-    assert math.isinf(speed_from_slider(10.0)) and speed_from_slider(0.01) == pytest.approx(0.1)
+    assert math.isinf(speed_from_choice("max")) and speed_from_choice("0.1x") == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="accepted: 0.1x"):
+        speed_from_choice("11x")
 
 
 # ---- the app, driven from Python ------------------------------------------------------------------
@@ -341,7 +343,8 @@ def test_status_and_plots_stream(lab):
     lab.runner.play()
     n = lab.session.step_count
     _wait(lambda: lab.session.step_count > n + 20)
-    assert "fps" in lab.status.content and "sim speed" in lab.status.content
+    _wait(lambda: "fps" in lab.status.content)  # measured over a second or more
+    assert "sim speed" in lab.status.content and "agent steps/s" in lab.status.content
     x = lab.plots["reward"].data[0]
     _wait(lambda: lab.plots["reward"].data[0][-1] > x[-1])
     assert len(lab.plots["latent_error"].data[0]) <= lab.window
@@ -349,10 +352,27 @@ def test_status_and_plots_stream(lab):
 
 def test_trajectory_density_is_shown(lab):
     lab.runner.play()
-    _wait(lambda: "unperturbed" in lab.density_md.content)
+    _wait(lambda: "unperturbed" in lab.density_md.content, timeout=30)
     image = lab.density_img.image
-    assert image.ndim == 3 and image.shape[0] == 4 * lab.session.scene.run.density_bins
-    assert image.std() > 0  # not a blank tile
+    from rwm_lab.panel.density import HEIGHT_PX, WIDTH_PX
+
+    assert image.shape == (HEIGHT_PX, WIDTH_PX, 3) and image.std() > 0  # not a blank tile
+    # the caption names the scene's axes, not obs[0] / obs[1]
+    assert "x: x position (m), y: y position (m)" in lab.density_md.content
+
+
+def test_the_density_figure_has_axes_titles_and_a_colour_scale():
+    from rwm_lab.panel.density import density_figure
+
+    counts = {"perturbed-rwm": np.eye(8) * 5, "unperturbed": np.ones((8, 8))}
+    fig = density_figure(
+        counts, ("hip (rad)", "knee (rad)"), (-1, 0.4, -1.6, 0.1), ("unperturbed",)
+    )
+    heat, other, bar = fig.axes
+    assert heat.get_title().startswith("unperturbed") and "64 steps" in heat.get_title()
+    assert other.get_title().startswith("perturbed-rwm")
+    assert heat.get_xlabel() == "hip (rad)" and heat.get_ylabel() == "knee (rad)"
+    assert heat.get_xlim() == (-1, 0.4) and bar.get_ylabel() == "log(1 + steps per bin)"
 
 
 def test_the_theory_gauge_shows_theorem_1_live_and_goes_into_a_recording(lab):
@@ -424,13 +444,20 @@ def test_aftereffect_demo_runs_the_schedule_and_shows_reach_errors(lab):
     lab.run_aftereffect_demo()
     _wait(lambda: lab.session is not old, timeout=30)
     assert lab.session.controller.name == "rwm" and math.isinf(lab.runner.speed)
-    assert lab.speed.value == 10.0  # the slider shows "max"
+    assert lab.speed.value == "max"  # the box says what it means
     _wait(lambda: lab.demo_md.content.startswith("demo done"), timeout=60)
-    _, errors, angle = lab.reach_plot.data
+    _, angle, errors = lab.reach_plot.data  # the rotation behind, the errors drawn last
     assert len(errors) == 1920 // 160 and set(angle) == {0.0, 45.0}
     assert "first washout reach" in lab.demo_md.content and lab.runner.speed == 1.0
+    _wait(lambda: "Demo result" in lab.result_md.content)  # written just after "demo done"
+    assert lab.speed.value == "1x"
+    n = len(lab._reaches.view())  # after the demo its curve stays as it ended
+    k = lab.session.step_count
+    _wait(lambda: lab.session.step_count > k + 400, timeout=30)
+    assert len(lab._reaches.view()) == n == len(lab.reach_plot.data[0])
     _switch(lab, "pointmass-aftereffect")
     _wait(lambda: lab.session.scene.name == "pointmass-aftereffect", timeout=30)
+    assert lab.result_md.content == ""  # no result from another run
 
 
 def test_the_twin_runs_in_lockstep_on_the_same_plots_and_can_be_dropped(lab):
@@ -447,7 +474,8 @@ def test_the_twin_runs_in_lockstep_on_the_same_plots_and_can_be_dropped(lab):
     assert twin.controller.name == "none" and twin.seed == lab.session.seed
     assert lab.runner.sim_speed >= 0.0  # never a speed measured across the swap
     _wait(lambda: lab._twin_shown and len(lab.plots["reward"].data) == 3, timeout=20)
-    assert [x["label"] for x in lab.reach_plot.series][-1] == "No-Adaptation twin"
+    labels = [x["label"] for x in lab.reach_plot.series]
+    assert labels[-2:] == ["No-Adaptation twin", "error"]  # RWM's points drawn on top
     assert lab._ghost is not None and lab._ghost_trail is not None
     lab.mode_dd.value = "rotation"
     lab._inject()  # a manual perturbation meets the twin too
@@ -466,12 +494,7 @@ def test_the_twin_runs_in_lockstep_on_the_same_plots_and_can_be_dropped(lab):
     lab._set_controller("rwm")
 
 
-def test_speed_marks_do_not_overlap_and_sim_speed_restarts_on_a_swap(session_factory):
-    from rwm_lab.panel.app import SPEED_MARKS
-
-    positions = sorted(v for v, _ in SPEED_MARKS)
-    span = 10.0 - 0.1
-    assert all((b - a) / span > 0.15 for a, b in itertools.pairwise(positions))
+def test_sim_speed_restarts_on_a_swap(session_factory):
     runner = LabRunner(session_factory(), playing=True, speed=math.inf).start()
     try:
         _wait(lambda: runner.session.sim_time > 5.0, timeout=30)
@@ -630,3 +653,107 @@ def test_paced_play_draws_a_new_pose_every_frame_between_agent_steps(tmp_path):
         _wait(lambda: app.runner.display_time(time.perf_counter()) is None)
     finally:
         app.stop()
+
+
+# ---- what the panel says in words -----------------------------------------------------------------
+def test_the_speed_is_said_truthfully_for_a_slow_scene():
+    from rwm_lab.panel.text import speed_text
+
+    # the planner scene: ~350 ms per 25 ms agent step
+    text = speed_text(1.0, 0.07, 350.0, 0.025)
+    assert "0.07x real time" in text and "14x slower than real time" in text, text
+    assert "350 ms to compute" in text and "2.8 agent steps/s" in text, text
+    assert speed_text(1.0, None, None, 0.025) == "sim speed: measuring..."
+    assert "slower" not in speed_text(1.0, 0.98, 5.0, 0.05)  # keeping up: nothing to say
+    fast = speed_text(math.inf, 4.6, 1.0, 0.01)
+    assert "set max: as fast as this machine allows" in fast and "460 agent steps/s" in fast
+    assert "slower" not in fast
+    assert "5x" in speed_text(5.0, 2.0, 4.0, 0.01) and "slower than the set speed" in speed_text(
+        5.0, 2.0, 4.0, 0.01
+    )
+
+
+def test_messages_name_the_scene_once_warn_only_on_warnings_and_group_guards():
+    from rwm_lab.panel.text import SHOWN_MESSAGES, messages_text
+
+    msgs = [("08:00:00 perturbation removed, schedule (rotation) stopped", False)]
+    msgs += [(f"08:00:0{i} rwm: non-finite latent error; divergence guard restored", True)
+             for i in range(9)]  # fmt: skip
+    msgs += [("08:00:10 refused: unknown condition 'x'", True)]
+    text = messages_text(msgs, "walker-step")
+    assert text.count("walker-step") == 1
+    lines = text.split("\n\n")
+    assert lines[1] == "08:00:00 perturbation removed, schedule (rotation) stopped"  # no sign
+    assert lines[2].startswith("⚠ 08:00:10 refused")
+    assert lines[-1].startswith("⚠ divergence guard: 9 events") and len(lines) == 4
+    many = [(f"08:01:{i:02d} note {i}", False) for i in range(SHOWN_MESSAGES + 3)]
+    text = messages_text(many, "s")
+    assert "(3 older not shown)" in text and f"note {SHOWN_MESSAGES + 2}" in text
+    assert messages_text([], "s") == ""
+
+
+def test_the_theory_text_says_what_it_needs():
+    from rwm_lab.panel.text import theory_text
+
+    assert "waiting for the first step" in theory_text(None) and "epsilon" in theory_text(None)
+    v = {"L": 1.0, "alpha": 0.5, "P": 0.2, "epsilon": math.nan, "bound": math.nan,
+         "error_norm": 0.1, "assumption_holds": 1.0}  # fmt: skip
+    text = theory_text(v)
+    assert "nan" not in text and "bound not known yet" in text and "no perturbation" in text
+    text = theory_text({**v, "epsilon": 0.01, "bound": 0.4})
+    assert "bound 0.4" in text and "epsilon 0.01" in text
+
+
+def test_messages_of_another_scene_or_run_are_not_shown(session_factory):
+    runner = LabRunner(session_factory(), playing=False)
+    runner.note("from the first run")
+    runner.replace_session(session_factory())
+    runner.note("refused: bad", warning=True)
+    assert runner.current_messages() == [(runner.current_messages()[0][0], True)]
+    assert "from the first run" not in runner.current_messages()[0][0]
+
+
+def test_twin_tick_keeps_the_controller_and_a_stopped_schedule(lab):
+    if lab.session.scene.name != "pointmass-small":
+        before = lab.session
+        _switch(lab, "pointmass-small")
+        _wait(lambda: lab.session is not before, timeout=30)
+    _wait(lambda: not lab._loading.locked(), timeout=30)
+    lab._set_controller("none")
+    _wait(lambda: lab.session.controller.name == "none")
+    lab._remove_perturbation()
+    _wait(lambda: lab.session.scene.perturbation.mode == "off")
+    old = lab.session
+    lab.twin_cb.value = True
+    lab._set_twin(True)
+    _wait(lambda: lab.session is not old and lab.runner.twin is not None, timeout=30)
+    assert lab.session.controller.name == "none" and not lab.rwm_cb.value
+    assert lab.session.scene.perturbation.mode == "off" and lab.resume_btn.visible
+    _wait(lambda: any("kept: the none controller" in t for t, _ in lab.runner.current_messages()))
+    lab.twin_cb.value = False
+    lab._set_twin(False)
+    _wait(lambda: lab.runner.twin is None)
+    lab._resume_schedule()
+    lab._set_controller("rwm")
+
+
+def test_conditions_of_the_registry_are_accepted_and_bad_ones_refused(lab):
+    from rwm_lab.sim.conditions import CONDITIONS
+
+    assert set(lab.controller_dd.options) == set(CONDITIONS) - {"online"}  # no TD-MPC2 agent
+    _wait(lambda: not lab._loading.locked(), timeout=30)
+    lab.set_condition("identify")
+    _wait(lambda: lab.session.controller.name == "identify")
+    assert not lab.lr.visible and lab.reset_ctrl_btn.visible
+    lab.set_condition("oracle")
+    _wait(lambda: lab.session.controller.name == "oracle")
+    assert not lab.reset_ctrl_btn.visible
+    old = lab.session
+    lab.set_condition("rwm[lr=0.002;leak=0.1]")  # its own settings: the scene restarts
+    _wait(lambda: lab.session is not old, timeout=30)
+    assert lab.session.controller.name == "rwm" and lab.session.scene.controller.lr == 0.002
+    assert lab.lr.visible and lab.condition_txt.value == "rwm[lr=0.002;leak=0.1]"
+    lab.set_condition("rwm[lr=abc]")
+    lab.set_condition("online")
+    _wait(lambda: sum("refused" in t for t, _ in lab.runner.current_messages()) >= 2)
+    assert lab.condition_txt.value == "rwm[lr=0.002;leak=0.1]"  # the one in force

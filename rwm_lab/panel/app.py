@@ -26,20 +26,40 @@ from urllib.parse import urlsplit
 
 import numpy as np
 import viser
-from viser import uplot
 
 from rwm_lab.config.scene import PROJECT_DIR, Scene, available_scenes, load_scene
 from rwm_lab.core.metrics import TrajectoryDensity
 from rwm_lab.core.two_state import fit_two_state
 from rwm_lab.panel.geometry import BodyNodes, GeomSpec, PoseBlend, follow_body, geom_specs
-from rwm_lab.panel.runner import MIN_SPEED, LabRunner
+from rwm_lab.panel.plots import (
+    LARGE_PLOT_ASPECT,
+    LOG_FLOOR,
+    PLOT_ASPECT,
+    PlotVariants,
+)
+from rwm_lab.panel.plots import series as _plot_series
+from rwm_lab.panel.runner import MIN_MEASURED_S, LabRunner
+from rwm_lab.panel.text import (
+    SPEED_CHOICES,
+    SPEED_HINT,
+    messages_text,
+    perturbation_text,
+    speed_from_choice,
+    speed_text,
+    theory_text,
+)
 from rwm_lab.sim.commands import gain_span
+from rwm_lab.sim.conditions import (
+    CONDITIONS,
+    Condition,
+    condition_names,
+    condition_scene,
+    parse_condition,
+)
 from rwm_lab.sim.session import CONTROLLERS, PERTURBATION_MODES, Session, StepRecord
 from rwm_lab.sinks.reaches import ReachSeries, reach_phase, summarise
 
 RECORDINGS_DIR = PROJECT_DIR / "recordings"
-MAX_SPEED_MARK = 10.0
-"""The speed slider's top value, which means: as fast as the machine allows."""
 LR_RANGE = (1e-6, 1.0)
 """The learning-rate field's range (SGD controllers use ~0.3); the core may accept less."""
 GAIN_RANGE = (0.0, 2.0)
@@ -61,7 +81,11 @@ TWIN_LABEL = "No-Adaptation twin"
 TWIN_OPACITY = 0.3
 TWIN_OFFSET = np.array([0.0, 1.2, 0.0])
 """Where a dm_control body's ghost walks: beside the adapted one (behind it, seen from the
-side camera); the point mass's ghost shares the workspace (its path is what differs)."""
+side camera), each followed on its own so that both stay in view however far apart they walk
+(the View folder says how far); the point mass's ghost shares the workspace (its path is what
+differs)."""
+ADAPTIVE = ("rwm", "jacobian", "identify")
+"""Controllers that learn (or estimate) something: `Reset controller` applies to them."""
 TWIN_COLOUR = "rgba(90, 90, 90, 0.7)"
 """The twin's series: grey, as its ghost (the reach plot's rotation is orange)."""
 
@@ -113,72 +137,11 @@ def clamp(value, low: float, high: float, what: str) -> tuple[float, str | None]
     return v, None
 
 
-SPEED_MARKS = ((1.0, "1x"), (5.0, "5x"), (MAX_SPEED_MARK, "max"))
-"""The speed slider's labelled marks (none at 0.1x: it would overlap 1x)."""
-
-
-def speed_from_slider(value: float) -> float:
-    """Slider value -> pace in x real time; the top mark means unpaced (math.inf)."""
-    return math.inf if value >= MAX_SPEED_MARK else max(float(value), MIN_SPEED)
-
-
 @dataclass
 class _Recording:
     recorder: object
     path: Path
     sink: object = None
-
-
-def _series(label: str, stroke: str) -> uplot.Series:
-    return uplot.Series(label=label, stroke=stroke, width=1.5)
-
-
-PLOT_ASPECT, LARGE_PLOT_ASPECT = 2.2, 1.3
-"""Width / height of the live plots; the larger one for a projector ("Large plots")."""
-LOG_FLOOR = 1e-12
-"""Values drawn on a log axis (or as log10) are kept at or above this."""
-
-
-def _add_plot(
-    gui,
-    title: str,
-    labels: Sequence[str],
-    colours: Sequence[str],
-    order=None,
-    points: bool = False,
-    x_label: str = "step",
-    y_label: str = "",
-    log_y: bool = False,
-):
-    """A live uPlot: axis titles, room above the top tick label, optionally a log y axis."""
-    n = len(labels) + 1
-    series = [uplot.Series(label=x_label)]
-    for label, colour in zip(labels, colours):
-        s = _series(label, colour)
-        if points:
-            s = uplot.Series(
-                label=label,
-                stroke=colour,
-                width=0,
-                points=uplot.Series_Points(show=True, size=5, fill=colour),
-            )
-        series.append(s)
-    scales = {"x": uplot.Scale(time=False, auto=True)}
-    if log_y:
-        scales["y"] = uplot.Scale(distr=3, log=10)
-    return gui.add_uplot(
-        data=tuple(np.full(1, LOG_FLOOR if log_y else 0.0) for _ in range(n)),
-        series=tuple(series),
-        title=title,
-        scales=scales,
-        axes=(
-            uplot.Axis(label=x_label, size=44, labelSize=18),
-            uplot.Axis(label=y_label, size=64, labelSize=18),
-        ),
-        padding=(18, 28, 0, 0),
-        aspect=PLOT_ASPECT,
-        order=order,
-    )
 
 
 COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2")
@@ -224,8 +187,12 @@ class LabApp:
         self._twin_shown = False
         self._demo_controller = "rwm"
         self._theory_sink = None
+        self._condition = session.controller.name
+        """The condition in force, as named (`rwm-paper`, `rwm[lr=0.01]`, ...)."""
+        self._removed_mode: str | None = None
         self._build_gui(session)
         self._install_scene(session, geom_specs(session.env.model))
+        self._sync_widgets(session)
         self.magnitude.value = self._default_magnitude(session.scene.perturbation.mode)
 
     # ---- public ------------------------------------------------------------------------------
@@ -253,7 +220,8 @@ class LabApp:
         gui = self.server.gui
         self.status = gui.add_markdown("starting...")
         self.result_md = gui.add_markdown("")
-        """The last demo's result, at the top where the eye is when it ends."""
+        """The last demo's result, at the top where the eye is when it ends (this scene's run
+        only: a switch clears it)."""
         self.message_md = gui.add_markdown("")
         with gui.add_folder("Simulation"):
             self.scene_dd = gui.add_dropdown(
@@ -262,16 +230,8 @@ class LabApp:
             self.play_btn = gui.add_button("Play")
             self.pause_btn = gui.add_button("Pause")
             self.step_btn = gui.add_button("Single step")
-            self.speed = gui.add_slider(
-                "Speed",
-                MIN_SPEED,
-                MAX_SPEED_MARK,
-                0.1,
-                1.0,
-                # 0.1x and 1x lie 9% of the track apart: labelled, they overlap. The left end
-                # is 0.1x (the hint says so).
-                marks=SPEED_MARKS,
-                hint="x real time: 0.1x at the left end, 1x, 5x, max = as fast as possible",
+            self.speed = gui.add_dropdown(
+                "Speed", SPEED_CHOICES, initial_value="1x", hint=SPEED_HINT
             )
             self.reset_episode_btn = gui.add_button("Reset episode")
         with gui.add_folder("View", expand_by_default=True):
@@ -283,22 +243,36 @@ class LabApp:
                 "ahead, their error to the actual path magnified by the scale above; grey = "
                 "the No-Adaptation twin's path (when ticked)."
             )
+            self.twin_view_md = gui.add_markdown("", visible=False)
+            """Walker / humanoid with a twin: where the ghost is drawn and how far apart the
+            two bodies really are."""
         with gui.add_folder("Controller"):
             self.controller_dd = gui.add_dropdown(
                 "Controller",
-                CONTROLLERS,
+                self._condition_names(session),
                 initial_value=session.controller.name,
-                hint="none: No Adaptation. rwm: the paper's pi_c, learning from the world "
-                "model's prediction error. jacobian: Theorem 1's law. identify: F's Jacobian "
-                "identifies each actuator's gain and the correction cancels it. oracle: told the "
-                "perturbation, the best any correction within the action bound can do.",
+                hint="A condition of the lab's registry (the same names as `rwm-lab record "
+                "--controller`). none: No Adaptation. rwm: the paper's pi_c with the scene's "
+                "settings. jacobian: Theorem 1's law. identify: F's Jacobian identifies each "
+                "actuator's gain and the correction cancels it. oracle: told the perturbation, "
+                "the best any correction within the action bound can do. A condition with its "
+                "own settings (rwm-paper, ...) restarts the scene.",
             )
+            self.condition_txt = gui.add_text(
+                "Condition",
+                session.controller.name,
+                hint="A condition with fields, e.g. rwm[lr=0.01;leak=0.1] (Enter applies it; "
+                "fields other than the scene's restart the scene).",
+            )
+            self.controller_md = gui.add_markdown("")
+            """What the selected condition is (the registry's help line)."""
             self.rwm_cb = gui.add_checkbox("RWM", session.controller.name == "rwm")
             self.twin_cb = gui.add_checkbox(
                 TWIN_LABEL,
                 False,
                 hint="Run a second body with the same seed and perturbation and no controller, "
-                "drawn as a grey ghost; ticking it restarts the scene with its twin.",
+                "drawn as a grey ghost; ticking it restarts the scene with its twin (the "
+                "controller and a stopped schedule are kept).",
             )
             self.lr = gui.add_number(
                 "RWM learning rate",
@@ -313,7 +287,11 @@ class LabApp:
                 "Perturbation mode",
                 PERTURBATION_MODES,
                 initial_value=session.scene.perturbation.mode,
+                hint="The kind in force; choosing one sets the scene's schedule to it (off: "
+                "no schedule).",
             )
+            self.in_force_md = gui.add_markdown("")
+            """In words: what acts on the body now, and whether the schedule runs."""
             self.magnitude = gui.add_number(
                 "Magnitude", self._default_magnitude(session.scene.perturbation.mode), step=0.01
             )
@@ -325,15 +303,9 @@ class LabApp:
             self.gains_folder = gui.add_folder("Actuator gains", expand_by_default=False)
         with gui.add_folder("After-effect demo") as self.demo_folder:
             self.demo_btn = gui.add_button("Run after-effect demo")
-            self.demo_md = gui.add_markdown("baseline -> rotation -> washout, RWM on")
-            self.reach_plot = _add_plot(
-                gui,
-                "reach error (deg)",
-                ("error", "rotation"),
-                ("#d62728", "rgba(255, 127, 14, 0.45)"),
-                points=True,
-                x_label="reach",
-                y_label="directional error (deg)",
+            self.demo_md = gui.add_markdown(DEMO_IDLE_TEXT)
+            self._reach_plots = PlotVariants(
+                gui, self.demo_folder, "reach error (deg)", "reach", "error (deg)", order=1e4
             )
         with gui.add_folder("Recording"):
             self.rec_start_btn = gui.add_button("Start recording")
@@ -342,7 +314,9 @@ class LabApp:
         with gui.add_folder("Trajectory density", expand_by_default=False):
             self.density_md = gui.add_markdown("no steps yet")
             self.density_img = gui.add_image(np.zeros((8, 8, 3), np.uint8), label="density")
-        with gui.add_folder("Theorem 1 (live)", expand_by_default=session.scene.run.theory):
+        with gui.add_folder(
+            "Theorem 1 (live)", expand_by_default=session.scene.run.theory
+        ) as self.theory_folder:
             self.theory_cb = gui.add_checkbox(
                 THEORY_LABEL,
                 session.scene.run.theory,
@@ -351,33 +325,32 @@ class LabApp:
                 "(one action Jacobian of F per step: slower on the walker).",
             )
             self.theory_md = gui.add_markdown(THEORY_OFF_TEXT)
-            self.theory_plot = _add_plot(
+            self._theory_plots = PlotVariants(
                 gui,
+                self.theory_folder,
                 "Theorem 1: measured error vs bound",
-                ("measured ||e||", "bound"),
-                ("#d62728", "#7f7f7f"),
-                y_label="log10 ||e||",
+                "step",
+                "log10 ||e||",
+                order=2e4,
             )
         with gui.add_folder("Live plots") as self.plots_folder:
-            self.plots = {
-                "reward": _add_plot(
-                    gui, "reward", ("reward",), ("#2ca02c",), y_label="reward per step"
-                ),
-                "latent_error": _add_plot(
-                    gui,
-                    "latent error",
-                    ("latent error",),
-                    ("#d62728",),
-                    y_label="log10 mean sq. error",
-                ),
-                "ac": _add_plot(gui, "|a_c|", ("|a_c|",), ("#1f77b4",), y_label="action units"),
+            # One chart per series layout, never re-configured (see rwm_lab.panel.plots).
+            # y_soft: the axis reaches at least this far (0 for quantities >= 0, so a steady
+            # value is seen against 0, not zoomed into its rounding noise)
+            self._plot_variants = {
+                key: PlotVariants(
+                    gui, self.plots_folder, title, "step", y_label, order=3e4 + i, y_soft=soft
+                )
+                for i, (key, title, y_label, soft) in enumerate(
+                    (
+                        ("reward", "reward", "reward / step", (0.0, None)),
+                        ("latent_error", "latent error (log10)", "log10 mean sq.", (None, None)),
+                        ("ac", "|a_c|", "action units", (0.0, 0.01)),
+                        ("gains", "gains (1 + p)", "gain", (0.0, 1.2)),
+                        ("rotation", "rotation (deg)", "degrees", (None, None)),
+                    )
+                )
             }
-            # Kept across scene switches and re-configured (series, visibility): a removed
-            # plot whose last data update is still on its way is a console error in the page.
-            self._gains_plot = _add_plot(gui, "gains (1 + p)", ("gain",), COLOURS)
-            self._rotation_plot_handle = _add_plot(
-                gui, "rotation (deg)", ("rotation",), ("#ff7f0e",), y_label="degrees"
-            )
         self._wire_callbacks()
 
     def _wire_callbacks(self) -> None:
@@ -393,10 +366,11 @@ class LabApp:
         self.play_btn.on_click(lambda _: r.play())
         self.pause_btn.on_click(lambda _: r.pause())
         self.step_btn.on_click(lambda _: r.single_step())
-        self.speed.on_update(user(lambda _: r.set_speed(speed_from_slider(self.speed.value))))
+        self.speed.on_update(user(lambda _: r.set_speed(speed_from_choice(self.speed.value))))
         self.reset_episode_btn.on_click(lambda _: self._submit("reset_episode"))
         self.scene_dd.on_update(user(lambda _: self.switch_scene(self.scene_dd.value)))
-        self.controller_dd.on_update(user(lambda _: self._set_controller(self.controller_dd.value)))
+        self.controller_dd.on_update(user(lambda _: self.set_condition(self.controller_dd.value)))
+        self.condition_txt.on_update(user(lambda _: self.set_condition(self.condition_txt.value)))
         self.rwm_cb.on_update(
             user(lambda _: self._set_controller("rwm" if self.rwm_cb.value else "none"))
         )
@@ -421,18 +395,74 @@ class LabApp:
             self.runner.submit(command, **kwargs)
             return True
         except ValueError as exc:
-            self.runner.note(f"refused: {exc}")
+            self.runner.note(f"refused: {exc}", warning=True)
             return False
 
     def _set_controller(self, name: str) -> None:
         if self._submit("set_controller", name=name):
+            self._condition = name
+            self._show_controller(name, name)
+
+    @staticmethod
+    def _condition_names(session: Session) -> tuple[str, ...]:
+        """The registry's conditions this scene can run (`online` needs a TD-MPC2 agent)."""
+        return condition_names(session.scene)
+
+    def set_condition(self, text: str) -> None:
+        """A condition of the registry, `name` or `name[field=value;...]`: a plain controller is
+        switched live (it keeps what it learned); one with its own settings restarts the scene
+        with them (said in the messages). Bad text is refused with what is accepted."""
+        text = str(text).strip()
+        try:
+            cond, label = parse_condition(text)
+            if cond.fields:
+                condition_scene(self.session.scene, cond)  # validated now, not in the thread
+        except ValueError as exc:
+            self.runner.note(f"refused: {exc}", warning=True)
+            self._show_controller(self._condition, self.session.controller.name)
+            return
+        if cond.controller == "online" and self.session.scene.agent.kind != "tdmpc2":
+            self.runner.note(
+                f"refused: condition 'online' needs a TD-MPC2 agent; scene "
+                f"{self.session.scene.name!r} has agent.kind = "
+                f"{self.session.scene.agent.kind!r}",
+                warning=True,
+            )
+            self._show_controller(self._condition, self.session.controller.name)
+            return
+        if not cond.fields and cond.controller in CONTROLLERS:
+            self._set_controller(cond.controller)
+            self._condition = label
+            return
+        self.runner.note(
+            f"restarting {self.session.scene.name} with condition {label} (its controller "
+            "settings differ from the scene's)"
+        )
+        self.switch_scene(self.session.scene.name, condition=label)
+
+    def _show_controller(self, condition: str, controller: str) -> None:
+        """Mirror the condition in force in the widgets; show only the controls that apply."""
+        name = condition.partition("[")[0]
+        if name in self.controller_dd.options and self.controller_dd.value != name:
             self.controller_dd.value = name
-            self.rwm_cb.value = name == "rwm"
+        if self.condition_txt.value != condition:
+            self.condition_txt.value = condition
+        self.rwm_cb.value = controller == "rwm"
+        self.lr.visible = controller == "rwm"
+        self.reset_ctrl_btn.visible = controller in ADAPTIVE
+        cond = CONDITIONS.get(name)
+        help_ = cond.help if cond is not None else ""
+        fields = condition[len(name) :]
+        self.controller_md.content = (
+            f"**{condition}**: {help_}" + (f" (with {fields})" if fields else "")
+            if help_
+            else f"**{condition}**"
+        )
 
     def _set_lr(self) -> None:
         lr, msg = clamp(self.lr.value, *LR_RANGE, "RWM learning rate")
         if msg:
-            self.runner.note(msg)
+            self.runner.note(msg, warning=True)
             self.lr.value = lr
         self._submit("set_lr", lr=lr)
 
@@ -454,22 +484,26 @@ class LabApp:
         if self._submit("remove_perturbation") and mode != "off":
             self._removed_mode = mode
             if self._submit("set_perturbation_mode", mode="off"):
+                self._schedule_mode = "off"
                 self.mode_dd.value = "off"
                 self.resume_btn.visible = True
                 self.runner.note(f"perturbation removed, schedule ({mode}) stopped")
+        elif mode == "off":
+            self.mode_dd.value = "off"  # a manual one removed, the schedule already stopped
 
     def _resume_schedule(self) -> None:
         mode = getattr(self, "_removed_mode", None) or self._base_perturbation.mode
-        if self._submit("set_perturbation_mode", mode=mode):
+        if self._submit("remove_perturbation") and self._submit("set_perturbation_mode", mode=mode):
             self.mode_dd.value = mode
             self.resume_btn.visible = False
+            self.runner.note(f"schedule ({mode}) resumed")
 
     def _set_twin(self, on: bool) -> None:
         """Ticked: restart the scene with its twin (both from step 0, so they meet the same
-        schedule); unticked: drop the twin, the scene goes on."""
+        schedule), keeping the controller in force and the schedule as it is (stopped stays
+        stopped); unticked: drop the twin, the scene goes on."""
         if on:
-            self.runner.note("restarting the scene with its No-Adaptation twin")
-            self.switch_scene(self.session.scene.name)
+            self.switch_scene(self.session.scene.name, keep=True)
         else:
             self.runner.call(lambda r: self._drop_twin())
 
@@ -482,10 +516,26 @@ class LabApp:
         large = bool(self.large_plots.value)
         aspect = LARGE_PLOT_ASPECT if large else PLOT_ASPECT
         self.server.gui.configure_theme(control_width="large" if large else "medium")
-        for plot in (*self.plots.values(), self.reach_plot, self._gains_plot):
-            plot.aspect = aspect
-        if self._rotation_plot is not None:
-            self._rotation_plot.aspect = aspect
+        for variants in self._all_variants():
+            variants.set_aspect(aspect)
+
+    def _all_variants(self) -> list[PlotVariants]:
+        return [*self._plot_variants.values(), self._reach_plots, self._theory_plots]
+
+    @property
+    def plots(self) -> dict:
+        """The live plots shown now: reward, latent_error, ac, gains (and rotation)."""
+        return {
+            k: v.active for k, v in self._plot_variants.items() if v.key is not None and v.visible
+        }
+
+    @property
+    def reach_plot(self):
+        return self._reach_plots.active
+
+    @property
+    def theory_plot(self):
+        return self._theory_plots.active
 
     def _set_theory(self, on: bool, session: Session | None = None) -> None:
         """Loop thread: attach Theorem 1's gauge to the loop (first among the sinks, so that an
@@ -500,51 +550,59 @@ class LabApp:
             try:
                 self._theory_sink = TheorySink(session)
             except Exception as exc:  # noqa: BLE001 - said; the loop goes on without it
-                self.runner.note(f"theory gauge unavailable: {type(exc).__name__}: {exc}")
+                self.runner.note(
+                    f"theory gauge unavailable: {type(exc).__name__}: {exc}", warning=True
+                )
                 on = False
             else:
                 self.runner.sinks.insert(0, self._theory_sink)
         if self.theory_cb.value != on:
             self.theory_cb.value = on
         self._theory.clear()
-        self._show(self.theory_md, "waiting for the first step..." if on else THEORY_OFF_TEXT)
+        self._show(self.theory_md, theory_text(None) if on else THEORY_OFF_TEXT)
 
     def _update_theory(self, s: Session) -> None:
         sink = self._theory_sink
         if sink is None or not sink.latest or not self._theory.count:
             return
-        t = np.nan_to_num(self._theory.view(), nan=LOG_FLOOR, posinf=1e12, neginf=LOG_FLOOR)
-        floor = lambda v: np.log10(np.maximum(v, LOG_FLOOR))
-        self.theory_plot.data = (t[:, 0], floor(t[:, 1]), floor(t[:, 2]))
-        v = sink.latest
-        holds = "holds" if v["assumption_holds"] else "fails"
-        self._show(
-            self.theory_md,
-            f"L {v['L']:.3g} &middot; alpha {v['alpha']:.3g} &middot; P {v['P']:.3g} &middot; "
-            f"epsilon {v['epsilon']:.3g}<br>bound {v['bound']:.3g}, measured ||e|| "
-            f"{v['error_norm']:.3g}; assumption alpha > L P **{holds}** "
-            f"(alpha / L = {v['alpha'] / max(v['L'], 1e-30):.3g})",
-        )
+        t = self._theory.view()
+        err = np.log10(np.maximum(np.nan_to_num(t[:, 1], nan=LOG_FLOOR), LOG_FLOOR))
+        # A bound not known yet (epsilon before any unperturbed step) or infinite (alpha = 0) is
+        # not drawn at all (the text says why), never as a value at the floor; the chart shows
+        # the steps since the bound became known.
+        known = np.isfinite(t[:, 2]) & (t[:, 2] > 0)
+        if not known[-1]:
+            plot = self._theory_plots.use(("measured",), THEORY_SERIES[:1])
+            plot.data = (t[:, 0], err)
+        else:
+            k = int(np.flatnonzero(~known)[-1]) + 1 if not known.all() else 0
+            plot = self._theory_plots.use((), THEORY_SERIES)
+            plot.data = (t[k:, 0], err[k:], np.log10(t[k:, 2]))
+        self._show(self.theory_md, theory_text(sink.latest))
 
     def _set_mode(self, mode: str) -> None:
         # Degrees for a rotation, a spread p in [0, 1] for gains: reset the field when it changes.
         unit_changed = (mode in ("rotation", "curl")) != (abs(self.magnitude.value) > 1.0)
-        if self._submit("set_perturbation_mode", mode=mode) and unit_changed:
-            self.magnitude.value = self._default_magnitude(mode)
+        if self._submit("set_perturbation_mode", mode=mode):
+            self._schedule_mode = mode
+            self.resume_btn.visible = mode == "off" and self._base_perturbation.mode != "off"
+            if unit_changed:
+                self.magnitude.value = self._default_magnitude(mode)
 
     def _inject(self) -> None:
         """A manual perturbation of the current mode's kind, `Magnitude` strong. With the
         schedule removed (mode off), the kind the scene's schedule used: a point mass's
         rotation stays a rotation (`set_rotation`), gains are drawn from the scene's range."""
-        mode = self.mode_dd.value
+        mode = self._schedule_mode
         if mode == "off":
             mode = getattr(self, "_removed_mode", None) or self._base_perturbation.mode
             if mode == "rotation":
                 value, msg = clamp(self.magnitude.value, -180.0, 180.0, "rotation (deg)")
                 if msg:
-                    self.runner.note(msg)
+                    self.runner.note(msg, warning=True)
                     self.magnitude.value = value
-                self._submit("set_rotation", angle_deg=value)
+                if self._submit("set_rotation", angle_deg=value):
+                    self.mode_dd.value = "rotation"  # the kind in force (the schedule stays off)
                 return
             mode = "off" if mode == "curl" else mode
         rotation = mode == "rotation"
@@ -554,16 +612,17 @@ class LabApp:
             low, high, what = -100.0, 100.0, "curl strength (N s/m)"
         value, msg = clamp(self.magnitude.value, low, high, what)
         if msg:
-            self.runner.note(msg)
+            self.runner.note(msg, warning=True)
             self.magnitude.value = value
-        self._submit("inject_perturbation", magnitude=value)
+        if self._submit("inject_perturbation", magnitude=value) and mode != self.mode_dd.value:
+            self.mode_dd.value = mode if mode != "off" else "step"  # the kind in force
 
     def _set_gains(self) -> None:
         gains = []
         for slider in self._gain_sliders:
             g, msg = clamp(slider.value, *GAIN_RANGE, slider.label)
             if msg:
-                self.runner.note(msg)
+                self.runner.note(msg, warning=True)
                 slider.value = g
             gains.append(g)
         self._submit("set_gains", gains=gains)
@@ -571,95 +630,161 @@ class LabApp:
     def _set_drift_speed(self) -> None:
         speed, msg = clamp(self.drift_speed.value, 0.1, 10.0, "drift speed")
         if msg:
-            self.runner.note(msg)
+            self.runner.note(msg, warning=True)
 
         self._submit("set_drift_speed", factor=speed)
 
     # ---- scenes ----------------------------------------------------------------------------------
-    def switch_scene(self, name: str, demo: bool = False) -> None:
-        """Build scene `name` in a worker thread; the loop swaps it in, or the old one stays."""
+    def switch_scene(
+        self, name: str, demo: bool = False, condition: str | None = None, keep: bool = False
+    ) -> None:
+        """Build scene `name` in a worker thread; the loop swaps it in, or the old one stays.
+        `condition`: run it with that condition of the registry; `keep`: a restart of the
+        running scene that keeps its controller and its schedule as they are now."""
         if name not in self.scene_sources:
             self.runner.note(
-                f"refused: unknown scene {name!r}; accepted: {', '.join(self.scene_sources)}"
+                f"refused: unknown scene {name!r}; accepted: {', '.join(self.scene_sources)}",
+                warning=True,
             )
             return
         if not self._loading.acquire(blocking=False):
-            self.runner.note(f"still loading a scene; {name!r} ignored")
+            self.runner.note(f"still loading a scene; {name!r} ignored", warning=True)
             self.scene_dd.value = self.session.scene.name
             return
+        if keep:
+            s = self.session
+            condition = self._condition
+            keep_scene = s.scene  # with the schedule mode and drift speed in force now
+        else:
+            keep_scene = None
         threading.Thread(
-            target=self._build_scene, args=(name, demo), daemon=True, name=f"rwm-lab-build-{name}"
+            target=self._build_scene,
+            args=(name, demo, condition, keep_scene),
+            daemon=True,
+            name=f"rwm-lab-build-{name}",
         ).start()
 
     def run_aftereffect_demo(self, controller: str = "rwm") -> None:
         """Restart the point-mass scene on its baseline -> rotation -> washout schedule, with
         `controller` (the button: RWM; benchmarks also time No Adaptation)."""
         if self.session.scene.env.kind != "pointmass":
-            self.runner.note("refused: the after-effect demo needs a point-mass scene")
+            self.runner.note(
+                "refused: the after-effect demo needs a point-mass scene", warning=True
+            )
             return
         self._demo_controller = controller
         self.switch_scene(self.session.scene.name, demo=True)
 
-    def _build_scene(self, name: str, demo: bool) -> None:
+    def _build_scene(
+        self, name: str, demo: bool, condition: str | None = None, keep_scene: Scene | None = None
+    ) -> None:
         old = self.session.scene.name
         try:
             try:
-                if name == self._initial_scene.name:
+                if keep_scene is not None:
+                    scene = keep_scene
+                elif name == self._initial_scene.name:
                     scene = self._initial_scene
                 else:
                     scene = load_scene(self.scene_sources[name])
-                controller = None
+                cond: Condition | None = None
+                if condition is not None:
+                    cond = parse_condition(condition)[0]
+                    scene = condition_scene(scene, cond)
+                controller = cond.controller if cond is not None else None
                 if demo:
                     p = scene.perturbation
                     if p.mode != "rotation" or p.cycles < 1:
                         scene = scene.replace("perturbation", **DEMO_SCHEDULE)
-                    controller = self._demo_controller
+                    controller, condition = self._demo_controller, self._demo_controller
                 if demo:
                     self.demo_md.content = "building the demo..."
                 twin = None
                 if self.twin_cb.value:  # first: the session then starts from the same torch seed
                     twin = Session(scene, controller="none", seed=self.seed)
-                session = Session(scene, controller=controller, seed=self.seed)
+                if controller == "online":
+                    from rwm_lab.sim.conditions import condition_session
+
+                    session = condition_session(scene, "online", self.seed or scene.run.seed)
+                else:
+                    session = Session(scene, controller=controller, seed=self.seed)
                 specs = geom_specs(session.env.model)
             except Exception as exc:  # noqa: BLE001 - any failure keeps the old scene running
                 self.runner.note(
                     f"scene {name!r} failed to load, still running {old!r}: "
-                    f"{type(exc).__name__}: {exc}"
+                    f"{type(exc).__name__}: {exc}",
+                    warning=True,
                 )
                 self.scene_dd.value = old
                 return
+            label = condition or session.controller.name
             done = threading.Event()
-            self.runner.call(lambda r: self._swap(session, specs, demo, done, twin))
+            self.runner.call(
+                lambda r: self._swap(session, specs, demo, done, twin, label, keep_scene)
+            )
             done.wait(30.0)
         finally:
             self._loading.release()
 
-    def _swap(self, session: Session, specs, demo: bool, done: threading.Event, twin=None) -> None:
+    def _swap(
+        self,
+        session: Session,
+        specs,
+        demo: bool,
+        done: threading.Event,
+        twin=None,
+        condition: str | None = None,
+        keep_scene: Scene | None = None,
+    ) -> None:
         """Loop thread: put the built session in place, or keep the old one if it cannot be drawn."""
         old = self.runner.session
         try:
+            removed = getattr(self, "_removed_mode", None)
+            base = self._base_perturbation
             self._stop_recording("scene switched")
             try:
                 self._install_scene(session, specs)
             except Exception as exc:  # noqa: BLE001 - redraw the old scene and keep running it
                 self.runner.note(
                     f"scene {session.scene.name!r} could not be drawn, still running "
-                    f"{old.scene.name!r}: {type(exc).__name__}: {exc}"
+                    f"{old.scene.name!r}: {type(exc).__name__}: {exc}",
+                    warning=True,
                 )
                 self._install_scene(old, geom_specs(old.env.model))
                 self.scene_dd.value = old.scene.name
                 return
+            if keep_scene is not None:
+                self._base_perturbation = base  # the scene's own schedule, not the one in force
+            else:
+                self._removed_mode = None
+            self._condition = condition or session.controller.name
+            self._sync_widgets(session)  # first: whoever sees the new session sees its widgets
             if demo:  # pace first: whoever sees the new session sees the demo's speed with it
                 p = session.scene.perturbation
                 self._demo_end = p.offset_steps + p.on_steps + (p.off_steps or p.on_steps)
                 self.demo_md.content = "demo running: baseline"
-                self.speed.value = MAX_SPEED_MARK
+                self.speed.value = "max"
                 self.runner.set_speed_now(math.inf)
                 self.runner.set_playing_now(True)
-            self._sync_widgets(session)  # first: whoever sees the new session sees its widgets
             if twin is not None:
                 self._add_ghost(session, specs)
             self.runner.replace_session(session, twin)
+            if keep_scene is not None:  # noted after the swap: the new run's first message
+                mode = session.scene.perturbation.mode
+                schedule = (
+                    f"schedule stopped ({removed} removed)"
+                    if mode == "off" and removed
+                    else f"schedule {mode}"
+                )
+                self.runner.note(
+                    ("restarted with its No-Adaptation twin" if twin is not None else "restarted")
+                    + f"; kept: the {self._condition} controller, {schedule}"
+                )
+                if mode == "off" and removed:
+                    self._removed_mode = removed
+                    self.resume_btn.visible = True
+            elif condition and condition != session.scene.controller.name and not demo:
+                self.runner.note(f"running condition {condition}")
         finally:
             done.set()
 
@@ -685,6 +810,8 @@ class LabApp:
         self._metrics = Rolling(self.window, 5 + len(session.env.actuator_names))
         self._reaches = Rolling(2000, 3)
         self._reach_phases: list[str] = []
+        self._demo_frozen = False
+        """After a demo: its reach curve stays as it ended (later reaches are not added)."""
         self._remove_ghost()
         self._twin_metrics = Rolling(self.window, 3)
         self._theory = Rolling(self.window, 3)
@@ -694,9 +821,19 @@ class LabApp:
         self._twin_phases: list[str] = []
         self._demo_end = None
         self._base_perturbation = session.scene.perturbation
+        self._schedule_mode = session.scene.perturbation.mode
         run = session.scene.run
         self._density = TrajectoryDensity.from_config(run)
+        self._density_labels = _density_labels(run, self._density)
+        self._density_job: threading.Thread | None = None
+        self._density_next = 0.0
         self._last_gains = None
+        self._last_record: StepRecord | None = None
+        # this run's texts only: no result, message or demo line from another scene or run
+        self.result_md.content = ""
+        self.demo_md.content = DEMO_IDLE_TEXT
+        self.density_md.content = "no steps yet"
+        self.twin_view_md.visible = False
         self._place_camera(session)
 
     def _add_ghost(self, session: Session, specs: list[GeomSpec]) -> None:
@@ -775,33 +912,63 @@ class LabApp:
         for s in self._gain_sliders:
             s.on_update(lambda e: self._set_gains() if e.client is not None else None)
         self._scene_gui = list(self._gain_sliders)
-        labels = (
+        self._gain_labels = tuple(
             [f"gain {n}" for n in names]
             if len(names) <= 6
             else ["gain min", "gain mean", "gain max"]
         )
-        x_series = self._gains_plot.series[0]
-        self._gains_plot.series = (
-            x_series,
-            *(_series(label, c) for label, c in zip(labels, COLOURS * 3)),
-        )
-        self._gains_plot.data = tuple(np.ones(1) for _ in range(len(labels) + 1))
         planar = session.scene.env.kind == "pointmass"
-        self._rotation_plot_handle.visible = planar
-        self._rotation_plot = self._rotation_plot_handle if planar else None
+        for variants in self._all_variants():  # charts the page mounts afresh (no x range kept)
+            variants.renew()
+        self._plot_variants["rotation"].set_visible(planar)
         self.demo_folder.visible = planar
         self.pred_gain.visible = self.legend_md.visible = planar
-        if self._twin_shown:
-            self._show_twin_series(False)
-        self.reach_plot.data = (np.zeros(1), np.zeros(1), np.zeros(1))
+        self._twin_shown = False
+        self._rotation_range: tuple[float, float] | None = None
+        self._show_plots(session, twin=False)
+        options = self._condition_names(session)
+        if tuple(self.controller_dd.options) != options:
+            self.controller_dd.options = options
+
+    def _show_plots(self, session: Session, twin: bool) -> None:
+        """Show the charts for this scene (its actuators) and for the twin on or off."""
+        v = self._plot_variants
+        tw = (_plot_series("No-Adaptation twin", TWIN_COLOUR),) if twin else ()
+        v["reward"].use(("twin",) if twin else (), (_plot_series("reward", "#2ca02c"), *tw))
+        v["latent_error"].use(
+            ("twin",) if twin else (), (_plot_series("latent error", "#d62728"), *tw)
+        )
+        v["ac"].use((), (_plot_series("|a_c|", "#1f77b4"),))
+        v["gains"].use(
+            self._gain_labels,
+            tuple(_plot_series(lb, c) for lb, c in zip(self._gain_labels, COLOURS * 3)),
+        )
+        if session.scene.env.kind == "pointmass":
+            self._use_rotation_plot(0.0, 0.0)
+        self._reach_plots.use(("twin",) if twin else (), _reach_series(twin))
+        self._theory_plots.use(("measured",), THEORY_SERIES[:1])
+        self._twin_shown = twin
+
+    def _use_rotation_plot(self, low: float, high: float):
+        """The rotation plot with a y range that holds [low, high] and 0 (several ticks even
+        while the rotation is constant): a new range only when the data leave the old one."""
+        r = self._rotation_range
+        if r is None or low < r[0] or high > r[1]:
+            span = max(abs(low), abs(high), 45.0)
+            top = 10.0 * math.ceil(1.1 * span / 10.0)
+            r = (-top if low < 0 else -5.0, top if high >= 0 else 5.0)
+            self._rotation_range = r
+        return self._plot_variants["rotation"].use(
+            ("range", *r), (_plot_series("rotation", "#ff7f0e"),), y_range=r
+        )
 
     def _sync_widgets(self, session: Session) -> None:
         """Mirror a new session's settings in the widgets (programmatic: no commands sent)."""
         self.scene_dd.value = session.scene.name
-        self.controller_dd.value = session.controller.name
-        self.rwm_cb.value = session.controller.name == "rwm"
+        self._show_controller(self._condition, session.controller.name)
         self.lr.value = _in_lr_range(session.scene.controller.lr)
         self.mode_dd.value = session.scene.perturbation.mode
+        self._schedule_mode = session.scene.perturbation.mode
         self.magnitude.value = self._default_magnitude(session.scene.perturbation.mode)
         self.drift_speed.value = 1.0
         self.resume_btn.visible = False
@@ -946,23 +1113,47 @@ class LabApp:
             self._changed = True
 
     def _update_density(self, s: Session) -> None:
-        """Side-by-side heatmaps (log occupancy) of every condition seen so far."""
-        order = [c for c in DENSITY_ORDER if c in self._density.counts]
-        order += [c for c in self._density.counts if c not in order]
-        tiles = []
-        for cond in order:
-            grid = np.log1p(self._density.counts[cond])
-            rgb = (_VIRIDIS(grid / max(float(grid.max()), 1e-9))[..., :3] * 255).astype(np.uint8)
-            tiles += [
-                np.kron(rgb, np.ones((4, 4, 1), np.uint8)),
-                np.full((rgb.shape[0] * 4, 4, 3), 255, np.uint8),
-            ]
-        self.density_img.image = np.concatenate(tiles[:-1], axis=1)
-        x_label, y_label = self._density.axis_labels()
-        steps = ", ".join(f"{c}: {int(self._density.counts[c].sum())} steps" for c in order)
-        self._show(self.density_md, f"{x_label} (x) vs {y_label} (y), left to right: {steps}")
+        """Heatmaps (log occupancy) of every condition seen so far, with axes, titles and a
+        colour scale: drawn by matplotlib in a worker thread (a figure takes ~0.1 s), shown
+        by the frame after it is ready."""
+        job = self._density_job
+        if job is not None and job.is_alive():
+            return
+        now = time.perf_counter()
+        if now < self._density_next:
+            return
+        # unpaced, the figure's time is time not spent stepping: drawn less often
+        self._density_next = now + DENSITY_EVERY_S * (4 if math.isinf(self.runner.speed) else 1)
+        density, labels = self._density, self._density_labels
+        counts = {c: v.copy() for c, v in density.counts.items()}
+        extent = tuple(density.extent) if len(density.extent or ()) == 4 else None
+        if density.axes != "obs":
+            labels = density.axis_labels()
+
+        def draw() -> None:
+            from rwm_lab.panel.density import density_image
+
+            image = density_image(counts, labels, extent, DENSITY_ORDER)
+            self.runner.call(lambda r: self._show_density(density, image, counts, labels))
+
+        self._density_job = threading.Thread(target=draw, daemon=True, name="rwm-lab-density")
+        self._density_job.start()
+
+    def _show_density(self, density, image, counts, labels) -> None:
+        """Loop thread: publish a drawn density image (unless the scene changed meanwhile)."""
+        if density is not self._density:
+            return
+        self.density_img.image = image
+        order = [c for c in DENSITY_ORDER if c in counts] + [
+            c for c in counts if c not in DENSITY_ORDER
+        ]
+        steps = ", ".join(f"{c}: {int(counts[c].sum())} steps" for c in order)
+        self.density_md.content = (
+            f"x: {labels[0]}, y: {labels[1]}; colour: log(1 + steps per bin); {steps}"
+        )
 
     def _add_record(self, r: StepRecord) -> None:
+        self._last_record = r
         self._density.add(r.obs, TrajectoryDensity.condition(r.perturbation_on, r.controller), r.z)
         gains = np.asarray(r.gains, np.float64)
         ac = float(np.linalg.norm(r.ac))
@@ -973,9 +1164,9 @@ class LabApp:
             self._pos.append(pos)
             self._pred.append(np.asarray(r.zhat[:2], np.float64))
         # A frame at max speed holds many steps: reaches that end after the demo's schedule
-        # (in the frame that finishes it) are not the demo's.
+        # (in the frame that finishes it) are not the demo's; after the demo its curve stays.
         past_demo = self._demo_end is not None and r.step >= self._demo_end
-        if r.reach is not None and not past_demo:
+        if r.reach is not None and not past_demo and not self._demo_frozen:
             self._reaches.append([r.reach.index, r.reach.directional_error_deg, r.angle_deg])
             self._reach_phases.append(reach_phase(r))
 
@@ -989,7 +1180,7 @@ class LabApp:
         if "position" in r.task:
             self._twin_pos.append(np.asarray(r.task["position"], np.float64))
         past_demo = self._demo_end is not None and r.step >= self._demo_end
-        if r.reach is not None and not past_demo:
+        if r.reach is not None and not past_demo and not self._demo_frozen:
             self._twin_reaches.append([r.reach.index, r.reach.directional_error_deg])
             self._twin_phases.append(reach_phase(r))
 
@@ -1003,9 +1194,34 @@ class LabApp:
             self._follow = self._follow + alpha * (target - self._follow)
         offset = np.array([-self._follow[0], -self._follow[1], 0.0])
         self.nodes.set_offset(offset)
-        if self._ghost is not None:
-            planar = s.scene.env.kind == "pointmass"
-            self._ghost.set_offset(offset if planar else offset + TWIN_OFFSET)
+        twin = self.runner.twin
+        if self._ghost is None or twin is None:
+            return
+        if s.scene.env.kind == "pointmass":  # one workspace: the paths are what differ
+            self._ghost.set_offset(offset)
+            return
+        # Beside the body, at most TWIN_SHOWN_GAP ahead or behind it: both stay in view
+        # however far apart they walk; the View folder gives the real distance.
+        own = np.array(s.env.data.xpos[self._follow_body][:2], np.float64)
+        other = np.array(twin.env.data.xpos[self._follow_body][:2], np.float64)
+        gap = float(other[0] - own[0])
+        shown = float(np.clip(gap, -TWIN_SHOWN_GAP, TWIN_SHOWN_GAP))
+        shift = np.array([own[0] - other[0] + shown, own[1] - other[1], 0.0])
+        self._ghost.set_offset(offset + shift + TWIN_OFFSET)
+        self._twin_gap = gap
+        if self.runner.frames % 10 == 0 or not self.twin_view_md.visible:
+            where = "ahead of" if gap > 0 else "behind"
+            drawn = (
+                f"drawn {abs(shown):.1f} m {where} it to stay in view"
+                if abs(gap) > TWIN_SHOWN_GAP
+                else "drawn where it is"
+            )
+            self._show(
+                self.twin_view_md,
+                f"No-Adaptation twin (grey ghost, beside the body): {abs(gap):.1f} m {where} "
+                f"the adapted body ({drawn}).",
+            )
+            self.twin_view_md.visible = True
 
     def _update_task_nodes(self, s: Session, last: StepRecord) -> None:
         if "trail" not in self._task_nodes:
@@ -1026,69 +1242,47 @@ class LabApp:
                 self._task_nodes[f"target{j}"].color = (230, 60, 60) if j == i else (200, 200, 200)
             self._target_shown = i
 
-    def _show_twin_series(self, on: bool) -> None:
-        """Add (or drop) the twin's series on the reward, latent-error and reach plots."""
-        for plot, label in (
-            (self.plots["reward"], "No-Adaptation twin"),
-            (self.plots["latent_error"], "No-Adaptation twin"),
-        ):
-            base = plot.series[:2]
-            plot.series = (*base, _series(label, TWIN_COLOUR)) if on else base
-        base = self.reach_plot.series[:3]
-        twin = uplot.Series(
-            label="No-Adaptation twin",
-            stroke=TWIN_COLOUR,
-            width=0,
-            points=uplot.Series_Points(show=True, size=5, fill=TWIN_COLOUR),
-        )
-        self.reach_plot.series = (*base, twin) if on else base
-        self._twin_shown = on
-
     def _update_plots(self, s: Session) -> None:
         m = self._metrics.view()
         finite = np.nan_to_num(m, nan=0.0, posinf=0.0, neginf=0.0)
         twin_on = self.runner.twin is not None and self._twin_metrics.count > 0
         if twin_on != self._twin_shown:
-            self._show_twin_series(twin_on)
+            self._show_plots(s, twin_on)
+        v = self._plot_variants
         step = finite[:, 0]
+        # log10 on a linear axis: uPlot's own log axis labels 1e-5 as "0"
+        log = lambda x: np.log10(np.maximum(x, LOG_FLOOR))
         if twin_on:
             t = np.nan_to_num(self._twin_metrics.view(), nan=0.0, posinf=0.0, neginf=0.0)
             n = min(len(t), len(finite))
             finite, t, step = finite[-n:], t[-n:], finite[-n:, 0]
-            self.plots["reward"].data = (step, finite[:, 1], t[:, 1])
-            self.plots["latent_error"].data = (
-                step,
-                np.log10(np.maximum(finite[:, 2], LOG_FLOOR)),
-                np.log10(np.maximum(t[:, 2], LOG_FLOOR)),
-            )
+            v["reward"].active.data = (step, finite[:, 1], t[:, 1])
+            v["latent_error"].active.data = (step, log(finite[:, 2]), log(t[:, 2]))
         else:
-            self.plots["reward"].data = (step, finite[:, 1])
-            # log10 on a linear axis: uPlot's own log axis labels 1e-5 as "0"
-            self.plots["latent_error"].data = (
-                step,
-                np.log10(np.maximum(finite[:, 2], LOG_FLOOR)),
-            )
-        self.plots["ac"].data = (step, finite[:, 3])
+            v["reward"].active.data = (step, finite[:, 1])
+            v["latent_error"].active.data = (step, log(finite[:, 2]))
+        v["ac"].active.data = (step, finite[:, 3])
         n = len(s.env.actuator_names)
         gains = finite[:, 5 : 5 + n]
         if n <= 6:
-            self._gains_plot.data = (step, *gains.T)
+            v["gains"].active.data = (step, *gains.T)
         else:
-            self._gains_plot.data = (step, gains.min(1), gains.mean(1), gains.max(1))
-        if self._rotation_plot is not None:
-            self._rotation_plot.data = (step, finite[:, 4])
+            v["gains"].active.data = (step, gains.min(1), gains.mean(1), gains.max(1))
+        if s.scene.env.kind == "pointmass":
+            angle = finite[:, 4]
+            plot = self._use_rotation_plot(float(angle.min()), float(angle.max()))
+            plot.data = (step, angle)
         self._update_theory(s)
         reaches = self._reaches.view()
+        # series: reach, rotation (a line, behind), [twin,] error (points, drawn last: on top)
         if twin_on:
             twin = self._twin_reaches.view()
             n = min(len(reaches), len(twin))
             if n:
                 r = reaches[:n]
-                self.reach_plot.data = (r[:, 0], r[:, 1], r[:, 2], twin[:n, 1])
-            elif len(reaches) == 0:
-                self.reach_plot.data = (np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1))
+                self.reach_plot.data = (r[:, 0], r[:, 2], twin[:n, 1], r[:, 1])
         elif len(reaches):
-            self.reach_plot.data = (reaches[:, 0], reaches[:, 1], reaches[:, 2])
+            self.reach_plot.data = (reaches[:, 0], reaches[:, 2], reaches[:, 1])
 
     def _sync_gain_sliders(self, gains: np.ndarray) -> None:
         if self._last_gains is not None and np.array_equal(gains, self._last_gains):
@@ -1111,7 +1305,8 @@ class LabApp:
             )
             return
         self._demo_end = None
-        self.speed.value = 1.0
+        self._demo_frozen = True
+        self.speed.value = "1x"
         self.runner.set_speed_now(1.0)
         reaches = self._reaches.view()
         series = ReachSeries(s.controller.name, reaches[:, 1], np.array(self._reach_phases))
@@ -1121,7 +1316,8 @@ class LabApp:
                 f"demo done ({len(reaches)} reaches). First rotated reach "
                 f"{m['first_perturbed']:+.1f} deg, last 8 rotated {m['last8_perturbed']:+.1f} deg, "
                 f"first washout reach {m['first_washout']:+.1f} deg (the after-effect), "
-                f"last 8 washout {m['last8_washout']:+.1f} deg."
+                f"last 8 washout {m['last8_washout']:+.1f} deg. The plot keeps the demo's "
+                "reaches (later ones are not added)."
             )
             half = m["reaches_to_half"]
             fit = fit_two_state(series.errors, series.phases, n_boot=0)
@@ -1159,23 +1355,26 @@ class LabApp:
 
     def _status_text(self, runner: LabRunner) -> str:
         s = runner.session
-        speed = "max" if math.isinf(runner.speed) else f"{runner.speed:g}x"
         state = "playing" if runner.playing else "paused"
-        last = self._metrics.view()[-1] if self._metrics.count else None
-        pert = "off"
-        if last is not None:
-            n = len(s.env.actuator_names)
-            gains = last[5 : 5 + n]
-            if last[4] != 0.0:
-                pert = f"rotation {last[4]:.0f} deg"
-            elif not np.allclose(gains, 1.0):
-                pert = f"gains {gains.min():.2f}..{gains.max():.2f}"
+        last = self._last_record  # what the last step met (the schedule is not asked again)
+        in_force = (
+            "off"
+            if last is None
+            else perturbation_text(
+                float(last.angle_deg),
+                [float(g) for g in last.gains],
+                float(getattr(s.env, "curl", 0.0) or 0.0),
+                s.perturbation.manual,
+            )
+        )
+        measured = runner.sim_speed if runner.measured_s >= MIN_MEASURED_S else None
+        speed = speed_text(runner.speed, measured, runner.step_ms, s.env.control_dt)
+        fps = f" | page {runner.fps:.0f} fps" if measured is not None else ""
+        self._update_in_force(s, in_force)
         return (
             f"**{s.scene.name}** ({state}) | step {s.step_count} | episode {s.episode} | "
-            f"return {s.episode_return:.1f} | controller {s.controller.name} | "
-            f"perturbation {pert}{' (manual)' if s.perturbation.manual else ''} | "
-            f"sim speed {max(runner.sim_speed, 0.0):.2f}x real time (set {speed}) | "
-            f"{runner.fps:.0f} fps"
+            f"return {s.episode_return:.1f} | controller {self._condition} | "
+            f"perturbation {in_force} | {speed}{fps}"
             + (
                 f" | No-Adaptation twin: return {runner.twin.episode_return:.1f}"
                 if runner.twin is not None
@@ -1183,22 +1382,50 @@ class LabApp:
             )
         )
 
+    def _update_in_force(self, s: Session, in_force: str) -> None:
+        schedule = s.scene.perturbation.mode
+        manual = in_force.endswith(" (manual)")
+        in_force = in_force.removesuffix(" (manual)") + (", set by hand" if manual else "")
+        text = f"in force: **{in_force}**; schedule: " + (
+            "stopped (`Resume schedule` restarts it)"
+            if schedule == "off" and self.resume_btn.visible
+            else ("none" if schedule == "off" else schedule)
+        )
+        self._show(self.in_force_md, text)
+
     def _messages_text(self, runner: LabRunner) -> str:
-        msgs = runner.messages_for(runner.session.scene.name)[-3:]
-        name = runner.session.scene.name
-        return "\n\n".join(f"⚠ [{name}] {m}" for m in msgs)
+        return messages_text(runner.current_messages(), runner.session.scene.name)
+
+
+DEMO_IDLE_TEXT = "baseline -> rotation -> washout, RWM on"
+DENSITY_EVERY_S = 3.0
+"""Wall seconds between two density images (each is a matplotlib figure, ~0.1 s to draw)."""
+TWIN_SHOWN_GAP = 1.5
+"""metres: a walker / humanoid twin further ahead or behind than this is drawn this far."""
+THEORY_SERIES = (
+    _plot_series("measured ||e||", "#d62728"),
+    _plot_series("bound", "#7f7f7f"),
+)
+
+
+def _reach_series(twin: bool) -> tuple:
+    """reach plot: the rotation as a thin line behind, the twin's and RWM's errors as points
+    (RWM's last, so drawn on top)."""
+    out = [_plot_series("rotation (deg)", "rgba(255, 127, 14, 0.8)", width=1.0)]
+    if twin:
+        out.append(_plot_series("No-Adaptation twin", TWIN_COLOUR, points=True))
+    out.append(_plot_series("error", "#d62728", points=True))
+    return tuple(out)
+
+
+def _density_labels(run, density: TrajectoryDensity) -> tuple[str, str]:
+    """The scene's names for the density axes (run.density_labels), else the generic ones."""
+    if run.density_axes == "obs" and len(run.density_labels) == 2:
+        return tuple(run.density_labels)
+    return density.axis_labels()
 
 
 DENSITY_ORDER = ("unperturbed", "perturbed-none", "perturbed-rwm", "perturbed-jacobian")
-
-
-def _viridis():
-    import matplotlib
-
-    return matplotlib.colormaps["viridis"]
-
-
-_VIRIDIS = _viridis()
 
 
 def _in_lr_range(lr: float) -> float:

@@ -27,6 +27,11 @@ from rwm_lab.sim.session import Session, StepRecord
 
 MIN_SPEED = 0.1
 """Slowest pace, times real time."""
+SPEED_WINDOW_S = 3.0
+"""Wall seconds over which the speed and frame rate are measured: long enough to hold several
+steps of a scene that takes hundreds of milliseconds per step (the planner's)."""
+MIN_MEASURED_S = 1.0
+"""Until this much wall time has been measured since a start or a swap, no speed is shown."""
 MAX_SPEED_FRAME_HZ = 10.0
 """Frames per second drawn while unpaced (max speed): a frame there holds hundreds of steps,
 and every frame drawn (here, and by each browser's WebGL) is time not spent stepping."""
@@ -57,15 +62,24 @@ class LabRunner:
         self.sinks: list[Callable[[StepRecord], None]] = []
         """Called with each record in the loop thread (e.g. an open recording)."""
         self.messages: deque[str] = deque(maxlen=50)
-        """What went wrong or was clamped, newest last (panel actions, session messages), each
-        `HH:MM:SS [scene] text`, tagged with the scene that produced it."""
-        self._scoped: deque[tuple[str, str]] = deque(maxlen=50)
+        """What was done, clamped or went wrong, newest last (panel actions, session messages),
+        each `HH:MM:SS [scene] text`, tagged with the scene that produced it."""
+        self._scoped: deque[tuple[int, str, str, bool]] = deque(maxlen=200)
+        """(epoch, scene, `HH:MM:SS text`, warning) per message."""
+        self.epoch = 0
+        """Counts session swaps: the panel shows the messages of the running session only."""
         self.frames = 0
         self.sim_speed = 0.0
-        """Measured simulated seconds per wall second over the last second."""
+        """Measured simulated seconds per wall second over the last SPEED_WINDOW_S."""
         self.fps = 0.0
-        """Frames handed to `on_frame` per wall second over the last second."""
-        self.commands = CommandQueue(lambda: self.session, self.note, twin=lambda: self.twin)
+        """Frames handed to `on_frame` per wall second over the last SPEED_WINDOW_S."""
+        self.measured_s = 0.0
+        """Wall seconds the speeds above were measured over (short just after a start/swap)."""
+        self.step_ms: float | None = None
+        """Wall milliseconds one agent step takes to compute (a running mean), None before one."""
+        self.commands = CommandQueue(
+            lambda: self.session, lambda m: self.note(m, warning=True), twin=lambda: self.twin
+        )
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._pending_steps = 0
@@ -109,17 +123,23 @@ class LabRunner:
         speed = max(float(speed), MIN_SPEED)
         self.call(lambda r: r.set_speed_now(speed))
 
-    def note(self, message: str, scene: str | None = None) -> None:
+    def note(self, message: str, scene: str | None = None, warning: bool = False) -> None:
         """Show a message in the panel, time-stamped and tagged with `scene` (default: the
-        running one) (thread-safe: deque appends are atomic)."""
+        running one); `warning`: something was refused, clamped or went wrong (thread-safe:
+        deque appends are atomic)."""
         scene = self.session.scene.name if scene is None else scene
-        text = f"{time.strftime('%H:%M:%S')} [{scene}] {message}"
-        self._scoped.append((scene, text))
-        self.messages.append(text)
+        stamp = time.strftime("%H:%M:%S")
+        self._scoped.append((self.epoch, scene, f"{stamp} {message}", warning))
+        self.messages.append(f"{stamp} [{scene}] {message}")
 
     def messages_for(self, scene: str) -> list[str]:
-        """The messages `scene` produced, oldest first (the panel shows the running scene's)."""
-        return [text for s, text in list(self._scoped) if s == scene]
+        """The messages `scene` produced, oldest first."""
+        return [f"[{s}] {text}" for _, s, text, _ in list(self._scoped) if s == scene]
+
+    def current_messages(self) -> list[tuple[str, bool]]:
+        """(text, warning) of the running session's messages, oldest first: none from another
+        scene, nor from this scene's earlier runs."""
+        return [(t, w) for e, _, t, w in list(self._scoped) if e == self.epoch]
 
     # ---- lifecycle ---------------------------------------------------------------------------
     def start(self) -> LabRunner:
@@ -154,12 +174,14 @@ class LabRunner:
         new one's, so speeds measured across the swap would be meaningless (negative)."""
         self.session = session
         self.twin = twin
+        self.epoch += 1
+        self.step_ms = None
         self._records.clear()
         self._twin_pending.clear()
         self._seen_session_messages = 0
         self._pending_steps = 0
         self._history.clear()
-        self.sim_speed = 0.0
+        self.sim_speed = self.fps = self.measured_s = 0.0
         self._anchor()
 
     def set_twin_now(self, twin: Session | None) -> None:
@@ -225,6 +247,12 @@ class LabRunner:
     def _step_once(self) -> None:
         if self._pending_steps > 0:
             self._pending_steps -= 1
+        t0 = time.perf_counter()
+        self._step_records()
+        ms = 1e3 * (time.perf_counter() - t0)
+        self.step_ms = ms if self.step_ms is None else 0.9 * self.step_ms + 0.1 * ms
+
+    def _step_records(self) -> None:
         if self.twin is None:
             run(self.session, 1, [self._records.append, self._feed_sinks])
         else:
@@ -242,17 +270,18 @@ class LabRunner:
                 sink(record)
             except Exception as exc:  # noqa: BLE001 - a failing sink is dropped, the loop goes on
                 self.sinks.remove(sink)
-                self.note(f"{type(sink).__name__} stopped: {exc}")
+                self.note(f"{type(sink).__name__} stopped: {exc}", warning=True)
 
     def _frame(self, now: float) -> None:
         self.frames += 1
         self._history.append((now, self.session.sim_time, self.frames))
-        while len(self._history) > 2 and now - self._history[0][0] > 1.0:
+        while len(self._history) > 2 and now - self._history[1][0] > SPEED_WINDOW_S:
             self._history.popleft()
         t0, s0, f0 = self._history[0]
         if now > t0:
             self.sim_speed = (self.session.sim_time - s0) / (now - t0)
             self.fps = (self.frames - f0) / (now - t0)
+            self.measured_s = now - t0
         records, self._records = self._records, []
         self.twin_records, self._twin_pending = self._twin_pending, []
         if self.on_frame is not None:
@@ -264,16 +293,16 @@ class LabRunner:
         try:
             fn()
         except Exception as exc:  # noqa: BLE001 - the frame is redrawn next time
-            self.note(f"frame not drawn: {type(exc).__name__}: {exc}")
+            self.note(f"frame not drawn: {type(exc).__name__}: {exc}", warning=True)
 
     def _collect_session_messages(self) -> None:
         msgs = self.session.messages
         for m in msgs[self._seen_session_messages :]:
-            self.note(m, self.session.scene.name)
+            self.note(m, self.session.scene.name, warning=True)
         self._seen_session_messages = len(msgs)
         if self.twin is not None and self.twin.messages:
             for m in self.twin.messages:
-                self.note(f"No-Adaptation twin: {m}", self.session.scene.name)
+                self.note(f"No-Adaptation twin: {m}", self.session.scene.name, warning=True)
             self.twin.messages.clear()
 
     def _guard(self, fn: Callable[[], None]) -> None:
@@ -283,5 +312,5 @@ class LabRunner:
         except Exception as exc:  # noqa: BLE001 - the one place the loop catches everything
             self.playing = False
             self._pending_steps = 0
-            self.note(f"paused after an error: {type(exc).__name__}: {exc}")
+            self.note(f"paused after an error: {type(exc).__name__}: {exc}", warning=True)
             traceback.print_exc()

@@ -12,6 +12,10 @@ Per scene, with the RWM controller on and the real LabApp serving on 127.0.0.1:
 on pointmass-aftereffect) at maximum speed with one client connected, with the paper's RWM
 controller and with No Adaptation in the same run: wall seconds from the demo's session being
 swapped in to its result, and where that time goes (session steps vs drawing frames).
+`--max` compares Speed `max` with `rwm-lab bench` on the same scene: agent steps per second of
+the panel's loop at max (one client connected, the page's frames drawn) against the loop alone
+(`rwm_lab.studies.bench.steps_per_second`, what `rwm-lab bench` measures), rounds interleaved,
+the best of each, and their ratio.
 A TD-MPC2 scene whose checkpoint is missing runs with an untrained network of the same sizes
 (the same cost per step); `walker-untrained` / `humanoid-untrained` stand in for domains no
 runnable scene file covers (the humanoid one with TD-MPC2's sizes, heavier than the LQR's).
@@ -291,6 +295,54 @@ def bench_demo(scene: Scene, controller: str, twin: bool = False) -> dict:
     }
 
 
+def bench_max(scene: Scene, seconds: float, rounds: int = 2) -> dict:
+    """Steps/s of the panel at Speed max vs the loop alone, both with the scene's controller."""
+    from rwm_lab.sim.session import Session
+    from rwm_lab.studies.bench import steps_per_second
+
+    bench_session = Session(scene)
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    server.scene.configure_environment_map(hdri=None)
+    app = LabApp(server, scene, recordings_dir=Path(tempfile.mkdtemp()))
+    client = None
+    panel, alone = [], []
+    try:
+        app.runner.set_speed(math.inf)
+        app.start()
+        client = RawClient(server.get_port())
+        time.sleep(1.0)
+        for _ in range(rounds):
+            app.runner.play()
+            time.sleep(0.5)
+            s0, t0 = app.session.step_count, time.perf_counter()
+            time.sleep(seconds)
+            sps = (app.session.step_count - s0) / (time.perf_counter() - t0)
+            panel.append(sps)
+            app.runner.pause()
+            time.sleep(0.3)
+            alone.append(steps_per_second(bench_session, max(int(seconds * sps), 50)))
+    finally:
+        if client is not None:
+            client.close()
+        app.stop()
+    return {
+        "scene": scene.name,
+        "controller": bench_session.controller.name,
+        "panel": max(panel),
+        "alone": max(alone),
+        "control_dt": bench_session.env.control_dt,
+    }
+
+
+def _report_max(r: dict) -> str:
+    dt = r["control_dt"]
+    return (
+        f"{r['scene']} ({r['controller']}): Speed max {r['panel']:.0f} agent steps/s "
+        f"({r['panel'] * dt:.2f}x real time); the loop alone (rwm-lab bench) {r['alone']:.0f} "
+        f"steps/s ({r['alone'] * dt:.2f}x); ratio {r['panel'] / r['alone']:.2f}"
+    )
+
+
 def loop_floor(scene: Scene, steps: int = 3000, repeats: int = 3) -> dict:
     """ms per agent step of the lab's loop alone (no panel, no sink) with the scene's controller
     and with No Adaptation, interleaved rounds, the best of each: what the demo's steps cost
@@ -378,7 +430,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--twin", action="store_true", help="with --demo: also time RWM with its twin ticked"
     )
+    p.add_argument(
+        "--max",
+        action="store_true",
+        help="only compare Speed max with the loop alone (rwm-lab bench) on each scene",
+    )
     args = p.parse_args(argv)
+    if args.max:
+        names = [n.strip() for n in args.scenes.split(",")] if args.scenes else default_scenes()
+        for name in names:
+            print(_report_max(bench_max(load_scene(name), args.seconds)), flush=True)
+        return 0
     if args.demo:
         scene = load_scene(args.scenes or "pointmass-aftereffect")
         print(f"{scene.name}: after-effect demo at max speed, 1 client", flush=True)
