@@ -256,7 +256,7 @@ def test_the_panel_stays_right_across_scenes(lab, page):
     got = _check_plots(page, lab, "point mass, rotated by hand")  # the line at 45 within range
     assert got["rotation"]["ymax"] >= 45 and len(got["rotation"]["axes"]) == 2
     # routine actions carry no warning sign, and the scene is named once
-    msgs = page.locator("p", has_text="schedule (rotation) stopped").inner_text()
+    msgs = page.locator("p", has_text="schedule (rotation) is stopped at start").inner_text()
     assert "⚠" not in msgs and "[pointmass-aftereffect]" not in msgs, msgs
 
     # Twin ticked: the controller and the stopped schedule are kept, and said so.
@@ -409,14 +409,17 @@ def test_the_lesson_in_a_real_browser(lab, page):
     _wait(lambda: lab.large_plots.value, what="large plots")
     page.locator("p", has_text="blue = actual path").wait_for()
     page.locator("p", has_text="controller rwm").wait_for()
+    # Before the class and step 1: the scene's schedule is stopped at start, so nothing has
+    # rotated the puck however long the class took to settle (the schedule's rotation would
+    # have come on after 2,560 steps).
+    page.locator("p", has_text="perturbation off").wait_for()
+    page.get_by_role("button", name="Resume schedule").wait_for()
+    assert lab.mode_dd.value == "off"
     _shot(page, "1-start")
 
     # Step 2: no adaptation, a 45-degree rotation by hand: the reach errs by about +22 deg.
     page.get_by_role("checkbox", name="RWM", exact=True).click()
     page.locator("p", has_text="controller none").wait_for()
-    page.get_by_role("button", name="Remove perturbation").click()  # the scene's schedule too
-    page.locator("p", has_text="perturbation off").wait_for()
-    page.get_by_role("button", name="Resume schedule").wait_for()
     n = lab.session.step_count
     _wait(lambda: lab.session.step_count > n + 400, timeout=60, what="calm steps")
     calm = np.median(_plot(page, lab.plots["latent_error"])[1])  # log10, as plotted
@@ -426,6 +429,8 @@ def test_the_lesson_in_a_real_browser(lab, page):
     _wait(lambda: lab._reaches.count >= n + 3, timeout=60, what="three rotated reaches")
     rotated = lab._reaches.view()[-2:, 1]
     assert np.all((rotated > 15) & (rotated < 30)), rotated
+    straight = lab._reaches.view()[:n, 1]  # every reach before the inject
+    assert len(straight) > 0 and np.all(np.abs(straight) < 3), straight
     perturbed = np.median(_plot(page, lab.plots["latent_error"])[1])
     assert perturbed > calm + 1.0, (calm, perturbed)  # orders of magnitude up
     _shot(page, "2-rotated-no-adaptation")

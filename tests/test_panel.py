@@ -757,3 +757,25 @@ def test_conditions_of_the_registry_are_accepted_and_bad_ones_refused(lab):
     lab.set_condition("online")
     _wait(lambda: sum("refused" in t for t, _ in lab.runner.current_messages()) >= 2)
     assert lab.condition_txt.value == "rwm[lr=0.002;leak=0.1]"  # the one in force
+
+
+def test_a_scene_whose_schedule_is_stopped_at_start_opens_with_no_perturbation(lab):
+    """`run.serve_schedule = "stopped"` (the classroom scene): the panel opens as if `Remove
+    perturbation` had been clicked, past the schedule's onset, and `Resume schedule` starts it."""
+    before = lab.session
+    _switch(lab, "pointmass-small")  # a fresh run of a scene whose schedule is stopped at start
+    _wait(lambda: lab.session is not before, timeout=30)
+    _wait(lambda: not lab._loading.locked(), timeout=30)
+    assert lab.session.scene.run.serve_schedule == "stopped"
+    lab.runner.set_speed_now(math.inf)
+    lab.runner.set_playing_now(True)
+    onset = lab.session.scene.perturbation.offset_steps
+    _wait(lambda: lab.session.step_count > onset + 200, timeout=60)
+    assert lab.session.scene.perturbation.mode == "off" and lab.mode_dd.value == "off"
+    assert lab.resume_btn.visible
+    reaches = lab._reaches.view()  # (index, error deg, rotation deg) of the reaches so far
+    assert len(reaches) >= 3 and np.all(reaches[:, 2] == 0) and np.all(np.abs(reaches[:, 1]) < 3)
+    assert any("stopped at start" in t for t, _ in lab.runner.current_messages())
+    lab._resume_schedule()
+    _wait(lambda: lab.session.scene.perturbation.mode == "rotation")
+    assert not lab.resume_btn.visible

@@ -19,6 +19,7 @@ def build_agent(scene: Scene, env):
             scene.run.seed,
             scene.env.trial_steps,
             scene.env.target_radius,
+            cfg.max_action,
         )
     if cfg.kind == "tdmpc2":
         from rwm_lab.agents.tdmpc2 import TDMPC2Agent

@@ -132,6 +132,9 @@ class AgentConfig:
     """Point mass PD: stiffness, N/m."""
     kd: float = 14.0
     """Point mass PD: damping, N s/m."""
+    max_action: float = 0.0
+    """Point mass PD: largest norm of the base action (0: uncapped); under the action bound it
+    leaves room for the correction a perturbation needs."""
     fit_steps: int = 6000
     """Point mass: agent steps of unperturbed rollouts (with exploration noise) used to fit F."""
     mppi_samples: int = 64
@@ -182,6 +185,7 @@ class AgentConfig:
     def check(self) -> None:
         _positive(self, "kp", 1e5)
         _in_range(self, "kd", 0.0, 1e4)
+        _in_range(self, "max_action", 0.0, 1e4)
         _in_range(self, "fit_steps", 200, 1_000_000)
         _in_range(self, "mppi_samples", 2, 4096)
         _in_range(self, "mppi_horizon", 1, 200)
@@ -417,6 +421,11 @@ class RunConfig:
     sets the extent)."""
     density_pca_steps: int = 500
     """Steps the latent-pca axes are fitted on (they are binned too, once fitted)."""
+    serve_schedule: Literal["running", "stopped"] = "running"
+    """`rwm-lab serve` only: 'running' starts the scene's perturbation schedule with the panel;
+    'stopped' opens the panel with no perturbation and the schedule stopped (`Resume schedule` or
+    `Run after-effect demo` starts it), so a class sees none before it is asked for. `record`,
+    `experiment` and the studies always run the schedule."""
 
     def check(self) -> None:
         _in_range(self, "steps", 1, MAX_STEPS)

@@ -194,6 +194,7 @@ class LabApp:
         self._install_scene(session, geom_specs(session.env.model))
         self._sync_widgets(session)
         self.magnitude.value = self._default_magnitude(session.scene.perturbation.mode)
+        self._stop_schedule_at_start(session.scene)
 
     # ---- public ------------------------------------------------------------------------------
     @property
@@ -490,6 +491,26 @@ class LabApp:
                 self.runner.note(f"perturbation removed, schedule ({mode}) stopped")
         elif mode == "off":
             self.mode_dd.value = "off"  # a manual one removed, the schedule already stopped
+            base = self._base_perturbation.mode
+            if base != "off" and not self._removed_mode:  # stopped at start: still resumable
+                self._removed_mode = base
+            self.resume_btn.visible = bool(self._removed_mode)
+
+    def _stop_schedule_at_start(self, scene: Scene) -> None:
+        """A scene with `run.serve_schedule = "stopped"` opens as if `Remove perturbation` had
+        been clicked: nothing acts until the user injects one or resumes the schedule."""
+        mode = scene.perturbation.mode
+        if scene.run.serve_schedule != "stopped" or mode == "off":
+            return
+        if self._submit("set_perturbation_mode", mode="off"):
+            self._removed_mode = mode
+            self._schedule_mode = "off"
+            self.mode_dd.value = "off"
+            self.resume_btn.visible = True
+            self.runner.note(
+                f"the scene's schedule ({mode}) is stopped at start: nothing perturbs the "
+                "body until Inject perturbation, or Resume schedule runs the scene's"
+            )
 
     def _resume_schedule(self) -> None:
         mode = getattr(self, "_removed_mode", None) or self._base_perturbation.mode
@@ -785,6 +806,8 @@ class LabApp:
                     self.resume_btn.visible = True
             elif condition and condition != session.scene.controller.name and not demo:
                 self.runner.note(f"running condition {condition}")
+            if keep_scene is None and not demo:
+                self._stop_schedule_at_start(session.scene)
         finally:
             done.set()
 

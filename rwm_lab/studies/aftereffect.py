@@ -10,6 +10,7 @@ retention); `plot_learning_curves` draws the classic learning-curve figure;
 from __future__ import annotations
 
 import json
+import re
 import time
 from pathlib import Path
 
@@ -143,28 +144,30 @@ def plot_learning_curves(
     plt.close(fig)
 
 
-def _fmt(v) -> str:
+def _fmt(v, w: int = 12) -> str:
     if v is None:
-        return f"{'never':>12s}"
+        return f"{'never':>{w}s}"
     if isinstance(v, bool):
-        return f"{v!s:>12s}"
-    return f"{v:12.3f}" if abs(v) < 0.1 and v != 0 else f"{v:12.2f}"
+        return f"{v!s:>{w}s}"
+    return f"{v:{w}.3f}" if abs(v) < 0.1 and v != 0 else f"{v:{w}.2f}"
 
 
 def format_table(summary: dict[str, dict]) -> str:
     """The experiment's printed table: the after-effect numbers, the two-state fit beside the
-    human values, savings and retention where the schedule has them."""
+    human values, savings and retention where the schedule has them. Columns are 12 wide, or
+    wider for a longer condition label (`rwm[hidden=[64,64]]`)."""
     conds = list(summary)
-    lines = [f"{'metric':22s}" + "".join(f"{c:>12s}" for c in conds)]
+    w = max(12, *(len(c) + 2 for c in conds))
+    lines = [f"{'metric':22s}" + "".join(f"{c:>{w}s}" for c in conds)]
     flat = [k for k, v in summary[conds[0]].items() if not isinstance(v, dict | type(None))]
     flat += [k for k in ("reaches_to_half",) if k not in flat]
     for k in flat:
-        lines.append(f"{k:22s}" + "".join(_fmt(summary[c].get(k)) for c in conds))
-    lines.append(f"{'two-state fit':22s}" + "".join(f"{c:>12s}" for c in conds) + "       human")
+        lines.append(f"{k:22s}" + "".join(_fmt(summary[c].get(k), w) for c in conds))
+    lines.append(f"{'two-state fit':22s}" + "".join(f"{c:>{w}s}" for c in conds) + "       human")
     for k in ("Af", "Bf", "As", "Bs", "F", "rmse_deg"):
         row = [summary[c]["two_state"].get(k) for c in conds]
         human = summary[conds[0]]["two_state"]["human"].get(k)
-        cells = "".join(f"{v:12.4f}" if v is not None else f"{'-':>12s}" for v in row)
+        cells = "".join(f"{v:{w}.4f}" if v is not None else f"{'-':>{w}s}" for v in row)
         lines.append(f"  {k:20s}" + cells + (f"{human:12.4f}" if human else ""))
     for section in ("savings", "retention"):
         if summary[conds[0]].get(section) is None:
@@ -176,11 +179,67 @@ def format_table(summary: dict[str, dict]) -> str:
             if isinstance(v, int | float | bool | type(None))
         ]
         for k in keys:
-            lines.append(f"  {k:20s}" + "".join(_fmt(summary[c][section].get(k)) for c in conds))
+            cells = "".join(_fmt(summary[c][section].get(k), w) for c in conds)
+            lines.append(f"  {k:20s}" + cells)
         if section == "savings":
             for i in range(len(summary[conds[0]]["savings"]["exposures"])):
                 row = [summary[c]["savings"]["exposures"][i]["reaches_to_half"] for c in conds]
-                lines.append(f"  {f'to_half exposure {i + 1}':20s}" + "".join(_fmt(v) for v in row))
+                label = f"to_half exposure {i + 1}"
+                lines.append(f"  {label:20s}" + "".join(_fmt(v, w) for v in row))
+    return "\n".join(lines)
+
+
+ROWS = {
+    "baseline_mean": "mean error of the baseline reaches (before any perturbation)",
+    "first_perturbed": "error of the first perturbed reach (signed)",
+    "first8_perturbed": "mean |error| of the first 8 perturbed reaches",
+    "last8_perturbed": "mean |error| of the last 8 perturbed reaches: what adaptation left",
+    "adapted_ratio": "last8_perturbed / first8_perturbed (0: fully adapted, 1: not at all)",
+    "first_washout": "first reach after the perturbation ends: the after-effect (signed)",
+    "last8_washout": "mean error of the last 8 washout reaches (signed; near 0: washed out)",
+    "first8_washout": "mean |error| of the first 8 washout reaches (the after-effect's size)",
+    "reaches_to_half": "perturbed reaches before the first with |error| < first8_perturbed / 2",
+    "Af": "two-state fit: share of the fast process kept from one reach to the next",
+    "Bf": "two-state fit: share of each reach's error the fast process learns",
+    "As": "two-state fit: share of the slow process kept from one reach to the next",
+    "Bs": "two-state fit: share of each reach's error the slow process learns",
+    "F": "two-state fit: the perturbation's size, a reach's error before any adaptation "
+    "(not the world model)",
+    "rmse_deg": "two-state fit: how far its curve misses the reaches (root mean square)",
+    "threshold_deg": "savings: half of the first exposure's first-8 mean |error|",
+    "ratio": "(reaches to half, 1st exposure + 1) / (2nd + 1): > 1 is faster the second time",
+    "shows_savings": "ratio > 1",
+    "first16_ratio": "mean |error| of the first 16 reaches, 1st exposure / 2nd",
+    "to_half exposure N": "reaches to the savings threshold in exposure N",
+    "clamp_reaches": "error-clamp reaches (the update sees zero error)",
+    "first_clamp_deg": "adaptation the first clamp reach shows (its error, sign flipped)",
+    "first8_clamp_deg": "mean adaptation over the first 8 clamp reaches",
+    "last8_clamp_deg": "mean adaptation over the last 8 clamp reaches",
+    "retained_fraction": "last8_clamp_deg / first8_clamp_deg: the share retained",
+    "last8_perturbed_abs_deg": "last8_perturbed again, beside the clamp numbers",
+    "decay_per_reach": "fitted factor the adaptation keeps per clamp reach",
+    "half_life_reaches": "clamp reaches until half the adaptation is gone",
+}
+"""Plain-language name of each row of `format_table` (errors in degrees)."""
+
+
+def _row_label(line: str) -> str:
+    """A table row's name: its words before the first value ('to_half exposure 2' -> '... N')."""
+    words = []
+    for word in line.split():
+        if re.fullmatch(r"-?[\d.]+|never|True|False|-", word):
+            return " ".join(words) + (" N" if word.isdigit() and words else "")
+        words.append(word)
+    return " ".join(words)
+
+
+def format_legend(summary: dict[str, dict]) -> str:
+    """What each row of `format_table(summary)` is, one line each (read from the table)."""
+    labels = [_row_label(line) for line in format_table(summary).splitlines()]
+    lines = ["rows (error: a reach's initial direction against the target's, in degrees):"]
+    lines += [f"  {k:23s} {ROWS[k]}" for k in dict.fromkeys(labels) if k in ROWS]
+    lines.append(f"  {'never':23s} no value: the error never halved, or nothing was left to retain")
+    lines.append(f"  {'human':23s} Smith et al. 2006's two-state fit to people reaching")
     return "\n".join(lines)
 
 
@@ -206,5 +265,6 @@ def run_experiment(
     summary_path = out_dir / f"{scene.name}-summary.json"
     summary_path.write_text(json.dumps(summary, indent=2))
     print(format_table(summary))
+    print(format_legend(summary))
     print(f"figure: {png}\nsummary: {summary_path}\n({time.perf_counter() - t0:.1f} s)")
     return summary
