@@ -620,7 +620,14 @@ def _serve(args) -> int:
     from rwm_lab.config.process import configure_process
 
     configure_process()
-    serve(args.scene, host=args.host, port=args.port, overrides=overrides, seed=args.seed)
+    serve(
+        args.scene,
+        host=args.host,
+        port=args.port,
+        overrides=overrides,
+        seed=args.seed,
+        condition=cond if args.controller is not None else None,
+    )
     return 128 + _signal_seen[0] if _signal_seen else 0
 
 

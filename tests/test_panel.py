@@ -12,7 +12,7 @@ import pytest
 import viser
 
 from rwm_lab.config.scene import load_scene
-from rwm_lab.panel.app import LabApp, Rolling, clamp
+from rwm_lab.panel.app import LabApp, Rolling, clamp, serve
 from rwm_lab.panel.geometry import (
     GEOM_KINDS,
     BodyNodes,
@@ -779,3 +779,24 @@ def test_a_scene_whose_schedule_is_stopped_at_start_opens_with_no_perturbation(l
     lab._resume_schedule()
     _wait(lambda: lab.session.scene.perturbation.mode == "rotation")
     assert not lab.resume_btn.visible
+
+
+def test_serve_with_a_named_condition_shows_its_name(tmp_path):
+    """`rwm-lab serve --controller rwm-paper` starts on the condition's settings and the status
+    line names it (not the bare controller `rwm`)."""
+    from rwm_lab.sim.conditions import condition_overrides
+
+    app = serve(
+        port=0,
+        block=False,
+        environment_map=False,
+        recordings_dir=tmp_path,
+        overrides=condition_overrides("rwm-paper"),
+        condition="rwm-paper",
+        playing=False,
+    )
+    try:
+        assert app.session.scene.controller.hidden == (512, 512)
+        assert "controller rwm-paper |" in app._status_text(app.runner)
+    finally:
+        app.stop()

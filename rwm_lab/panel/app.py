@@ -160,6 +160,7 @@ class LabApp:
         frame_hz: float = 30.0,
         playing: bool = True,
         scene_sources: dict[str, str | Path] | None = None,
+        condition: str | None = None,
     ):
         self.server = server
         self.seed = seed
@@ -187,7 +188,7 @@ class LabApp:
         self._twin_shown = False
         self._demo_controller = "rwm"
         self._theory_sink = None
-        self._condition = session.controller.name
+        self._condition = condition or session.controller.name
         """The condition in force, as named (`rwm-paper`, `rwm[lr=0.01]`, ...)."""
         self._removed_mode: str | None = None
         self._build_gui(session)
@@ -1572,6 +1573,7 @@ def serve(
     environment_map: bool = True,
     recordings_dir: Path = RECORDINGS_DIR,
     playing: bool = True,
+    condition: str | None = None,
 ) -> LabApp:
     """Start the live lab on `scene` and print its URL.
 
@@ -1581,7 +1583,8 @@ def serve(
     runs until Ctrl-C (or SIGTERM/SIGHUP, which the command line turns into the same), then
     stops the loop, closes any open recording and stops the server; otherwise it returns the
     running LabApp (call `.stop()`). Raises SceneError for a scene that does not load,
-    CheckpointError for a checkpoint that does not fit.
+    CheckpointError for a checkpoint that does not fit. `condition` names the condition that
+    `overrides` came from (`rwm-paper`), for the status line.
     """
     from rwm_lab.sim.preflight import check_agent, check_env
 
@@ -1601,7 +1604,14 @@ def serve(
     if not environment_map:
         server.scene.configure_environment_map(hdri=None)
     try:
-        app = LabApp(server, loaded, seed=seed, recordings_dir=recordings_dir, playing=playing)
+        app = LabApp(
+            server,
+            loaded,
+            seed=seed,
+            recordings_dir=recordings_dir,
+            playing=playing,
+            condition=condition,
+        )
         check_agent(app.session)
     except BaseException:
         server.stop()
