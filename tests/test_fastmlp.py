@@ -106,4 +106,6 @@ def test_numpy_blas_runs_one_thread_and_threads_do_not_change_the_jacobian():
     with threadpool_limits(2, user_api="blas"):
         fast.predict(z, a)
         two = fast.action_jacobian().numpy()
-    np.testing.assert_array_equal(one, two)
+    # Equal to float32 rounding: some BLAS builds (OpenBLAS's kernels for AMD's Zen, measured:
+    # 7e-8 apart) split a product over threads in another order; the lab runs one thread.
+    np.testing.assert_allclose(one, two, rtol=1e-5, atol=1e-6)
