@@ -423,13 +423,14 @@ def test_the_lesson_in_a_real_browser(lab, page):
     n = lab.session.step_count
     _wait(lambda: lab.session.step_count > n + 400, timeout=60, what="calm steps")
     calm = np.median(_plot(page, lab.plots["latent_error"])[1])  # log10, as plotted
+    before_inject = lab._reaches.count  # reaches finished before the click
     page.get_by_role("button", name="Inject perturbation").click()
     page.locator("p", has_text="rotation 45 deg (manual)").wait_for()
     n = lab._reaches.count
     _wait(lambda: lab._reaches.count >= n + 3, timeout=60, what="three rotated reaches")
     rotated = lab._reaches.view()[-2:, 1]
     assert np.all((rotated > 15) & (rotated < 30)), rotated
-    straight = lab._reaches.view()[:n, 1]  # every reach before the inject
+    straight = lab._reaches.view()[:before_inject, 1]  # every reach before the inject
     assert len(straight) > 0 and np.all(np.abs(straight) < 3), straight
     perturbed = np.median(_plot(page, lab.plots["latent_error"])[1])
     assert perturbed > calm + 1.0, (calm, perturbed)  # orders of magnitude up

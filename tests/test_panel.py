@@ -727,9 +727,11 @@ def test_twin_tick_keeps_the_controller_and_a_stopped_schedule(lab):
     lab.twin_cb.value = True
     lab._set_twin(True)
     _wait(lambda: lab.session is not old and lab.runner.twin is not None, timeout=30)
-    assert lab.session.controller.name == "none" and not lab.rwm_cb.value
-    assert lab.session.scene.perturbation.mode == "off" and lab.resume_btn.visible
+    # the new session is in place before the swap has finished with the widgets: wait for it
     _wait(lambda: any("kept: the none controller" in t for t, _ in lab.runner.current_messages()))
+    _wait(lambda: lab.resume_btn.visible)
+    assert lab.session.controller.name == "none" and not lab.rwm_cb.value
+    assert lab.session.scene.perturbation.mode == "off"
     lab.twin_cb.value = False
     lab._set_twin(False)
     _wait(lambda: lab.runner.twin is None)

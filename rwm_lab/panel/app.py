@@ -793,6 +793,8 @@ class LabApp:
             self.runner.replace_session(session, twin)
             if keep_scene is not None:  # noted after the swap: the new run's first message
                 mode = session.scene.perturbation.mode
+                if mode == "off" and not removed and base.mode != "off":
+                    removed = base.mode  # stopped at start or by hand: the scene's is resumable
                 schedule = (
                     f"schedule stopped ({removed} removed)"
                     if mode == "off" and removed
