@@ -28,6 +28,7 @@ from rwm_lab.agents.bc import BCPolicy
 from rwm_lab.agents.lqr import compute_standing_lqr
 from rwm_lab.agents.mppi import MPPIPlanner
 from rwm_lab.config.scene import load_scene
+from rwm_lab.envs.perturbed import PerturbedEnv
 from rwm_lab.envs.registry import build_env
 
 
@@ -36,7 +37,7 @@ def main(argv: list[str]) -> None:
     policy = BCPolicy.load(argv[3]) if len(argv) > 3 else None
     logging.disable(logging.WARNING)  # MuJoCo's warnings about the planner's diverged rollouts
     scene = load_scene("humanoid-walk-mppi", ["perturbation.mode=off"])
-    env = build_env(scene, seed)
+    env = PerturbedEnv(build_env(scene, seed))  # no perturbation: the nominal body
     lqr = compute_standing_lqr(env)
     planner = MPPIPlanner(scene.agent, env, lqr.q_ref, lqr.u_ref, seed)
 

@@ -59,7 +59,8 @@ def _save(page, path: Path) -> None:
     # an octree palette keeps the thin plot lines' colours (a median cut greys them)
     image = image.quantize(256, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE)
     image.save(path, optimize=True)
-    print(f"  {path.relative_to(PROJECT_DIR)} ({path.stat().st_size // 1024} kB)", flush=True)
+    shown = path.relative_to(PROJECT_DIR) if path.is_relative_to(PROJECT_DIR) else path
+    print(f"  {shown} ({path.stat().st_size // 1024} kB)", flush=True)
 
 
 def _to_top(locator) -> None:
@@ -102,7 +103,7 @@ def shoot(scene: str, after: str | None, out: Path, page_factory, slow: bool) ->
         gauge = page.get_by_role("checkbox", name="Theory gauge")
         if not gauge.is_checked():
             gauge.click()
-        _wait(lambda: app._theory_sink is not None, 30, "the gauge")
+        _wait(lambda: app.theory.sink is not None, 30, "the gauge")
         _steps(app, steps, wait)
         _to_top(page.get_by_text("Theorem 1 (live)", exact=True))
         _save(page, out / f"{scene}-3-gauge.png")
@@ -113,7 +114,7 @@ def shoot(scene: str, after: str | None, out: Path, page_factory, slow: bool) ->
         twin.scroll_into_view_if_needed()
         _restart(app, twin.click, wait)
         _wait(lambda: app.runner.twin is not None, 60, "the twin")
-        app.runner.submit("inject_perturbation", magnitude=app.magnitude.value)
+        app.runner.submit("inject_perturbation", magnitude=app.perturbation.magnitude.value)
         _steps(app, 4 * steps, 2 * wait)
         _to_top(page.locator("p", has_text="No-Adaptation twin: return").first)
         _save(page, out / f"{scene}-4-twin.png")
@@ -121,7 +122,7 @@ def shoot(scene: str, after: str | None, out: Path, page_factory, slow: bool) ->
         _wait(lambda: app.runner.twin is None, 60, "the twin dropped")
 
         if after is not None:
-            _wait(lambda: not app._loading.locked(), 120, "no scene loading")
+            _wait(lambda: not app.scenes.loading.locked(), 120, "no scene loading")
             _restart(app, lambda: app.switch_scene(after), 900)
             _steps(app, 8 if "mppi" in after else 150, 600 if "mppi" in after else 180)
             page.locator("p", has_text=after).first.wait_for(timeout=60_000)

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from rwm_lab.config.scene import load_scene
+from rwm_lab.envs.perturbed import PerturbedEnv
 from rwm_lab.envs.registry import build_env
 from rwm_lab.training.dagger import DaggerConfig, Learner, evaluate
 from rwm_lab.training.runfolder import RunFolder
@@ -32,7 +33,8 @@ def main(argv: list[str]) -> None:
     learner.obs = list(lstate["obs"].numpy()[first:])
     learner.labels = list(lstate["labels"].numpy()[first:])
     mse = learner.fit(np.random.default_rng(cfg.seed))
-    env = build_env(load_scene(cfg.scene, ["perturbation.mode=off"]), cfg.seed + 10_000)
+    scene = load_scene(cfg.scene, ["perturbation.mode=off"])
+    env = PerturbedEnv(build_env(scene, cfg.seed + 10_000))
     ev = evaluate(learner, env, cfg.eval_episodes, cfg.eval_steps, 20_000)
     print(
         f"{ckpt.name}: labels {first}-{first + len(learner.labels) - 1} ({len(learner.labels)}), "

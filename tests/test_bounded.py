@@ -10,6 +10,7 @@ from rwm_lab.core.controllers import (
     BoundedController,
     IdentifyController,
     JacobianController,
+    RWMConfig,
     RWMController,
     Transition,
     usable_range,
@@ -91,13 +92,15 @@ def saturating_plant(steps, controller, gain=0.2, off_after=None):
 
 def _controllers():
     F = lambda z, a: 0.8 * z + a
-    yield "rwm-sgd", RWMController(2, 2, F, (32, 32), lr=0.3, optimizer="sgd", leak=0.01)
-    yield "rwm-adam", RWMController(2, 2, F, (64, 64), lr=3e-4)
-    yield "rwm-h3", RWMController(2, 2, F, (32, 32), lr=3e-4, horizon=3)
-    yield "rwm-batch", RWMController(2, 2, F, (32, 32), lr=3e-4, update_every=4)
+    yield "rwm-sgd", RWMController(RWMConfig(2, 2, (32, 32), lr=0.3, optimizer="sgd", leak=0.01), F)
+    yield "rwm-adam", RWMController(RWMConfig(2, 2, (64, 64), lr=3e-4), F)
+    yield "rwm-h3", RWMController(RWMConfig(2, 2, (32, 32), lr=3e-4, horizon=3), F)
+    yield "rwm-batch", RWMController(RWMConfig(2, 2, (32, 32), lr=3e-4, update_every=4), F)
     yield (
         "rwm-gn",
-        RWMController(2, 2, F, (32, 32), lr=0.01, optimizer="sgd", precondition="gauss-newton"),
+        RWMController(
+            RWMConfig(2, 2, (32, 32), lr=0.01, optimizer="sgd", precondition="gauss-newton"), F
+        ),
     )
     yield "jacobian", JacobianController(2, eta=0.5, leak=0.0)
     yield "jacobian-gn", JacobianController(2, eta=0.5, mode="gauss-newton", leak=0.0)
@@ -126,7 +129,7 @@ def test_a_saturating_correction_does_not_wind_up(name):
 
 
 def test_the_guard_restores_the_last_good_state_not_zeros():
-    inner = RWMController(2, 2, lambda z, a: 0.8 * z + a, (32, 32), lr=0.3, optimizer="sgd")
+    inner = RWMController(RWMConfig(2, 2, (32, 32), lr=0.3, optimizer="sgd"))
     c = BoundedController(inner, bound=BOUND, good_after=200)
     saturating_plant(700, c, gain=0.5)  # a good state was taken at 200 and confirmed at 400
     good = {k: v.clone() for k, v in c._good.items()}
@@ -142,10 +145,10 @@ def test_the_guard_restores_the_last_good_state_not_zeros():
 
 SCENES = sorted(available_scenes())
 CHEAP_PLANNER = [
-    "agent.mppi_samples=2",
-    "agent.mppi_iterations=1",
-    "agent.mppi_horizon=2",
-    "agent.mppi_knots=2",
+    "agent.mppi.samples=2",
+    "agent.mppi.iterations=1",
+    "agent.mppi.horizon=2",
+    "agent.mppi.knots=2",
 ]
 """MPPI at its cheapest (a few ms an agent step instead of ~300): 3,000 steps in seconds."""
 
@@ -182,7 +185,7 @@ def test_the_episode_end_rule_is_the_same_in_record_panel_and_study(tmp_path):
     weights carry over the episode end; a_c at an episode's first step is not the initial)."""
     from rwm_lab.panel.runner import LabRunner
     from rwm_lab.sinks.record import RerunRecorder
-    from rwm_lab.studies.experiment import Trace
+    from rwm_lab.studies.traces import Trace
 
     sets = ["env.episode_steps=200", "perturbation.offset_steps=0", "agent.fit_steps=1000"]
     scene = load_scene("pointmass-aftereffect", sets)

@@ -110,7 +110,7 @@ def test_toggle_rwm_and_inject_in_a_real_browser(lab, page):
     _wait(lambda: lab.session.perturbation.manual, what="manual perturbation")
     assert lab.session.perturbation.state(lab.session.step_count).angle_deg == 45.0
     page.locator("p", has_text="rotation 45 deg (manual)").wait_for()
-    _wait(lambda: any(r == 45.0 for r in lab._metrics.view()[:, 4]), what="rotated steps")
+    _wait(lambda: any(r == 45.0 for r in lab.live.steps["rotation"]), what="rotated steps")
 
     # A second tab sees the same state.
     other = page.context.new_page()
@@ -166,8 +166,8 @@ def _plots_read(page, handles: dict) -> dict:
 def _check_plots(page, lab, what: str) -> dict:
     """Every live plot as the page has it: the x range covers its data (and not much more),
     the y range its data, labels that fit the plot, at least two y ticks."""
-    handles = {**lab.plots, "reach": lab.reach_plot} if lab.demo_folder.visible else lab.plots
-    if lab._theory_sink is not None:
+    handles = {**lab.plots, "reach": lab.reach_plot} if lab.demo.folder.visible else lab.plots
+    if lab.theory.sink is not None:
         handles["theory"] = lab.theory_plot
     got = {}
 
@@ -210,7 +210,7 @@ PROJECT_JS = """(names) => {
 
 def _switch_in_page(page, lab, name: str, timeout: float = 120) -> None:
     before = lab.session
-    _wait(lambda: not lab._loading.locked(), timeout=timeout, what="no scene loading")
+    _wait(lambda: not lab.scenes.loading.locked(), timeout=timeout, what="no scene loading")
     lab.switch_scene(name)  # what the Scene dropdown's callback does
     _wait(lambda: lab.session is not before, timeout=timeout, what=f"scene {name}")
     page.locator("p", has_text=f"{name}").first.wait_for()
@@ -328,8 +328,8 @@ def test_the_panel_stays_right_across_scenes(lab, page):
     page.get_by_role("checkbox", name="Theory gauge").click()
 
     # Density caption with the scene's names for its axes.
-    _wait(lambda: "torso orientation" in lab.density_md.content, timeout=60, what="density")
-    assert "obs[0]" not in lab.density_md.content
+    _wait(lambda: "torso orientation" in lab.density.md.content, timeout=60, what="density")
+    assert "obs[0]" not in lab.density.md.content
 
     # The walker's twin stays in view however far it falls behind.
     page.get_by_role("button", name="Resume schedule").click()
@@ -337,13 +337,13 @@ def test_the_panel_stays_right_across_scenes(lab, page):
     page.get_by_role("checkbox", name="No-Adaptation twin").click()
     _wait(lambda: lab.session is not before and lab.runner.twin is not None, what="the twin")
     lab.runner.submit("inject_perturbation", magnitude=0.6)  # weak actuators: the twin lags
-    b = lab._follow_body
-    names = [lab.nodes.frames[b].name, lab._ghost.frames[b].name]
+    b = lab.view.follow_body
+    names = [lab.view.nodes.frames[b].name, lab.view.ghost.frames[b].name]
     t0 = time.perf_counter()
     far = False
     while time.perf_counter() - t0 < 150 and not far:
         time.sleep(2.0)
-        far = abs(getattr(lab, "_twin_gap", 0.0)) > 2.0
+        far = abs(lab.view.twin_gap) > 2.0
         for p in page.evaluate(PROJECT_JS, names):
             assert p is not None and p[2] > 0 and abs(p[0]) < 1 and abs(p[1]) < 1, p
     assert far, "the twin never fell 2 m behind: the test did not test anything"
@@ -406,7 +406,7 @@ def test_the_lesson_in_a_real_browser(lab, page):
 
     # Step 1: large plots for the projector; the legend of the paths is visible.
     page.get_by_role("checkbox", name="Large plots (projector)").click()
-    _wait(lambda: lab.large_plots.value, what="large plots")
+    _wait(lambda: lab.view.large_plots.value, what="large plots")
     page.locator("p", has_text="blue = actual path").wait_for()
     page.locator("p", has_text="controller rwm").wait_for()
     # Before the class and step 1: the scene's schedule is stopped at start, so nothing has
@@ -414,7 +414,7 @@ def test_the_lesson_in_a_real_browser(lab, page):
     # have come on after 2,560 steps).
     page.locator("p", has_text="perturbation off").wait_for()
     page.get_by_role("button", name="Resume schedule").wait_for()
-    assert lab.mode_dd.value == "off"
+    assert lab.perturbation.mode_dd.value == "off"
     _shot(page, "1-start")
 
     # Step 2: no adaptation, a 45-degree rotation by hand: the reach errs by about +22 deg.
@@ -423,14 +423,14 @@ def test_the_lesson_in_a_real_browser(lab, page):
     n = lab.session.step_count
     _wait(lambda: lab.session.step_count > n + 400, timeout=60, what="calm steps")
     calm = np.median(_plot(page, lab.plots["latent_error"])[1])  # log10, as plotted
-    before_inject = lab._reaches.count  # reaches finished before the click
+    before_inject = lab.demo.reaches.count  # reaches finished before the click
     page.get_by_role("button", name="Inject perturbation").click()
     page.locator("p", has_text="rotation 45 deg (manual)").wait_for()
-    n = lab._reaches.count
-    _wait(lambda: lab._reaches.count >= n + 3, timeout=60, what="three rotated reaches")
-    rotated = lab._reaches.view()[-2:, 1]
+    n = lab.demo.reaches.count
+    _wait(lambda: lab.demo.reaches.count >= n + 3, timeout=60, what="three rotated reaches")
+    rotated = lab.demo.reaches["error"][-2:]
     assert np.all((rotated > 15) & (rotated < 30)), rotated
-    straight = lab._reaches.view()[:before_inject, 1]  # every reach before the inject
+    straight = lab.demo.reaches["error"][:before_inject]  # every reach before the inject
     assert len(straight) > 0 and np.all(np.abs(straight) < 3), straight
     perturbed = np.median(_plot(page, lab.plots["latent_error"])[1])
     assert perturbed > calm + 1.0, (calm, perturbed)  # orders of magnitude up

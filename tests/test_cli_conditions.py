@@ -49,7 +49,7 @@ BAD = [
         "record-value",
         ["record", PM, "--controller", "rwm[lr=-1]"],
         2,
-        r"condition 'rwm\[lr=-1\]': \[controller\] lr=-1.0: accepted: a number > 0",
+        r"condition 'rwm\[lr=-1\]': \[controller\] lr=-1.0: accepted: a number in \[1e-06, 10\]",
     ),
     Case(
         "record-type",

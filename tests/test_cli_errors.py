@@ -109,7 +109,9 @@ CASES = [
     Case("lr-inf", ["record", PM, "--set", "controller.lr=inf"], 2, r"lr=inf: accepted: a finite"),
     Case("leak-inf", ["record", PM, "--set", "controller.leak=inf"], 2, r"leak=inf"),
     Case("lr-nan", ["record", PM, "--set", "controller.lr=nan"], 2, r"lr=nan"),
-    Case("lr-huge", ["record", PM, "--set", "controller.lr=1e6"], 2, r"lr=1000000.0.*<= 10"),
+    Case(
+        "lr-huge", ["record", PM, "--set", "controller.lr=1e6"], 2, r"lr=1000000.0.*\[1e-06, 10\]"
+    ),
     Case("kp-inf", ["record", PM, "--set", "agent.kp=inf"], 2, r"\[agent\] kp=inf"),
     Case("drift-inf", ["record", PM, "--set", "perturbation.drift_sigma=inf"], 2, r"drift_sigma"),
     Case(

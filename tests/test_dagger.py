@@ -115,8 +115,8 @@ def test_an_interrupt_keeps_every_label_taken(tmp_path, monkeypatch):
 
     monkeypatch.setattr(MPPIPlanner, "act", interrupted)
     run_dir = tmp_path / "run"
-    with pytest.raises(KeyboardInterrupt):
-        cli(["--dagger", "--smoke", "--out", str(run_dir)])
+    # the one error boundary says so and exits 128 + SIGINT, as the shell would
+    assert cli(["--dagger", "--smoke", "--out", str(run_dir)]) == 130
     assert _state(run_dir)["step"] == 12  # mid-episode (15 steps each), none lost
     monkeypatch.setattr(MPPIPlanner, "act", act)
     assert cli(["--dagger", "--resume", "--out", str(run_dir)]) == 0
@@ -135,9 +135,10 @@ def test_an_interrupt_keeps_every_label_taken(tmp_path, monkeypatch):
     ],
 )
 def test_bad_settings_are_refused_before_any_label(tmp_path, option, capsys):
-    with pytest.raises(SystemExit) as exc:
-        cli(["--dagger", *option, "--out", str(tmp_path / "run")])
-    assert exc.value.code == 2 and option[0][2:].replace("-", "_") in capsys.readouterr().err
+    assert cli(["--dagger", *option, "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rwm-lab: error: ") and len(err.strip().splitlines()) == 1, err
+    assert option[0][2:].replace("-", "_") in err or option[0] in err, err
     assert not (tmp_path / "run").exists()
 
 

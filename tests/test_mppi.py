@@ -11,7 +11,7 @@ from rwm_lab.config.scene import SceneError, load_scene
 from rwm_lab.envs.standing import FALL_HEAD_HEIGHT
 from rwm_lab.sim.preflight import SessionBuildError, build_session
 
-FAST = ["agent.mppi_samples=16", "agent.mppi_iterations=1", "perturbation.mode=off"]
+FAST = ["agent.mppi.samples=16", "agent.mppi.iterations=1", "perturbation.mode=off"]
 """A cheap planner for the mechanics (not enough to walk)."""
 
 
@@ -63,7 +63,7 @@ def test_policy_knots_are_the_policys_own_plan() -> None:
     obs = np.concatenate([planner.q_ref, np.zeros(planner.model.nv)])
     u = np.linspace(-0.5, 3.0, planner.model.nu)  # beyond the bound at the end
     knots = planner.policy_knots(obs, lambda o: u)
-    np.testing.assert_allclose(knots, np.tile(np.clip(u, -2.0, 2.0), (planner.cfg.mppi_knots, 1)))
+    np.testing.assert_allclose(knots, np.tile(np.clip(u, -2.0, 2.0), (planner.cfg.knots, 1)))
     assert planner.policy_knots(obs, lambda o: np.full_like(u, np.nan)) is None
     rng = planner.rng.bit_generator.state
     own = planner.act(obs)
@@ -81,12 +81,12 @@ def test_spline_interpolates_and_holds() -> None:
 
 
 def test_settings_are_validated() -> None:
-    with pytest.raises(SceneError, match="mppi_knots"):
-        load_scene("humanoid-walk-mppi", ["agent.mppi_knots=29"])  # > the horizon, 28
+    with pytest.raises(SceneError, match=r"\[agent.mppi\] knots=29"):
+        load_scene("humanoid-walk-mppi", ["agent.mppi.knots=29"])  # > the horizon, 28
     with pytest.raises(SceneError, match="kind=.mppi. needs world_model"):
         load_scene("humanoid-walk-mppi", ["agent.world_model="])
-    with pytest.raises(SessionBuildError, match="mppi_timestep"):
-        _session(["agent.mppi_timestep=0.03"])
+    with pytest.raises(SessionBuildError, match="mppi.timestep"):
+        _session(["agent.mppi.timestep=0.03"])
 
 
 @pytest.mark.slow

@@ -12,7 +12,7 @@ import pytest
 import viser
 
 from rwm_lab.config.scene import load_scene
-from rwm_lab.panel.app import LabApp, Rolling, clamp, serve
+from rwm_lab.panel.app import LabApp, serve
 from rwm_lab.panel.geometry import (
     GEOM_KINDS,
     BodyNodes,
@@ -21,6 +21,7 @@ from rwm_lab.panel.geometry import (
     geom_specs,
     mesh_arrays,
 )
+from rwm_lab.panel.page import Columns, clamp
 from rwm_lab.panel.runner import LabRunner
 from rwm_lab.panel.text import speed_from_choice
 
@@ -168,7 +169,7 @@ def session_factory():
 def _switch(lab, name: str) -> None:
     """`lab.switch_scene(name)` once no earlier switch is still finishing: the panel refuses a
     switch while one is loading ("still loading a scene"), and a test must not race it."""
-    _wait(lambda: not lab._loading.locked(), timeout=30)
+    _wait(lambda: not lab.scenes.loading.locked(), timeout=30)
     lab.switch_scene(name)
 
 
@@ -249,10 +250,14 @@ def test_the_loop_survives_a_failing_action(session_factory):
 
 
 def test_rolling_window_and_clamping():
-    r = Rolling(3, 1)
+    r = Columns(3, ("step", "reward"))
     for i in range(5):
-        r.append([i])
-    assert r.view()[:, 0].tolist() == [2, 3, 4]
+        r.append(step=i, reward=10 * i)
+    assert r["step"].tolist() == [2, 3, 4] and r["reward"].tolist() == [20, 30, 40]
+    assert r.table("reward", "step").tolist() == [[20, 2], [30, 3], [40, 4]]
+    assert len(r) == 3 and r.count == 5
+    with pytest.raises(KeyError, match="needs the columns"):
+        r.append(step=5)  # a row with a column missing would keep an old value
     assert clamp(5.0, 0.0, 1.0, "m")[0] == 1.0 and "clamped" in clamp(5.0, 0.0, 1.0, "m")[1]
     assert clamp("x", 0.0, 1.0, "m") == (0.0, "m='x' is not a number; set to 0 (accepted: [0, 1])")
     assert clamp(float("nan"), 1e-6, 1e-1, "lr")[0] == 1e-6
@@ -277,6 +282,12 @@ def lab(tmp_path_factory):
         .replace("on_steps = 10240", "on_steps = 960")
         .replace("off_steps = 5120", "off_steps = 480")
     )
+    misfit = tmp / "misfit.toml"  # loads, but its density axes are not in the observation
+    misfit.write_text(
+        good.read_text()
+        .replace('name = "pointmass-small"', 'name = "misfit"')
+        .replace("density_pair = [0, 1]", "density_pair = [0, 40]")
+    )
     bad = tmp / "broken.toml"
     bad.write_text(
         'name = "broken"\n[env]\nkind = "dmc"\n[agent]\nkind = "tdmpc2"\n'
@@ -289,7 +300,12 @@ def lab(tmp_path_factory):
         server,
         scene,
         recordings_dir=tmp / "recordings",
-        scene_sources={scene.name: scene.path, "pointmass-small": good, "broken": bad},
+        scene_sources={
+            scene.name: scene.path,
+            "pointmass-small": good,
+            "broken": bad,
+            "misfit": misfit,
+        },
     )
     app.start()
     yield app
@@ -297,45 +313,47 @@ def lab(tmp_path_factory):
 
 
 def test_panel_actions_reach_the_session(lab):
-    lab._set_controller("none")
+    lab.controller.set_controller("none")
     _wait(lambda: lab.session.controller.name == "none")
-    assert lab.rwm_cb.value is False and lab.controller_dd.value == "none"
-    lab.magnitude.value = 500.0  # out of range for a rotation: clamped, with a message
-    lab.mode_dd.value = "rotation"
-    lab._inject()
+    assert lab.controller.rwm_cb.value is False and lab.controller.controller_dd.value == "none"
+    lab.perturbation.magnitude.value = 500.0  # out of range for a rotation: clamped, with a message
+    lab.perturbation.mode_dd.value = "rotation"
+    lab.perturbation.inject()
     _wait(lambda: lab.session.perturbation.manual)
-    assert lab.magnitude.value == 180.0
+    assert lab.perturbation.magnitude.value == 180.0
     assert any("clamped to 180" in m for m in lab.runner.messages)
-    lab._submit("remove_perturbation")
+    lab.page.submit("remove_perturbation")
     _wait(lambda: not lab.session.perturbation.manual)
-    lab.lr.value = 5.0  # beyond the field's range: clamped, with a message
-    lab._set_lr()
-    assert lab.lr.value == pytest.approx(1.0)
-    assert any("clamped to 1" in m for m in lab.runner.messages)
-    lab._set_controller("rwm")
+    from rwm_lab.panel.controls import LR_RANGE  # the range `controller.lr` declares
+
+    lab.controller.lr.value = 5 * LR_RANGE[1]  # beyond the field's range: clamped, with a message
+    lab.controller.set_lr()
+    assert lab.controller.lr.value == pytest.approx(LR_RANGE[1])
+    assert any(f"clamped to {LR_RANGE[1]:g}" in m for m in lab.runner.messages)
+    lab.controller.set_controller("rwm")
     _wait(lambda: lab.session.controller.name == "rwm")
-    lab.lr.value = 1e-3
-    lab._set_lr()
+    lab.controller.lr.value = 1e-3
+    lab.controller.set_lr()
     _wait(lambda: lab.session.controller.lr == 1e-3)
 
 
 def test_gain_sliders_set_manual_gains(lab):
-    lab._gain_sliders[0].value = 1.5
-    lab._set_gains()
+    lab.perturbation.gain_sliders[0].value = 1.5
+    lab.perturbation.set_gains()
     _wait(
         lambda: (
             lab.session.perturbation.manual
             and lab.session.perturbation.state(0).gains[0] == pytest.approx(1.5)
         )
     )
-    lab._submit("remove_perturbation")
+    lab.page.submit("remove_perturbation")
     _wait(lambda: not lab.session.perturbation.manual)
 
 
 def test_drift_speed_rescales_the_drift(lab):
     base = lab.session.scene.perturbation.drift_tau_steps
-    lab.drift_speed.value = 4.0
-    lab._set_drift_speed()
+    lab.perturbation.drift_speed.value = 4.0
+    lab.perturbation.set_drift_speed()
     _wait(lambda: lab.session.perturbation.config.drift_tau_steps == pytest.approx(base / 4))
 
 
@@ -352,13 +370,13 @@ def test_status_and_plots_stream(lab):
 
 def test_trajectory_density_is_shown(lab):
     lab.runner.play()
-    _wait(lambda: "unperturbed" in lab.density_md.content, timeout=30)
-    image = lab.density_img.image
+    _wait(lambda: "unperturbed" in lab.density.md.content, timeout=30)
+    image = lab.density.img.image
     from rwm_lab.panel.density import HEIGHT_PX, WIDTH_PX
 
     assert image.shape == (HEIGHT_PX, WIDTH_PX, 3) and image.std() > 0  # not a blank tile
     # the caption names the scene's axes, not obs[0] / obs[1]
-    assert "x: x position (m), y: y position (m)" in lab.density_md.content
+    assert "x: x position (m), y: y position (m)" in lab.density.md.content
 
 
 def test_the_density_figure_has_axes_titles_and_a_colour_scale():
@@ -377,58 +395,76 @@ def test_the_density_figure_has_axes_titles_and_a_colour_scale():
 
 def test_the_theory_gauge_shows_theorem_1_live_and_goes_into_a_recording(lab):
     lab.runner.play()
-    assert lab._theory_sink is None and "off" in lab.theory_md.content
-    lab.runner.call(lambda _: lab._set_theory(True))
-    _wait(lambda: "assumption" in lab.theory_md.content)
-    assert lab.theory_cb.value is True and lab.runner.sinks[0] is lab._theory_sink
-    latest = lab._theory_sink.latest
+    assert lab.theory.sink is None and "off" in lab.theory.md.content
+    lab.runner.call(lambda _: lab.theory.set(True))
+    _wait(lambda: "assumption" in lab.theory.md.content)
+    assert lab.theory.checkbox.value is True and lab.runner.sinks[0] is lab.theory.sink
+    latest = lab.theory.sink.latest
     assert latest["alpha"] > 0 and latest["bound"] >= latest["epsilon"]
     _wait(lambda: len(lab.theory_plot.data[0]) > 5)
     step, err, bound = lab.theory_plot.data
     assert np.all(np.diff(step) > 0) and np.isfinite(err).all() and np.isfinite(bound).all()
-    lab.runner.call(lambda _: lab._start_recording())  # the recorder after the gauge: theory/*
+    lab.runner.call(lambda _: lab.recorder.start())  # the recorder after the gauge: theory/*
     _wait(lambda: lab.recording is not None)
     path = lab.recording.path
     n = lab.session.step_count
     _wait(lambda: lab.session.step_count > n + 30)
-    lab.runner.call(lambda _: lab._stop_recording("stopped"))
+    lab.runner.call(lambda _: lab.recorder.stop("stopped"))
     _wait(lambda: lab.recording is None)
     from rerun.chunk import RrdReader
 
     chunks = RrdReader(str(path)).stream().filter(content="/theory/bound").to_chunks()
     assert sum(c.to_record_batch().num_rows for c in chunks if not c.is_static) > 0
-    lab.runner.call(lambda _: lab._set_theory(False))
+    lab.runner.call(lambda _: lab.theory.set(False))
     # the command ends by showing "off": wait for that (the sink is dropped a moment before)
-    _wait(lambda: lab._theory_sink is None and "off" in lab.theory_md.content)
-    assert lab.theory_cb.value is False
+    _wait(lambda: lab.theory.sink is None and "off" in lab.theory.md.content)
+    assert lab.theory.checkbox.value is False
 
 
 def test_recording_writes_a_file(lab):
-    lab.runner.call(lambda _: lab._start_recording())
+    lab.runner.call(lambda _: lab.recorder.start())
     _wait(lambda: lab.recording is not None)
     path = lab.recording.path
-    assert path.parent == lab.recordings_dir and path.name.startswith("pointmass-aftereffect-")
+    assert path.parent == lab.recorder.recordings_dir and path.name.startswith(
+        "pointmass-aftereffect-"
+    )
     n = lab.session.step_count
     _wait(lambda: lab.session.step_count > n + 30)
-    lab.runner.call(lambda _: lab._stop_recording("stopped"))
+    lab.runner.call(lambda _: lab.recorder.stop("stopped"))
     _wait(lambda: lab.recording is None)
-    assert path.stat().st_size > 0 and path.name in lab._recording_text()
+    assert path.stat().st_size > 0 and path.name in lab.recorder.text()
 
 
 def test_a_scene_that_fails_keeps_the_old_one_running(lab):
     old = lab.session
     _switch(lab, "broken")
     _wait(lambda: any("'broken' failed to load" in m for m in lab.runner.messages))
-    assert lab.session is old and lab.scene_dd.value == old.scene.name
+    assert lab.session is old and lab.simulation.scene_dd.value == old.scene.name
+    n = old.step_count
+    _wait(lambda: old.step_count > n + 5)
+
+
+def test_a_switch_goes_through_the_preflight_of_record(lab):
+    """A scene that loads but does not fit its environment is refused with the preflight's
+    message (what `rwm-lab record` says), and the old scene goes on."""
+    old = lab.session
+    _switch(lab, "misfit")
+    _wait(lambda: any("'misfit' failed to load" in m for m in lab.runner.messages), timeout=30)
+    (said,) = [m for m in lab.runner.messages if "'misfit' failed to load" in m]
+    assert "SceneError" in said and "[run] density_pair=[0, 40]" in said, said
+    assert "accepted: indices in [0, 5]" in said
+    assert lab.session is old and lab.simulation.scene_dd.value == old.scene.name
     n = old.step_count
     _wait(lambda: old.step_count > n + 5)
 
 
 def test_switching_scene_rebuilds_the_loop_and_the_3d_scene(lab):
-    old_session, old_root = lab.session, lab.nodes.root_name
+    old_session, old_root = lab.session, lab.view.nodes.root_name
     _switch(lab, "pointmass-small")
     _wait(lambda: lab.session is not old_session, timeout=30)
-    assert lab.nodes.root_name != old_root and lab.scene_dd.value == "pointmass-small"
+    assert (
+        lab.view.nodes.root_name != old_root and lab.simulation.scene_dd.value == "pointmass-small"
+    )
     np.testing.assert_allclose(np.linalg.norm(lab.session.env.targets, axis=1), 0.08)
     n = lab.session.step_count
     _wait(lambda: lab.session.step_count > n + 5)
@@ -440,21 +476,23 @@ def test_aftereffect_demo_runs_the_schedule_and_shows_reach_errors(lab):
         _switch(lab, "pointmass-small")
         _wait(lambda: lab.session is not before, timeout=30)
     old = lab.session
-    _wait(lambda: not lab._loading.locked(), timeout=30)  # a switch still finishing refuses it
+    _wait(
+        lambda: not lab.scenes.loading.locked(), timeout=30
+    )  # a switch still finishing refuses it
     lab.run_aftereffect_demo()
     _wait(lambda: lab.session is not old, timeout=30)
     assert lab.session.controller.name == "rwm" and math.isinf(lab.runner.speed)
-    assert lab.speed.value == "max"  # the box says what it means
-    _wait(lambda: lab.demo_md.content.startswith("demo done"), timeout=60)
+    assert lab.simulation.speed.value == "max"  # the box says what it means
+    _wait(lambda: lab.demo.md.content.startswith("demo done"), timeout=60)
     _, angle, errors = lab.reach_plot.data  # the rotation behind, the errors drawn last
     assert len(errors) == 1920 // 160 and set(angle) == {0.0, 45.0}
-    assert "first washout reach" in lab.demo_md.content and lab.runner.speed == 1.0
+    assert "first washout reach" in lab.demo.md.content and lab.runner.speed == 1.0
     _wait(lambda: "Demo result" in lab.result_md.content)  # written just after "demo done"
-    assert lab.speed.value == "1x"
-    n = len(lab._reaches.view())  # after the demo its curve stays as it ended
+    assert lab.simulation.speed.value == "1x"
+    n = len(lab.demo.reaches)  # after the demo its curve stays as it ended
     k = lab.session.step_count
     _wait(lambda: lab.session.step_count > k + 400, timeout=30)
-    assert len(lab._reaches.view()) == n == len(lab.reach_plot.data[0])
+    assert len(lab.demo.reaches) == n == len(lab.reach_plot.data[0])
     _switch(lab, "pointmass-aftereffect")
     _wait(lambda: lab.session.scene.name == "pointmass-aftereffect", timeout=30)
     assert lab.result_md.content == ""  # no result from another run
@@ -465,33 +503,33 @@ def test_the_twin_runs_in_lockstep_on_the_same_plots_and_can_be_dropped(lab):
         before = lab.session
         _switch(lab, "pointmass-small")
         _wait(lambda: lab.session is not before, timeout=30)
-    _wait(lambda: not lab._loading.locked(), timeout=30)  # the switch has finished
+    _wait(lambda: not lab.scenes.loading.locked(), timeout=30)  # the switch has finished
     old = lab.session
-    lab.twin_cb.value = True
+    lab.controller.twin_cb.value = True
     lab._set_twin(True)
     _wait(lambda: lab.session is not old and lab.runner.twin is not None, timeout=30)
     twin = lab.runner.twin
     assert twin.controller.name == "none" and twin.seed == lab.session.seed
     assert lab.runner.sim_speed >= 0.0  # never a speed measured across the swap
-    _wait(lambda: lab._twin_shown and len(lab.plots["reward"].data) == 3, timeout=20)
+    _wait(lambda: lab.twin_shown and len(lab.plots["reward"].data) == 3, timeout=20)
     labels = [x["label"] for x in lab.reach_plot.series]
     assert labels[-2:] == ["No-Adaptation twin", "error"]  # RWM's points drawn on top
-    assert lab._ghost is not None and lab._ghost_trail is not None
-    lab.mode_dd.value = "rotation"
-    lab._inject()  # a manual perturbation meets the twin too
+    assert lab.view.ghost is not None and lab.view.ghost_trail is not None
+    lab.perturbation.mode_dd.value = "rotation"
+    lab.perturbation.inject()  # a manual perturbation meets the twin too
     _wait(lambda: twin.perturbation.manual and lab.session.perturbation.manual)
     assert twin.perturbation.state(0).angle_deg == lab.session.perturbation.state(0).angle_deg
-    lab._set_controller("jacobian")  # controller changes stay on the adapted body
+    lab.controller.set_controller("jacobian")  # controller changes stay on the adapted body
     _wait(lambda: lab.session.controller.name == "jacobian")
     assert twin.controller.name == "none"
     assert abs(lab.session.step_count - twin.step_count) <= 1
-    lab._submit("remove_perturbation")
+    lab.page.submit("remove_perturbation")
     _wait(lambda: not twin.perturbation.manual)
-    lab.twin_cb.value = False
+    lab.controller.twin_cb.value = False
     lab._set_twin(False)
-    _wait(lambda: lab.runner.twin is None and lab._ghost is None)
-    _wait(lambda: not lab._twin_shown and len(lab.plots["reward"].data) == 2, timeout=20)
-    lab._set_controller("rwm")
+    _wait(lambda: lab.runner.twin is None and lab.view.ghost is None)
+    _wait(lambda: not lab.twin_shown and len(lab.plots["reward"].data) == 2, timeout=20)
+    lab.controller.set_controller("rwm")
 
 
 def test_sim_speed_restarts_on_a_swap(session_factory):
@@ -591,10 +629,10 @@ def test_serve_warns_when_not_bound_to_localhost(capsys):
 
 
 def test_a_scene_that_cannot_be_drawn_leaves_the_old_one(lab, monkeypatch):
-    import rwm_lab.panel.app as app_module
+    import rwm_lab.panel.view as view_module
 
     old = lab.session
-    real = app_module.BodyNodes
+    real = view_module.BodyNodes
     calls = []
 
     def failing_once(*args, **kwargs):
@@ -603,12 +641,12 @@ def test_a_scene_that_cannot_be_drawn_leaves_the_old_one(lab, monkeypatch):
             raise RuntimeError("no GPU for you")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(app_module, "BodyNodes", failing_once)
+    monkeypatch.setattr(view_module, "BodyNodes", failing_once)
     _switch(
         lab, "pointmass-small" if old.scene.name != "pointmass-small" else "pointmass-aftereffect"
     )
     _wait(lambda: any("could not be drawn" in m for m in lab.runner.messages), timeout=30)
-    assert lab.session is old and lab.scene_dd.value == old.scene.name
+    assert lab.session is old and lab.simulation.scene_dd.value == old.scene.name
     n = old.step_count
     _wait(lambda: old.step_count > n + 5)
 
@@ -718,47 +756,51 @@ def test_twin_tick_keeps_the_controller_and_a_stopped_schedule(lab):
         before = lab.session
         _switch(lab, "pointmass-small")
         _wait(lambda: lab.session is not before, timeout=30)
-    _wait(lambda: not lab._loading.locked(), timeout=30)
-    lab._set_controller("none")
+    _wait(lambda: not lab.scenes.loading.locked(), timeout=30)
+    lab.controller.set_controller("none")
     _wait(lambda: lab.session.controller.name == "none")
-    lab._remove_perturbation()
+    lab.perturbation.remove()
     _wait(lambda: lab.session.scene.perturbation.mode == "off")
     old = lab.session
-    lab.twin_cb.value = True
+    lab.controller.twin_cb.value = True
     lab._set_twin(True)
     _wait(lambda: lab.session is not old and lab.runner.twin is not None, timeout=30)
     # the new session is in place before the swap has finished with the widgets: wait for it
     _wait(lambda: any("kept: the none controller" in t for t, _ in lab.runner.current_messages()))
-    _wait(lambda: lab.resume_btn.visible)
-    assert lab.session.controller.name == "none" and not lab.rwm_cb.value
+    _wait(lambda: lab.perturbation.resume_btn.visible)
+    assert lab.session.controller.name == "none" and not lab.controller.rwm_cb.value
     assert lab.session.scene.perturbation.mode == "off"
-    lab.twin_cb.value = False
+    lab.controller.twin_cb.value = False
     lab._set_twin(False)
     _wait(lambda: lab.runner.twin is None)
-    lab._resume_schedule()
-    lab._set_controller("rwm")
+    lab.perturbation.resume()
+    lab.controller.set_controller("rwm")
 
 
 def test_conditions_of_the_registry_are_accepted_and_bad_ones_refused(lab):
     from rwm_lab.sim.conditions import CONDITIONS
 
-    assert set(lab.controller_dd.options) == set(CONDITIONS) - {"online"}  # no TD-MPC2 agent
-    _wait(lambda: not lab._loading.locked(), timeout=30)
+    assert set(lab.controller.controller_dd.options) == set(CONDITIONS) - {
+        "online"
+    }  # no TD-MPC2 agent
+    _wait(lambda: not lab.scenes.loading.locked(), timeout=30)
     lab.set_condition("identify")
     _wait(lambda: lab.session.controller.name == "identify")
-    assert not lab.lr.visible and lab.reset_ctrl_btn.visible
+    assert not lab.controller.lr.visible and lab.controller.reset_ctrl_btn.visible
     lab.set_condition("oracle")
     _wait(lambda: lab.session.controller.name == "oracle")
-    assert not lab.reset_ctrl_btn.visible
+    assert not lab.controller.reset_ctrl_btn.visible
     old = lab.session
     lab.set_condition("rwm[lr=0.002;leak=0.1]")  # its own settings: the scene restarts
     _wait(lambda: lab.session is not old, timeout=30)
     assert lab.session.controller.name == "rwm" and lab.session.scene.controller.lr == 0.002
-    assert lab.lr.visible and lab.condition_txt.value == "rwm[lr=0.002;leak=0.1]"
+    assert (
+        lab.controller.lr.visible and lab.controller.condition_txt.value == "rwm[lr=0.002;leak=0.1]"
+    )
     lab.set_condition("rwm[lr=abc]")
     lab.set_condition("online")
     _wait(lambda: sum("refused" in t for t, _ in lab.runner.current_messages()) >= 2)
-    assert lab.condition_txt.value == "rwm[lr=0.002;leak=0.1]"  # the one in force
+    assert lab.controller.condition_txt.value == "rwm[lr=0.002;leak=0.1]"  # the one in force
 
 
 def test_a_scene_whose_schedule_is_stopped_at_start_opens_with_no_perturbation(lab):
@@ -767,20 +809,21 @@ def test_a_scene_whose_schedule_is_stopped_at_start_opens_with_no_perturbation(l
     before = lab.session
     _switch(lab, "pointmass-small")  # a fresh run of a scene whose schedule is stopped at start
     _wait(lambda: lab.session is not before, timeout=30)
-    _wait(lambda: not lab._loading.locked(), timeout=30)
+    _wait(lambda: not lab.scenes.loading.locked(), timeout=30)
     assert lab.session.scene.run.serve_schedule == "stopped"
     lab.runner.set_speed_now(math.inf)
     lab.runner.set_playing_now(True)
     onset = lab.session.scene.perturbation.offset_steps
     _wait(lambda: lab.session.step_count > onset + 200, timeout=60)
-    assert lab.session.scene.perturbation.mode == "off" and lab.mode_dd.value == "off"
-    assert lab.resume_btn.visible
-    reaches = lab._reaches.view()  # (index, error deg, rotation deg) of the reaches so far
-    assert len(reaches) >= 3 and np.all(reaches[:, 2] == 0) and np.all(np.abs(reaches[:, 1]) < 3)
+    assert lab.session.scene.perturbation.mode == "off" and lab.perturbation.mode_dd.value == "off"
+    assert lab.perturbation.resume_btn.visible
+    reaches = lab.demo.reaches  # the reaches so far
+    assert len(reaches) >= 3 and np.all(reaches["rotation"] == 0)
+    assert np.all(np.abs(reaches["error"]) < 3)
     assert any("stopped at start" in t for t, _ in lab.runner.current_messages())
-    lab._resume_schedule()
+    lab.perturbation.resume()
     _wait(lambda: lab.session.scene.perturbation.mode == "rotation")
-    assert not lab.resume_btn.visible
+    assert not lab.perturbation.resume_btn.visible
 
 
 def test_serve_with_a_named_condition_shows_its_name(tmp_path):
@@ -802,3 +845,66 @@ def test_serve_with_a_named_condition_shows_its_name(tmp_path):
         assert "controller rwm-paper |" in app._status_text(app.runner)
     finally:
         app.stop()
+
+
+# ---- who may reach the panel ----------------------------------------------------------------------
+def _upgrade_status(port: int, origin: str | None) -> int:
+    """The HTTP status a WebSocket upgrade request from page `origin` gets (101: accepted)."""
+    import http.client
+
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=20)
+    headers = {
+        "Upgrade": "websocket",
+        "Connection": "Upgrade",
+        "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ==",
+        "Sec-WebSocket-Version": "13",
+        "Sec-WebSocket-Protocol": f"viser-v{viser.__version__}",
+    }
+    if origin is not None:
+        headers["Origin"] = origin
+    try:
+        conn.request("GET", "/", headers=headers)
+        return conn.getresponse().status
+    finally:
+        conn.close()
+
+
+def test_the_origin_guard_sits_on_visers_own_websockets_server():
+    """`security.viser_websockets_server` is the one place that relies on how viser serves (a
+    websockets asyncio server on viser's event loop, no public handle to it): if a viser
+    release serves another way, this fails instead of the guard silently going missing."""
+    import urllib.request
+
+    from websockets.asyncio.server import Server
+
+    from rwm_lab.panel.security import start_server, viser_websockets_server
+
+    server = start_server("127.0.0.1", 0)
+    try:
+        port = server.get_port()
+        ws = viser_websockets_server(server)
+        assert type(ws) is Server and ws.loop is server.get_event_loop()
+        assert ws.process_request.__qualname__ == "guard_origin.<locals>.check"
+        page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=20).read()
+        assert b"<html" in page.lower()  # viser's own handler still serves the page
+        assert _upgrade_status(port, "http://evil.example") == 403
+        assert _upgrade_status(port, f"http://127.0.0.1:{port}") == 101
+    finally:
+        server.stop()
+    with pytest.raises(RuntimeError, match="found 0 websockets servers"):
+        viser_websockets_server(server)  # stopped: nothing to guard
+
+
+def test_the_demo_runs_the_scene_files_own_schedule():
+    """The demo's schedule is the scene file's [perturbation] (all its cycles), and a scene
+    with none to run is refused with what is accepted."""
+    from rwm_lab.panel.demo import demo_schedule, demo_steps, idle_text
+
+    curl = load_scene("pointmass-curl")
+    assert demo_schedule(curl) is curl.perturbation
+    assert idle_text(curl) == "baseline -> curl field -> washout, RWM on"
+    p = load_scene("pointmass-savings").perturbation  # two exposures, each with its washout
+    assert p.cycles == 2
+    assert demo_steps(p) == p.offset_steps + 2 * (p.on_steps + p.off_steps)
+    with pytest.raises(ValueError, match="runs the scene's own schedule.*mode 'off'"):
+        demo_schedule(curl.replace("perturbation", mode="off"))

@@ -1,6 +1,7 @@
 """The dm_control step protocol: per-cycle normalised table, and the reuse of saved traces."""
 
 import json
+from unittest import mock
 
 from rwm_lab.config.scene import load_scene
 from rwm_lab.studies.protocol import run_step_protocol
@@ -32,21 +33,27 @@ def test_protocol_table_and_trace_reuse(tmp_path, capsys):
     other = load_scene("walker-step", [*SHORT, "controller.lr=0.1"])
     assert run_step_protocol(other, ["rwm"], [0], 300, tmp_path, reuse="yes") == 0
     out = capsys.readouterr().out
-    assert "walker-step-seed0-rwm.npz was made with other scene settings" in out
+    assert "walker-step-seed0-rwm.npz was made with other settings" in out
     now = {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.npz")}
     assert now["walker-step-seed0-none.npz"] == saved["walker-step-seed0-none.npz"]  # still valid
     assert now["walker-step-seed0-rwm.npz"] != saved["walker-step-seed0-rwm.npz"]  # rerun
+    interval = json.loads((tmp_path / "walker-step-protocol.json").read_text())["interval"]
+    assert interval.startswith("seed bootstrap, two stages")  # what the medians' CIs are
 
 
-def test_seed_bootstrap_resamples_seeds():
-    """One seed of three disagrees: cycles treated as independent hide it, the seed-level
-    interval (seeds resampled, then cycles) does not."""
-    import numpy as np
+def test_one_fingerprint_for_sweep_and_protocol_traces():
+    """The fingerprint covers the checkpoint files and the code (the protocol's once did not);
+    No Adaptation's ignores the controller settings, every other condition's does not."""
+    from rwm_lab.studies import sweep, traces
 
-    from rwm_lab.core.metrics import median_ci, seed_bootstrap_ci
-
-    rng = np.random.default_rng(0)
-    groups = [c + 0.02 * rng.normal(size=10) for c in (0.5, 0.9, 0.9)]
-    point, lo, hi = seed_bootstrap_ci(groups, n_resamples=2000)
-    _, clo, _ = median_ci(np.concatenate(groups), n_resamples=2000)
-    assert lo < 0.55 and clo > lo + 0.1 and lo <= point <= hi
+    assert sweep.fingerprint is traces.fingerprint
+    scene = load_scene("walker-step", SHORT)
+    other = load_scene("walker-step", [*SHORT, "controller.lr=0.1"])
+    assert traces.fingerprint(scene, "none", 0, 300) == traces.fingerprint(other, "none", 0, 300)
+    assert traces.fingerprint(scene, "rwm", 0, 300) != traces.fingerprint(other, "rwm", 0, 300)
+    assert traces.fingerprint(scene, "rwm", 0, 300) != traces.fingerprint(scene, "rwm", 1, 300)
+    before = traces.fingerprint(scene, "rwm", 0, 300)
+    with mock.patch.object(traces, "code_hash", lambda: "other code"):
+        assert traces.fingerprint(scene, "rwm", 0, 300) != before
+    with mock.patch.object(traces, "_file_hash", lambda path: "other checkpoint"):
+        assert traces.fingerprint(scene, "rwm", 0, 300) != before

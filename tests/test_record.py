@@ -85,9 +85,15 @@ def test_ctrl_c_closes_the_file_cleanly(tmp_path):
         stderr=subprocess.PIPE,
         text=True,
     )
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not (out.exists() and out.stat().st_size > 50_000):
-        time.sleep(0.1)
+    def steps_on_disk() -> int:  # the file's static part (models, blueprint) comes first
+        try:
+            return rows(out, "/metrics/latent_error") if out.exists() else 0
+        except RuntimeError:  # a chunk half written: not yet
+            return 0
+
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline and steps_on_disk() == 0:
+        time.sleep(0.5)
     assert out.exists(), "the recording never started"
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=30)

@@ -112,7 +112,7 @@ def pm_alone(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def pm_theory(tmp_path_factory):
-    from rwm_lab.sinks.theory import TheorySink
+    from rwm_lab.sinks.theorem1_gauge import TheorySink
 
     scene = load_scene("pointmass-aftereffect", [*PM, "run.theory=true"])
     main = Session(scene, seed=0)
@@ -227,6 +227,10 @@ def test_density_views_one_log_tensor_each_with_named_axes_and_none_empty(pm, pm
         counts = np.expm1(np.asarray(t["buffer"], np.float64)).reshape(t["shape"])
         np.testing.assert_allclose(counts, np.round(counts), atol=1e-3)  # log(1 + counts)
         assert counts.max() > 1 and counts[:m].sum() == counts[:, :m].sum() == 0
+    # the axes' note names them as the tensors do (the scene's run.density_labels, not obs[i])
+    (text,) = temporal_column(path, "/density/axes", "TextDocument:text")[-1:]
+    text = text[0] if isinstance(text, list) else text
+    assert text.startswith(f"x: {xl}, {x0:.3g} to {x1:.3g}; y: {yl}, "), text
     alone = {v["contents"][0] for v in read_views(pm_alone).values() if v["kind"] == "Tensor"}
     assert alone == {"/density/unperturbed", "/density/perturbed-rwm"}  # no empty tab
 

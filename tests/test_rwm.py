@@ -4,7 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from rwm_lab.core.controllers import JacobianController, RWMController, Transition, gauss_newton
+from rwm_lab.core.controllers import (
+    JacobianController,
+    RWMConfig,
+    RWMController,
+    Transition,
+    gauss_newton,
+)
 
 
 def linear_plant(seed: int = 0, weak: float | None = None):
@@ -60,9 +66,8 @@ def start_end(errors: np.ndarray, n: int = 100) -> tuple[float, float]:
 def make_rwm(horizon=1, optimizer="sgd", lr=0.3, hidden=(64, 64), weak=None, **kw):
     A, B, _ = linear_plant(weak=weak)
     F = lambda z, a: z @ A.T + a @ B.T
-    return RWMController(
-        4, 2, F, hidden=hidden, lr=lr, optimizer=optimizer, horizon=horizon, seed=0, **kw
-    )
+    cfg = RWMConfig(4, 2, hidden=hidden, lr=lr, optimizer=optimizer, horizon=horizon, **kw)
+    return RWMController(cfg, F)
 
 
 def test_rwm_drives_latent_error_down_on_weakened_plant():
@@ -137,7 +142,7 @@ def test_hand_written_backward_matches_autograd():
     ac = c.act(z)
     torch.testing.assert_close(ac, c.net(z).detach())  # the NumPy forward is the net's
     _, acts = c._last
-    c._manual_grads(acts, v.numpy())
+    c.fast_mlp.grads(acts, v.numpy())
     manual = [p.grad.clone() for p in c.net.parameters()]
     c.net.zero_grad(set_to_none=True)
     c.net(z).backward(v)
@@ -148,9 +153,9 @@ def test_sgd_fast_path_equals_the_optimiser_step():
     fast, slow = make_rwm(hidden=(16, 16)), make_rwm(hidden=(16, 16))
     z, v = torch.randn(4), torch.randn(2)
     fast.act(z)
-    fast._manual_grads(fast._last[1], v.numpy(), sgd_lr=0.1)
+    fast.fast_mlp.sgd_step(fast._last[1], v.numpy(), 0.1)
     slow.act(z)
-    slow._manual_grads(slow._last[1], v.numpy())
+    slow.fast_mlp.grads(slow._last[1], v.numpy())
     with torch.no_grad():
         for p in slow.net.parameters():
             p -= 0.1 * p.grad
@@ -158,6 +163,40 @@ def test_sgd_fast_path_equals_the_optimiser_step():
         torch.allclose(a, b, atol=1e-6)
         for a, b in zip(fast.net.parameters(), slow.net.parameters())
     )
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"optimizer": "adam", "lr": 3e-4, "hidden": (512, 512)},  # the paper's setting
+        {"optimizer": "sgd", "lr": 0.3, "leak": 0.01},
+        {"optimizer": "adam", "lr": 1e-3, "max_step": 0.5},
+    ],
+    ids=["adam-2x512", "sgd-leak", "adam-trust-region"],
+)
+def test_the_fast_path_equals_the_autograd_reference(kw):
+    """The same 300 updates (the same latents and gradients, from the linear plant) through the
+    NumPy forward/backward and the direct fused-Adam call (fast) and through net(z), backward
+    and optimizer.step() (the reference): the same a_c and the same weights, to float32
+    rounding."""
+    fast, ref = make_rwm(**kw), make_rwm(fast=False, **kw)
+    assert fast.fast_mlp is not None and ref.fast_mlp is None
+    A, B, K = linear_plant()
+    z = torch.tensor([1.0, 0.0, 0.0, 0.0])
+    for _ in range(300):  # the reference's trajectory, the gradient g = dL/da0 through F
+        a0 = K @ z
+        ac_fast, ac_ref = fast.act(z), ref.act(z)
+        torch.testing.assert_close(ac_fast, ac_ref, rtol=1e-4, atol=1e-6)
+        z_next = A @ z + B @ (0.5 * (a0 + ac_ref))
+        e = z_next - (A @ z + B @ a0)
+        grad = -2.0 * (B.T @ e)
+        for c in (fast, ref):
+            c.update(Transition(z, a0, z_next, grad, B, e, False))
+        z = z_next
+    for a, b in zip(fast.net.parameters(), ref.net.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    moved = [not torch.equal(a, b) for a, b in zip(fast.net.parameters(), fast._initial.values())]
+    assert all(moved)
 
 
 def test_finite_difference_jacobian_matches_autograd():

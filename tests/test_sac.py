@@ -10,16 +10,15 @@ import torch
 
 from rwm_lab.agents.lqr import compute_standing_lqr
 from rwm_lab.agents.sac import (
-    SAC,
     Actor,
     HumanoidWalkAgent,
     ResidualLQR,
     ResidualLQREnv,
     SACConfig,
-    TwinQ,
 )
 from rwm_lab.envs.dmc import DMCEnv
 from rwm_lab.training.humanoid_walk import Replay, action_cost, cli
+from rwm_lab.training.sac import SAC, TwinQ
 
 
 @pytest.fixture(autouse=True)

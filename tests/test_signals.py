@@ -248,7 +248,7 @@ def test_cross_origin_handshake_is_refused(panel):
 
 
 def test_port_in_use_is_an_error_not_another_port(panel):
-    from rwm_lab.panel.app import check_bind
+    from rwm_lab.panel.security import check_bind
 
     port = panel.server.get_port()
     with pytest.raises(OSError, match=f"port {port} on 127.0.0.1 is in use"):

@@ -5,7 +5,8 @@ import json
 import numpy as np
 
 from rwm_lab.studies import strength
-from rwm_lab.studies.sweep import aggregate, as_trace, grid_points, parse_grid, save_result
+from rwm_lab.studies.sweep import aggregate, grid_points, parse_grid
+from rwm_lab.studies.traces import as_trace, save_trace
 
 
 def _trace(on_reward: float, off_reward: float, cycles: int = 2, n: int = 100) -> dict:
@@ -38,7 +39,7 @@ def test_the_curve_reads_the_on_reward_and_the_normalised_numbers(tmp_path):
             for seed in (0, 1):
                 key = f"p{i}-{cond}-{seed}"
                 result = _trace(on_reward + 0.01 * seed, 2.0)
-                save_result(tmp_path / f"{key}.npz", result, {"seed": seed})
+                save_trace(tmp_path / f"{key}.npz", result, key, {"seed": seed})
                 by_cond.setdefault(cond, {})[seed] = result
                 traces[cond][str(seed)] = key
         table = json.loads(json.dumps(aggregate(scene, by_cond), default=float))

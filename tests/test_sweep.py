@@ -23,8 +23,10 @@ import pytest
 
 from rwm_lab.cli import main
 from rwm_lab.config.scene import load_scene
+from rwm_lab.core.metrics import BOOTSTRAP_STAGES, seed_bootstrap
 from rwm_lab.studies import sweep
 from rwm_lab.studies.aftereffect import run_aftereffect, summarise
+from rwm_lab.studies.sweep_tables import pointmass_table
 
 SCENE = "pointmass-aftereffect"
 SETS = [
@@ -72,7 +74,7 @@ def swept(tmp_path_factory):
 
 def test_parse_seeds_and_grid():
     assert sweep.parse_seeds("0-3,7, 2") == [0, 1, 2, 3, 7]
-    with pytest.raises(ValueError, match="not a seed"):
+    with pytest.raises(ValueError, match="low <= high"):  # the one seed-list rule
         sweep.parse_seeds("3-1")
     axes = sweep.parse_grid(["controller.hidden=[64,64],[32]", "controller.lr=1e-3,3e-4"])
     assert axes == [("controller.hidden", ["[64,64]", "[32]"]), ("controller.lr", ["1e-3", "3e-4"])]
@@ -98,10 +100,26 @@ def test_parse_seeds_and_grid():
 
 def test_seed_bootstrap_resamples_seeds_not_values():
     groups = [np.array([0.0, 0.0]), np.array([1.0, 1.0, 1.0, 1.0])]
-    est, lo, hi = sweep.seed_bootstrap(groups, np.mean, n_resamples=2000)
+    est, lo, hi = seed_bootstrap(groups, np.mean, stages=1, n_resamples=2000)
     assert est == pytest.approx(4 / 6)
     assert lo == 0.0 and hi == 1.0  # a resample is all one seed or a mix of whole seeds
-    assert sweep.seed_bootstrap([np.array([2.0])], np.mean) == (2.0, 2.0, 2.0)
+    assert seed_bootstrap([np.array([2.0])], np.mean, stages=1) == (2.0, 2.0, 2.0)
+    # two stages also resample within a seed: an all-ones seed still gives 1, but a mixed
+    # seed's values spread the interval beyond what whole seeds give
+    mixed = [np.array([0.0, 1.0]), np.array([0.0, 1.0])]
+    assert seed_bootstrap(mixed, np.mean, stages=1) == (0.5, 0.5, 0.5)
+    _, lo2, hi2 = seed_bootstrap(mixed, np.mean, stages=2, n_resamples=2000)
+    assert lo2 < 0.5 < hi2
+    with pytest.raises(ValueError, match="stages=3: accepted: 1 or 2"):
+        seed_bootstrap(mixed, stages=3)
+
+
+def test_the_summary_says_which_interval_it_gives(swept):
+    out, _, _ = swept
+    summary = _summary(out)
+    assert summary["interval"] == BOOTSTRAP_STAGES[1]
+    assert summary["interval"].startswith("seed bootstrap, one stage")
+    assert summary["family"] == "reaching"
 
 
 def test_table_is_bitwise_the_runs_without_ray(swept):
@@ -117,7 +135,7 @@ def test_table_is_bitwise_the_runs_without_ray(swept):
         for s, ser in by_seed.items():
             assert table[c]["per_seed"][str(s)] == summarise(ser)  # exact floats
     # the aggregated table, made from the runs without Ray, is the same to the bit
-    local = sweep.pointmass_table(
+    local = pointmass_table(
         {
             c: {s: {"reach_errors": x.errors, "reach_phases": x.phases} for s, x in d.items()}
             for c, d in series.items()
@@ -217,3 +235,23 @@ def test_sweep_on_an_existing_cluster_with_address(tmp_path, ray_tmp):
         except subprocess.TimeoutExpired:
             os.killpg(head.pid, signal.SIGKILL)
             head.wait(10)
+
+
+def test_ray_local_only_reaches_rays_private_switch(monkeypatch):
+    """`ray_local_only` sets Ray's private `ENABLE_RAY_CLUSTER`, which Ray reads when it picks
+    the node's address: a Ray that renames the constant or stops reading it at call time fails
+    here (the local sweep would then listen beyond 127.0.0.1)."""
+    from ray._common.network_utils import is_localhost
+    from ray._private import ray_constants, services
+
+    from rwm_lab.studies.ray_pool import LOOPBACK_ENV, ray_local_only
+
+    assert hasattr(ray_constants, "ENABLE_RAY_CLUSTER")  # before: setting it would create it
+    monkeypatch.setattr(ray_constants, "ENABLE_RAY_CLUSTER", True)
+    monkeypatch.setattr(
+        os, "environ", {k: v for k, v in os.environ.items() if k not in LOOPBACK_ENV}
+    )
+    ray_local_only()
+    assert ray_constants.ENABLE_RAY_CLUSTER is False
+    assert all(os.environ[k] == v for k, v in LOOPBACK_ENV.items())
+    assert is_localhost(services.get_node_ip_address())

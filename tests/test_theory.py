@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from rwm_lab.core.theory import TheoryGauge
+from rwm_lab.core.theorem1 import TheoryGauge
 
 
 def test_constants_of_a_known_jacobian_and_the_bound():

@@ -77,7 +77,7 @@ def test_the_old_option_names_stay(trainer) -> None:
     options = _options(trainer.parser())
     assert set(OLD_OPTIONS[trainer].split()) <= set(options)
     if trainer is not fit_world_model:
-        assert options["--export-which"].choices == ["best", "latest"]
+        assert tuple(options["--export-which"].choices) == ("best", "latest")
         assert options["--dtype"].choices == ("fp32", "bf16")
     if trainer is walker:
         assert options["--act"].choices == ("silu", "mish")

@@ -10,6 +10,8 @@ have defaults in `FrozenAgent`: a NumPy mirror of F, a constant action Jacobian 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -63,6 +65,19 @@ class FrozenAgent:
 
     def observe(self, obs, action, reward, next_obs, done) -> None:
         pass
+
+
+@dataclass(frozen=True)
+class BasePolicy:
+    """The base policy pi0 alone, on NumPy states: what a world model's data is collected with
+    (`agents.registry.build_agent(scene, env, world_model=False)`)."""
+
+    act: Callable[[np.ndarray], np.ndarray]
+    """One observation -> the base action (the same as the agent's `base_action`)."""
+    reset: Callable[[], None] | None = None
+    """Starts the policy afresh between episodes (the planner's plan), or None."""
+    manifest: dict = field(default_factory=dict)
+    """What a world model's manifest records about the policy (nothing for the LQR stand)."""
 
 
 def mirror(model: nn.Module) -> FastDynamics | None:

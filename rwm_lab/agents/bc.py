@@ -11,11 +11,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import torch
 from safetensors.torch import save_file
 from torch import nn
 
-from rwm_lab.agents.base import FrozenAgent, freeze
+from rwm_lab.agents.base import BasePolicy, FrozenAgent, freeze
 from rwm_lab.agents.checkpoint import CheckpointError, load_checked_path, read_safetensors
 from rwm_lab.agents.lqr import LQRAgent, lqr_world_model_agent
 
@@ -118,3 +119,14 @@ def load_bc_agent(scene, env) -> BCAgent:
         )
     wm = lqr_world_model_agent(scene, env, scene.world_model_path(), "world_model")
     return BCAgent(policy, wm)
+
+
+def bc_base_policy(path, checkpoint: str) -> BasePolicy:
+    """The distilled policy at `path` alone, on NumPy states (`build_agent(world_model=False)`)."""
+    bc = BCPolicy.load(path)
+
+    @torch.no_grad()
+    def distilled(obs: np.ndarray) -> np.ndarray:
+        return bc(torch.from_numpy(obs).float()).numpy().astype(np.float64)
+
+    return BasePolicy(distilled, None, {"base_policy": {"kind": "bc", "checkpoint": checkpoint}})

@@ -100,18 +100,18 @@ class MPPIPlanner:
     """MPPI over linear-spline controls on the nominal humanoid; `act(obs)` plans one step."""
 
     def __init__(self, cfg: AgentConfig, env, q_ref: np.ndarray, u_ref: np.ndarray, seed: int):
-        self.cfg = cfg
-        self.model = planning_model(env, cfg.mppi_timestep, cfg.mppi_solver_iterations)
-        self.substeps = round(env.control_dt / cfg.mppi_timestep)
-        if abs(self.substeps * cfg.mppi_timestep - env.control_dt) > 1e-9:
+        self.cfg = cfg = cfg.mppi  # the [agent.mppi] table
+        self.model = planning_model(env, cfg.timestep, cfg.solver_iterations)
+        self.substeps = round(env.control_dt / cfg.timestep)
+        if abs(self.substeps * cfg.timestep - env.control_dt) > 1e-9:
             raise ValueError(
-                f"agent.mppi_timestep={cfg.mppi_timestep}: accepted: a divisor of the agent step "
+                f"agent.mppi.timestep={cfg.timestep}: accepted: a divisor of the agent step "
                 f"({env.control_dt:g} s)"
             )
         self.bound = float(env.action_bound)
         self.q_ref, self.u_ref = np.asarray(q_ref, float), np.asarray(u_ref, float)
         self.rng = np.random.default_rng(seed)
-        nq, H, K = self.model.nq, cfg.mppi_horizon, cfg.mppi_knots
+        nq, H, K = self.model.nq, cfg.horizon, cfg.knots
         knot_times = np.linspace(0.0, H - 1, K)
         self.spline = interpolation(np.arange(H, dtype=float), knot_times)  # (H, K)
         self.shift = interpolation(knot_times + 1.0, knot_times)  # (K, K): one step on
@@ -120,12 +120,12 @@ class MPPIPlanner:
             for i, name in enumerate(SENSORS)
         }
         self.qpos_slice, self.qvel_slice = slice(1, 1 + nq), slice(1 + nq, 1 + nq + self.model.nv)
-        self.weights = {name[7:]: getattr(cfg, name) for name in MPPI_WEIGHTS}
-        n = max(cfg.mppi_threads, 1)
+        self.weights = {name[2:]: getattr(cfg, name) for name in MPPI_WEIGHTS}
+        n = max(cfg.threads, 1)
         self.datas = [mujoco.MjData(self.model) for _ in range(n)]
         self.pool = rollout.Rollout(nthread=n if n > 1 else 0)
         weakref.finalize(self, self.pool.close)
-        steps, S = H * self.substeps, cfg.mppi_samples
+        steps, S = H * self.substeps, cfg.samples
         nstate = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         self._state = np.empty((S, steps, nstate))
         self._sensors = np.empty((S, steps, self.model.nsensordata))
@@ -137,7 +137,7 @@ class MPPIPlanner:
 
     def reset(self) -> None:
         """Forget the plan: the next call starts from the holding controls."""
-        self.knots = np.tile(self.u_ref, (self.cfg.mppi_knots, 1))
+        self.knots = np.tile(self.u_ref, (self.cfg.knots, 1))
         self._root = None
 
     def act(self, obs: np.ndarray, warm: np.ndarray | None = None) -> np.ndarray:
@@ -157,16 +157,16 @@ class MPPIPlanner:
         data.time = 0.0
         mujoco.mj_getState(model, data, self._initial, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         cfg = self.cfg
-        for _ in range(cfg.mppi_iterations):
-            noise = self.rng.standard_normal((cfg.mppi_samples, *self.knots.shape))
+        for _ in range(cfg.iterations):
+            noise = self.rng.standard_normal((cfg.samples, *self.knots.shape))
             noise[0] = 0.0  # the current plan is always a candidate
-            knots = np.clip(self.knots + cfg.mppi_noise * noise, -self.bound, self.bound)
+            knots = np.clip(self.knots + cfg.noise * noise, -self.bound, self.bound)
             cost = self.cost(knots)
             ok = np.isfinite(cost)
             if not ok.any():  # every rollout diverged: keep the plan
                 break
             cost, knots = cost[ok], knots[ok]
-            spread = cfg.mppi_temperature * (np.median(cost) - cost.min()) + 1e-12
+            spread = cfg.temperature * (np.median(cost) - cost.min()) + 1e-12
             w = np.exp(-(cost - cost.min()) / spread)
             self.knots = np.tensordot(w / w.sum(), knots, axes=1)
         action = self.knots[0].copy()
@@ -180,7 +180,7 @@ class MPPIPlanner:
         model, data = self.model, self._policy_data
         data.qpos[:], data.qvel[:] = obs[: model.nq], obs[model.nq :]
         data.time = 0.0
-        actions = np.empty((self.cfg.mppi_horizon, model.nu))
+        actions = np.empty((self.cfg.horizon, model.nu))
         for h in range(len(actions)):
             actions[h] = policy(np.concatenate([data.qpos, data.qvel]))
             data.ctrl[:] = actions[h]
@@ -214,7 +214,7 @@ class MPPIPlanner:
         return cost
 
     def running_cost(self, sensors: np.ndarray, state: np.ndarray, ctrl: np.ndarray) -> np.ndarray:
-        """(S, T) cost of every rolled-out step (see the `mppi_w_*` fields of `AgentConfig`)."""
+        """(S, T) cost of every rolled-out step (see the `w_*` fields of `MPPIConfig`)."""
         cfg, w = self.cfg, self.weights
 
         def sensor(name: str) -> np.ndarray:
@@ -230,9 +230,9 @@ class MPPIPlanner:
         apart = np.abs(left[..., 1] - right[..., 1])
         forward = sensor("torso_x")[..., :2]
         terms = {
-            "height": np.maximum(cfg.mppi_head_height - sensor("head")[..., 2], 0.0),
+            "height": np.maximum(cfg.head_height - sensor("head")[..., 2], 0.0),
             "upright": np.maximum(UPRIGHT - sensor("torso_z")[..., 2], 0.0),
-            "speed": smooth_abs(np.hypot(vel[..., 0] - cfg.mppi_speed, vel[..., 1]), 0.1),
+            "speed": smooth_abs(np.hypot(vel[..., 0] - cfg.speed, vel[..., 1]), 0.1),
             "heading": 1.0 - forward[..., 0] / (np.linalg.norm(forward, axis=-1) + 1e-9),
             "capture": smooth_abs(np.linalg.norm(capture - feet[..., :2], axis=-1), 0.02),
             "feet": np.maximum(FEET_APART - apart, 0.0),
@@ -275,7 +275,7 @@ class MPPIAgent(FrozenAgent):
 
 
 def load_mppi_agent(scene, env) -> MPPIAgent:
-    """The scene's MPPI planner (`agent.mppi_*`, seeded from `run.seed`) on `env`'s nominal
+    """The scene's MPPI planner (`[agent.mppi]`, seeded from `run.seed`) on `env`'s nominal
     humanoid, with the world model at `agent.world_model` (safetensors, no unpickling)."""
     wm = lqr_world_model_agent(scene, env, scene.world_model_path(), "world_model")
     ref = wm.controller

@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from rwm_lab.agents.base import FrozenAgent, freeze
+from rwm_lab.envs.perturbed import PerturbedEnv
 from rwm_lab.envs.pointmass import GEAR, PointMassReach
 
 
@@ -46,7 +47,7 @@ def collect_transitions(
     **env_kwargs,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unperturbed PD rollouts with Gaussian action noise -> (z, a, z') arrays."""
-    env = PointMassReach(seed=seed, **env_kwargs)
+    env = PerturbedEnv(PointMassReach(seed=seed, **env_kwargs))  # no perturbation: the nominal body
     rng = np.random.default_rng(seed)
     obs = env.reset()
     zs, acts, nexts = [], [], []

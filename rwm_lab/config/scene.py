@@ -1,8 +1,8 @@
 """Scene files -> typed, frozen configuration. The one place that validates user input.
 
-A scene is a TOML file in `scenes/` (or any path) with the sections `[env]`, `[agent]`,
-`[controller]`, `[perturbation]` and `[run]`; each loads into the frozen dataclass of the same
-name below. `--set section.key=value` overrides from the CLI go through the same checks, so a
+A scene is a TOML file in `scenes/` (or any path) with the sections `[env]`, `[agent]` (and
+its `[agent.mppi]` table), `[controller]`, `[perturbation]` and `[run]`; each loads into the
+frozen dataclass of the same name in `config.sections`. `--set section.key=value` overrides from the CLI go through the same checks, so a
 bad value gets the same message wherever it comes from: the file, the key, the value, and what
 is accepted.
 """
@@ -10,9 +10,8 @@ is accepted.
 from __future__ import annotations
 
 import dataclasses
-import math
-import os
 import re
+import sys
 import tomllib
 import types
 import typing
@@ -20,30 +19,31 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, get_args, get_origin
 
+from rwm_lab.config.check import MAX_STEPS, SceneError, check_seed, field_range  # noqa: F401
+from rwm_lab.config.options import SEED_MAX  # noqa: F401
+from rwm_lab.config.sections import (  # noqa: F401 - the sections, where users import them
+    CONTROLLERS,
+    MAX_HIDDEN,
+    MAX_LAYERS,
+    MPPI_WEIGHTS,
+    PERTURBATION_MODES,
+    AgentConfig,
+    ControllerConfig,
+    EnvConfig,
+    MPPIConfig,
+    PerturbationConfig,
+    RunConfig,
+    dmc_tasks,
+)
+
 SCENES_DIR = Path(__file__).resolve().parents[2] / "scenes"
 PROJECT_DIR = SCENES_DIR.parent
 
 
-class SceneError(ValueError):
-    """A scene could not be found or did not validate."""
-
-
-SEED_MAX = 2**32 - 1
-"""Seeds are 0..2^32-1 (NumPy's and torch's seeding accept that range everywhere)."""
 NAME_RULE = "1 to 64 characters from A-Z a-z 0-9 . _ -, starting with a letter or digit"
 _NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 MAX_SCENE_BYTES = 1 << 20
 """A scene file is a small text file; anything larger is refused unread."""
-MAX_HIDDEN, MAX_LAYERS = 4096, 8
-"""Bounds of the controller network (2 x 4096 is ~17M parameters, already slow per step)."""
-MAX_STEPS = 10**9
-
-
-def check_seed(seed) -> int:
-    """`seed` if it is an integer in 0..2^32-1, else a SceneError saying so."""
-    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
-        raise SceneError(f"seed={seed!r}: accepted: an integer in [0, {SEED_MAX}] (0..2^32-1)")
-    return seed
 
 
 def check_scene_name(name: str, where: str = "name") -> str:
@@ -57,404 +57,6 @@ def safe_name(text: str) -> str:
     """`text` reduced to the safe character set (for default names taken from file names)."""
     cleaned = re.sub(r"[^A-Za-z0-9._-]+", "-", str(text)).strip(".-_")[:64]
     return cleaned or "scene"
-
-
-@dataclass(frozen=True)
-class EnvConfig:
-    kind: Literal["pointmass", "dmc"] = "pointmass"
-    """Which environment: the lab's point-mass reaching task or a dm_control suite task."""
-    domain: str = "walker"
-    """dm_control domain (kind = "dmc")."""
-    task: str = "walk"
-    """dm_control task (kind = "dmc")."""
-    action_repeat: int = 2
-    """Control steps per agent step (dm_control tasks; the paper uses 2)."""
-    action_bound: float = 2.0
-    """Hard bound on each executed action component (the paper's [-2, 2])."""
-    obs_mode: Literal["features", "state"] = "features"
-    """dm_control observation: the suite's features, or the raw state (qpos, qvel)."""
-    trial_steps: int = 160
-    """Point mass: agent steps per trial (half out to the target, half back to the centre)."""
-    target_radius: float = 0.1
-    """Point mass: distance of the 8 targets from the centre, metres."""
-    episode_steps: int = 0
-    """Agent steps per episode; 0 keeps the task's own (500 for dm_control, 8 trials here)."""
-    fall_height: float = 0.0
-    """dm_control humanoid: end the episode (a fall) when the head drops below this, metres;
-    0 = never."""
-    initial_state: Literal["task", "standing"] = "task"
-    """dm_control humanoid: the task's random initial pose, or standing (the LQR's pose plus
-    small seeded noise)."""
-
-    def check(self) -> None:
-        _in_range(self, "action_repeat", 1, 100)
-        _in_range(self, "trial_steps", 10, 100_000)
-        _positive(self, "action_bound", 100.0)
-        _positive(self, "target_radius", 10.0)
-        _in_range(self, "episode_steps", 0, MAX_STEPS)
-        _in_range(self, "fall_height", 0.0, 10.0)
-        if self.kind == "dmc":
-            tasks = dmc_tasks()
-            if tasks and self.domain not in {d for d, _ in tasks}:
-                raise ValueError(
-                    f"domain={self.domain!r}: accepted dm_control domains: "
-                    + ", ".join(sorted({d for d, _ in tasks}))
-                )
-            if tasks and (self.domain, self.task) not in tasks:
-                raise ValueError(
-                    f"task={self.task!r} for domain {self.domain!r}: accepted: "
-                    + ", ".join(t for d, t in tasks if d == self.domain)
-                )
-        if self.initial_state == "standing" and not (
-            self.kind == "dmc" and self.domain == "humanoid"
-        ):
-            raise ValueError(
-                "initial_state='standing' needs kind='dmc' and domain='humanoid'; "
-                f"got kind={self.kind!r}, domain={self.domain!r}"
-            )
-
-
-@dataclass(frozen=True)
-class AgentConfig:
-    kind: Literal["pd", "tdmpc2", "lqr", "sac", "mppi", "bc"] = "pd"
-    """Base policy and world model: PD reaching controller with a linear F fitted to its
-    rollouts, a TD-MPC2 checkpoint, an LQR stand controller with a fitted world model, a SAC
-    policy (`rwm-lab train humanoid-walk`) with a fitted world model, a sampling MPC planner
-    (MPPI on the nominal humanoid, `mppi_*` below) with a fitted world model, or that planner
-    distilled into a network (`rwm-lab train humanoid-walk --dagger`) with a fitted world model."""
-    checkpoint: str = ""
-    """Checkpoint path (relative to the project) for `tdmpc2`, the world model for `lqr`, or
-    the SAC policy for `sac`, or the distilled policy for `bc`."""
-    world_model: str = ""
-    """`sac`, `mppi` and `bc` only: the world model fitted to the humanoid's rollouts (`rwm-lab train
-    world-model`), relative to the project."""
-    kp: float = 60.0
-    """Point mass PD: stiffness, N/m."""
-    kd: float = 14.0
-    """Point mass PD: damping, N s/m."""
-    max_action: float = 0.0
-    """Point mass PD: largest norm of the base action (0: uncapped); under the action bound it
-    leaves room for the correction a perturbation needs."""
-    fit_steps: int = 6000
-    """Point mass: agent steps of unperturbed rollouts (with exploration noise) used to fit F."""
-    mppi_samples: int = 64
-    """MPPI: sampled control sequences per iteration (the current plan is one of them)."""
-    mppi_horizon: int = 10
-    """MPPI: planning horizon, agent steps."""
-    mppi_knots: int = 5
-    """MPPI: spline knots over the horizon; the controls between them are linear, held over
-    each agent step (as the environment holds them)."""
-    mppi_iterations: int = 4
-    """MPPI: sampling iterations per agent step."""
-    mppi_noise: float = 0.3
-    """MPPI: standard deviation of the knots' Gaussian perturbations (action units)."""
-    mppi_temperature: float = 0.3
-    """MPPI: softmin temperature, relative to the samples' median cost less their lowest (robust
-    to the few samples that fall)."""
-    mppi_threads: int = 1
-    """MPPI: threads of the batched rollouts (`mujoco.rollout`)."""
-    mppi_timestep: float = 0.01
-    """MPPI: physics timestep of the planning model, s; it must divide the agent step."""
-    mppi_solver_iterations: int = 4
-    """MPPI: constraint-solver iterations of the planning model (the task's model uses 100)."""
-    mppi_speed: float = 1.0
-    """MPPI: target forward (x) speed of the centre of mass, m/s (the walk task's 1 m/s)."""
-    mppi_head_height: float = 1.4
-    """MPPI: head height below which the cost rises, m (the stand reward's 1.4)."""
-    mppi_w_height: float = 30.0
-    """MPPI cost: weight of the head's height below `mppi_head_height` (per m)."""
-    mppi_w_upright: float = 10.0
-    """MPPI cost: weight of the tilt beyond 18 degrees, 0.95 - (torso's z axis)_z where positive."""
-    mppi_w_speed: float = 3.0
-    """MPPI cost: weight of the centre-of-mass velocity error |(v_x - speed, v_y)| (per m/s,
-    smoothed within 0.1 m/s of zero)."""
-    mppi_w_heading: float = 1.0
-    """MPPI cost: weight of 1 - cos(heading), the torso's x axis in the horizontal plane (+x)."""
-    mppi_w_capture: float = 15.0
-    """MPPI cost: weight of the horizontal distance of the capture point (CoM + v sqrt(z / g))
-    from the centre of the foot capsules (per m, smoothed within 2 cm of zero)."""
-    mppi_w_feet: float = 10.0
-    """MPPI cost: weight of the lateral foot separation short of 0.2 m (per m)."""
-    mppi_w_control: float = 0.01
-    """MPPI cost: weight of the squared controls."""
-    mppi_w_joint_velocity: float = 0.001
-    """MPPI cost: weight of the squared joint velocities (per (rad/s)^2)."""
-    mppi_w_posture: float = 0.3
-    """MPPI cost: weight of the squared joint offsets from the standing pose (per rad^2)."""
-
-    def check(self) -> None:
-        _positive(self, "kp", 1e5)
-        _in_range(self, "kd", 0.0, 1e4)
-        _in_range(self, "max_action", 0.0, 1e4)
-        _in_range(self, "fit_steps", 200, 1_000_000)
-        _in_range(self, "mppi_samples", 2, 4096)
-        _in_range(self, "mppi_horizon", 1, 200)
-        _in_range(self, "mppi_knots", 2, max(2, self.mppi_horizon))
-        _in_range(self, "mppi_iterations", 1, 50)
-        _positive(self, "mppi_noise", 10.0)
-        _positive(self, "mppi_temperature", 100.0)
-        _in_range(self, "mppi_threads", 1, 64)
-        _positive(self, "mppi_timestep", 0.05)
-        _in_range(self, "mppi_solver_iterations", 1, 1000)
-        _in_range(self, "mppi_speed", 0.0, 10.0)
-        _in_range(self, "mppi_head_height", 0.0, 3.0)
-        for name in MPPI_WEIGHTS:
-            _in_range(self, name, 0.0, 1e6)
-        if self.kind == "sac" and not (self.checkpoint and self.world_model):
-            raise ValueError(
-                f"kind='sac' needs checkpoint (the policy) and world_model; got checkpoint="
-                f"{self.checkpoint!r}, world_model={self.world_model!r}"
-            )
-        if self.kind == "bc" and not (self.checkpoint and self.world_model):
-            raise ValueError(
-                f"kind='bc' needs checkpoint (the distilled policy) and world_model; got "
-                f"checkpoint={self.checkpoint!r}, world_model={self.world_model!r}"
-            )
-        if self.kind == "mppi" and not self.world_model:
-            raise ValueError("kind='mppi' needs world_model (its encoder and F); got ''")
-        if self.world_model and self.kind not in ("sac", "mppi", "bc"):
-            raise ValueError(
-                f"world_model={self.world_model!r} with kind={self.kind!r}: accepted only with "
-                "kind='sac', 'mppi' or 'bc' (other kinds keep their world model in checkpoint)"
-            )
-
-
-MPPI_WEIGHTS = tuple(f.name for f in dataclasses.fields(AgentConfig) if f.name[:7] == "mppi_w_")
-"""The MPPI cost's weights (AgentConfig fields)."""
-
-
-@dataclass(frozen=True)
-class ControllerConfig:
-    name: Literal["none", "rwm", "jacobian", "identify", "oracle"] = "rwm"
-    """Adaptive controller: none (No Adaptation), rwm (the paper's pi_c), jacobian
-    (Theorem 1's law a_c = -eta (dF/da)^T e), identify (F's Jacobian identifies a gain per
-    actuator by recursive least squares; a_c cancels it) or oracle (told the perturbation: the
-    ceiling of any correction within the action bound)."""
-    hidden: tuple[int, ...] = (512, 512)
-    """RWM: hidden layer widths of pi_c (the paper: 2 x 512, ReLU)."""
-    lr: float = 3e-4
-    """RWM: learning rate (the paper: 3e-4)."""
-    optimizer: Literal["adam", "sgd"] = "adam"
-    """RWM: Adam as in the paper, or plain SGD (steps proportional to the error)."""
-    horizon: int = 1
-    """RWM: window H of recent transitions; F is rolled H steps from z_{t-H+1} with the
-    recorded a0 and every step's error is pushed back into its own a_c (the paper: 3)."""
-    rho: float = 0.5
-    """RWM: weight rho^i of the i-th step of the window."""
-    leak: float = 0.0
-    """RWM: weight of `leak * |a_c|^2` added to the controller's objective; pulls a_c to 0."""
-    init_gain: float = 1e-3
-    """RWM: Xavier gain of the last layer (near zero, so a_c starts at ~0)."""
-    update_every: int = 1
-    """RWM: update every N agent steps (on the last N transitions)."""
-    precondition: Literal["none", "gauss-newton"] = "none"
-    """RWM: 'gauss-newton' replaces g by (J^T J + damping ||J||^2 I)^-1 g, J = dF/da at the step
-    (every action direction then adapts at the same rate; costs a Jacobian per step); 'none' is
-    the paper's plain gradient. Needs horizon = 1 and update_every = 1."""
-    damping: float = 0.1
-    """Gauss-Newton (RWM and the Jacobian law): Levenberg damping, relative to ||J||^2."""
-    eta: float = 0.5
-    """Jacobian: step size as a fraction of Theorem 1's bound 1 / ||dF/da||^2 (must be < 1)."""
-    jacobian_mode: Literal["proportional", "integral", "gauss-newton", "gain"] = "integral"
-    """Jacobian: a_c = -eta J^T e from the last error only, or accumulated over steps; or
-    accumulated Gauss-Newton steps a_c <- (1 - leak) a_c - eta (J^T J + damping ||J||^2 I)^-1 J^T e;
-    or those steps kept as one gain per actuator, a_c = k * a0 (`gain`)."""
-    jacobian_leak: float = 0.01
-    """Jacobian (integral): fraction of a_c forgotten per step, keeps it bounded."""
-    identify_forgetting: float = 0.98
-    """Identify: the least squares' forgetting factor per agent step (memory ~1 / (1 - f)
-    steps: the gains are re-identified that fast when they change)."""
-    identify_ridge: float = 0.01
-    """Identify: ridge towards gain 1, relative to the mean diagonal of the accumulated normal
-    matrix (an actuator the body barely used keeps a gain near 1)."""
-    identify_gain_floor: float = 0.15
-    """Identify: the lowest gain identified (the correction a0 (1 / g - 1) is then at most
-    ~5.7 a0 before the usable range caps it)."""
-    windup_gain: float = 0.0
-    """RWM: optional back-calculation on top of the anti-windup (which always stops a saturated
-    component integrating outwards): a raw output beyond the usable correction is pulled back
-    by the gradient of `gain / 2 |raw - clip(raw)|^2`. 0 = off (a network's output beyond the
-    range in one state may be right in others: the pull fights the adaptation)."""
-    max_step: float = 0.0
-    """RWM: clip each component of the gradient at a_c (after preconditioning and leak; in
-    action units for Gauss-Newton) to [-max_step, max_step]: a trust region against the huge
-    errors of a falling body, which no correction can cancel. 0 = off."""
-    guard: float = 5.0
-    """Divergence guard (every controller): a raw |a_c| component beyond `guard` x the action
-    bound, or a non-finite one, restores the last good controller state (counted as a reset)."""
-
-    def check(self) -> None:
-        if (
-            not self.hidden
-            or len(self.hidden) > MAX_LAYERS
-            or any(not 1 <= h <= MAX_HIDDEN for h in self.hidden)
-        ):
-            raise ValueError(
-                f"hidden={list(self.hidden)}: accepted: a list of 1 to {MAX_LAYERS} layer "
-                f"widths, each in [1, {MAX_HIDDEN}]"
-            )
-        _positive(self, "lr", 10.0)
-        _in_range(self, "horizon", 1, 64)
-        _in_range(self, "rho", 0.0, 1.0)
-        _in_range(self, "leak", 0.0, 1000.0)
-        _positive(self, "init_gain", 10.0)
-        _in_range(self, "update_every", 1, 100_000)
-        _in_range(self, "eta", 1e-6, 0.999)
-        _in_range(self, "jacobian_leak", 0.0, 1.0)
-        _in_range(self, "identify_forgetting", 0.5, 1.0)
-        _in_range(self, "identify_ridge", 1e-6, 100.0)
-        _in_range(self, "identify_gain_floor", 0.01, 1.0)
-        _at_least(self, "windup_gain", 0.0)
-        _at_least(self, "guard", 1.0)
-        _at_least(self, "max_step", 0.0)
-        _positive(self, "damping", 1000.0)
-        if self.precondition != "none" and (self.horizon != 1 or self.update_every != 1):
-            raise ValueError(
-                f"precondition={self.precondition!r} needs horizon = 1 and "
-                f"update_every = 1, got {self.horizon} and {self.update_every}"
-            )
-
-
-@dataclass(frozen=True)
-class PerturbationConfig:
-    mode: Literal["off", "step", "drift", "rotation", "curl"] = "off"
-    """off; step: per-actuator gains 1+p, p ~ U[gain_low, gain_high] drawn per ON period;
-    drift: low-pass filtered noise plus a sinusoid on the gains; rotation: the 2-D action
-    rotated by rotation_deg while ON (point mass); curl: a force field perpendicular to the
-    velocity, strength `curl`, while ON (point mass)."""
-    gain_low: float = -0.5
-    """Step: lower end of p (the gain factor is 1 + p)."""
-    gain_high: float = 0.5
-    """Step: upper end of p."""
-    actuators: tuple[str, ...] = ()
-    """Actuators the gains act on (names); empty = all."""
-    gains: tuple[float, ...] = ()
-    """Step: fixed gain factors 1 + p (one per actuator) for every ON period instead of draws."""
-    swap: tuple[str, ...] = ()
-    """Step: pairs of actuators [a, b, c, d, ...] whose commands are exchanged while ON
-    (a_eff = G P a). RWM's update assumes a positive-definite gain; a swap can break that."""
-    offset_steps: int = 0
-    """Agent steps OFF before the first ON period."""
-    on_steps: int = 2500
-    """Agent steps per ON period (lower end if on_steps_max is set)."""
-    on_steps_max: int = 0
-    """If > on_steps, each ON period's length is drawn uniformly from [on_steps, on_steps_max]."""
-    off_steps: int = 0
-    """Agent steps per OFF period; 0 = as long as the ON period before it."""
-    cycles: int = 0
-    """Number of ON periods; 0 = repeat forever."""
-    rotation_deg: float = 45.0
-    """Rotation: angle applied while ON, degrees (counter-clockwise)."""
-    curl: float = 10.0
-    """Curl: strength b of the force field f = b (-v_y, v_x), N s/m (positive: counter-clockwise
-    of the velocity), while ON (point mass)."""
-    clamp_steps: int = 0
-    """Error clamp: agent steps at the start of each OFF period after an ON period in which the
-    adaptation update sees zero error (error-clamp trials: retention of what was learned)."""
-    drift_mean: float = 0.0
-    """Drift: mean of p (e.g. -0.4: actuators weaker on average while they drift)."""
-    drift_sigma: float = 0.3
-    """Drift: stationary standard deviation of the filtered noise on p."""
-    drift_tau_steps: float = 500.0
-    """Drift: time constant of the noise's low-pass filter, agent steps."""
-    drift_sin_amp: float = 0.2
-    """Drift: amplitude of the sinusoid on p."""
-    drift_sin_period_steps: float = 4000.0
-    """Drift: period of the sinusoid, agent steps."""
-    gain_min: float = 0.05
-    """Gains are kept at or above this factor (never zero or negative unless mode allows)."""
-
-    def check(self) -> None:
-        if self.gain_low > self.gain_high:
-            raise ValueError(
-                f"gain_low={self.gain_low} > gain_high={self.gain_high}: accepted: gain_low <= gain_high"
-            )
-        if len(self.swap) % 2:
-            raise ValueError(
-                f"swap={list(self.swap)}: accepted: an even number of actuator names (pairs)"
-            )
-        if any(not 0.0 <= g <= 5.0 for g in self.gains):
-            raise ValueError(f"gains={list(self.gains)}: accepted: factors in [0, 5]")
-        _in_range(self, "gain_low", -1.0, 10.0)
-        _in_range(self, "gain_high", -1.0, 10.0)
-        _in_range(self, "offset_steps", 0, MAX_STEPS)
-        _in_range(self, "on_steps", 1, MAX_STEPS)
-        _in_range(self, "on_steps_max", 0, MAX_STEPS)
-        _in_range(self, "off_steps", 0, MAX_STEPS)
-        _in_range(self, "cycles", 0, 1_000_000)
-        _in_range(self, "rotation_deg", -180.0, 180.0)
-        _in_range(self, "curl", -100.0, 100.0)
-        _in_range(self, "clamp_steps", 0, MAX_STEPS)
-        _in_range(self, "drift_mean", -1.0, 1.0)
-        _in_range(self, "drift_sigma", 0.0, 10.0)
-        _positive(self, "drift_tau_steps", 1e9)
-        _in_range(self, "drift_sin_amp", 0.0, 10.0)
-        _positive(self, "drift_sin_period_steps", 1e9)
-        _in_range(self, "gain_min", 0.0, 1.0)
-        if len(self.gains) > 64 or len(self.actuators) > 64 or len(self.swap) > 128:
-            raise ValueError("gains, actuators and swap: accepted: at most 64 actuators")
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    steps: int = 10000
-    """Default number of agent steps for `record` and `experiment`."""
-    seed: int = 0
-    """Seed of the environment, the perturbation schedule and the controller's init."""
-    theory: bool = False
-    """Measure Theorem 1's constants every step (`theory/*` in recordings, a panel plot):
-    one action Jacobian of F per step, off by default in the fast scenes."""
-    density_pair: tuple[int, int] = (0, 1)
-    """Observation indices of the trajectory-density heatmap's axes."""
-    density_labels: tuple[str, ...] = ()
-    """Names of the two density axes with units (e.g. ["x position (m)", "y position (m)"]);
-    empty: `obs[i]` (or the latent's principal components)."""
-    density_bins: int = 48
-    """Bins per axis of the trajectory-density heatmap."""
-    density_extent: tuple[float, float, float, float] = (-1.0, 1.0, -1.0, 1.0)
-    """Heatmap range (x_min, x_max, y_min, y_max) of the two components."""
-    density_every: int = 500
-    """Agent steps between heatmap updates in recordings."""
-    density_axes: Literal["obs", "latent-pca"] = "obs"
-    """Heatmap axes: 'obs' (density_pair over density_extent) or 'latent-pca' (the latent's
-    first two principal components, fitted on the first density_pca_steps steps; their range
-    sets the extent)."""
-    density_pca_steps: int = 500
-    """Steps the latent-pca axes are fitted on (they are binned too, once fitted)."""
-    serve_schedule: Literal["running", "stopped"] = "running"
-    """`rwm-lab serve` only: 'running' starts the scene's perturbation schedule with the panel;
-    'stopped' opens the panel with no perturbation and the schedule stopped (`Resume schedule` or
-    `Run after-effect demo` starts it), so a class sees none before it is asked for. `record`,
-    `experiment` and the studies always run the schedule."""
-
-    def check(self) -> None:
-        _in_range(self, "steps", 1, MAX_STEPS)
-        if not 0 <= self.seed <= SEED_MAX:
-            raise ValueError(f"seed={self.seed!r}: accepted: an integer in [0, {SEED_MAX}]")
-        if (
-            self.density_pair[0] == self.density_pair[1]
-            or min(self.density_pair) < 0
-            or max(self.density_pair) > 10_000
-        ):
-            raise ValueError(
-                f"density_pair={list(self.density_pair)}: accepted: two different observation "
-                "indices in [0, 10000] (checked against the observation size when the session "
-                "is built)"
-            )
-        _in_range(self, "density_bins", 4, 1024)
-        if len(self.density_labels) not in (0, 2) or any(len(x) > 80 for x in self.density_labels):
-            raise ValueError(
-                f"density_labels={list(self.density_labels)}: accepted: [] or two names of at "
-                "most 80 characters"
-            )
-        _in_range(self, "density_every", 1, MAX_STEPS)
-        _in_range(self, "density_pca_steps", 3, 1_000_000)
-        x0, x1, y0, y1 = self.density_extent
-        if not (x0 < x1 and y0 < y1):
-            raise ValueError(
-                f"density_extent={list(self.density_extent)}: accepted: [x_min, x_max, y_min, y_max] "
-                "with min < max"
-            )
 
 
 @dataclass(frozen=True)
@@ -529,7 +131,13 @@ def load_scene(scene: str | Path, overrides: typing.Sequence[str] = ()) -> Scene
     data = _read_scene_file(path)
     for item in overrides:
         section, key, value = _parse_override(item, path)
-        data.setdefault(section, {})[key] = value
+        table = data.setdefault(section, {})
+        *tables, key = key.split(".")  # agent.mppi.samples: the [agent.mppi] table
+        for name in tables:
+            table = table.setdefault(name, {}) if isinstance(table, dict) else table
+        if not isinstance(table, dict):
+            raise SceneError(f"--set {item!r}: {'.'.join(tables)} is not a table")
+        table[key] = value
     return scene_from_dict(data, path)
 
 
@@ -610,18 +218,39 @@ def _parse_override(item: str, path: Path) -> tuple[str, str, object]:
 
 
 def _build(cls: type, table: dict, section: str, path: Path):
-    hints = typing.get_type_hints(cls)
+    hints = typing.get_type_hints(cls, vars(sys.modules[cls.__module__]))
     names = [f.name for f in dataclasses.fields(cls)]
     kwargs = {}
     for key, value in table.items():
         if key not in names:
-            raise SceneError(
-                f"{path}: [{section}] unknown key {key!r}; accepted keys: {', '.join(names)}"
-            )
+            raise SceneError(f"{path}: [{section}] {_unknown_key(cls, key, names)}")
+        if dataclasses.is_dataclass(hints[key]):  # a table of its own: [agent.mppi]
+            if not isinstance(value, dict):
+                raise SceneError(f"{path}: [{section}.{key}] must be a table, got {value!r}")
+            kwargs[key] = _build(hints[key], value, f"{section}.{key}", path)
+            continue
         kwargs[key] = _coerce(value, hints[key], f"{path}: [{section}] {key}")
     obj = cls(**kwargs)
     _check(obj, section, path)
     return obj
+
+
+def _unknown_key(cls: type, key: str, names: list[str]) -> str:
+    """Why `key` is not a key of `cls`'s table: it moved to a table of its own (the flat
+    `mppi_samples` of [agent] is `samples` of [agent.mppi]), or it is unknown."""
+    hints = typing.get_type_hints(cls, vars(sys.modules[cls.__module__]))
+    for name in names:
+        sub = hints[name]
+        prefix = f"{name}_"
+        if dataclasses.is_dataclass(sub) and key.startswith(prefix):
+            new = key.removeprefix(prefix)
+            if new in {f.name for f in dataclasses.fields(sub)}:
+                return f"{key} moved to its own table: {new} = ... under [{_table(cls)}.{name}]"
+    return f"unknown key {key!r}; accepted keys: {', '.join(names)}"
+
+
+def _table(cls: type) -> str:
+    return next(k for k, v in SECTIONS.items() if v is cls)
 
 
 def _check(obj, section: str, path: Path) -> None:
@@ -664,48 +293,6 @@ def _type_name(hint) -> str:
     return {int: "an integer", float: "a number", str: "a string", bool: "true or false"}.get(
         hint, str(hint)
     )
-
-
-def _value(obj, name: str):
-    v = getattr(obj, name)
-    if isinstance(v, float) and not math.isfinite(v):
-        raise ValueError(f"{name}={v!r}: accepted: a finite number")
-    return v
-
-
-def _positive(obj, name: str, high: float = math.inf) -> None:
-    v = _value(obj, name)
-    if not 0 < v <= high:
-        upper = "" if math.isinf(high) else f" and <= {high:g}"
-        raise ValueError(f"{name}={v!r}: accepted: a number > 0{upper}")
-
-
-def _at_least(obj, name: str, low: float) -> None:
-    v = _value(obj, name)
-    if not v >= low:
-        raise ValueError(f"{name}={v!r}: accepted: a number >= {low}")
-
-
-def _in_range(obj, name: str, low: float, high: float) -> None:
-    v = _value(obj, name)
-    if not low <= v <= high:
-        raise ValueError(f"{name}={v!r}: accepted: a number in [{low:g}, {high:g}]")
-
-
-_DMC_TASKS: tuple[tuple[str, str], ...] | None = None
-
-
-def dmc_tasks() -> tuple[tuple[str, str], ...]:
-    """dm_control's (domain, task) pairs (read once; empty if dm_control is not installed)."""
-    global _DMC_TASKS
-    if _DMC_TASKS is None:
-        os.environ.setdefault("MUJOCO_GL", "disable")  # no renderer: see rwm_lab.envs.dmc
-        try:
-            from dm_control import suite
-        except ImportError:  # pragma: no cover - a dm_control scene fails later with its import
-            return ()
-        _DMC_TASKS = tuple(suite.ALL_TASKS)
-    return _DMC_TASKS
 
 
 AGENT_ENVS = {

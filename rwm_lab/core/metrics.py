@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from scipy import stats
@@ -93,33 +95,60 @@ def median_ci(
     )
 
 
-def seed_bootstrap_ci(
-    groups: list[np.ndarray] | dict,
+BOOTSTRAP_STAGES = {
+    1: "seed bootstrap, one stage: seeds resampled, their values pooled",
+    2: "seed bootstrap, two stages: seeds resampled, then each drawn seed's values",
+}
+"""What an interval from `seed_bootstrap(..., stages=k)` is: the label its outputs carry."""
+
+
+def seed_bootstrap(
+    groups: Sequence[np.ndarray] | dict,
+    statistic: Callable = np.median,
+    *,
+    stages: Literal[1, 2],
     confidence: float = 0.95,
     seed: int = 0,
     n_resamples: int = 10000,
 ) -> tuple[float, float, float]:
-    """Seeds as the unit: the median of all values (cycles) pooled, and a two-stage bootstrap
-    interval that resamples the seeds with replacement, then each drawn seed's values with
-    replacement, and takes the pooled median of every resample (percentile interval). Seeds
-    with no values are left out. `groups`: one array of values per seed (or seed -> array)."""
+    """Seeds as the unit: the statistic of all values pooled and a percentile interval.
+
+    `groups`: one array of values per seed (e.g. its per-cycle values; or seed -> array);
+    seeds with no values are left out. Each resample draws len(groups) seeds with replacement;
+    `stages=1` pools the drawn seeds' values as measured, `stages=2` also resamples each drawn
+    seed's values with replacement (for a seed's own values that are noisy samples too, as a
+    step protocol's cycles are). One seed gives no interval with one stage (the point thrice);
+    with two, one seed of several values still has its values resampled.
+    `statistic(x)`, and `statistic(x, axis=-1)` for one stage over equal-sized seeds."""
     if isinstance(groups, dict):
         groups = list(groups.values())
     groups = [np.asarray(g, dtype=np.float64).ravel() for g in groups]
     groups = [g for g in groups if g.size]
     if not groups:
         return float("nan"), float("nan"), float("nan")
-    point = float(np.median(np.concatenate(groups)))
-    if len(groups) < 2 and groups[0].size < 2:
+    point = float(statistic(np.concatenate(groups)))
+    if stages not in BOOTSTRAP_STAGES:
+        raise ValueError(f"stages={stages!r}: accepted: 1 or 2")
+    if len(groups) < 2 and (stages == 1 or groups[0].size < 2):
         return point, point, point
     rng = np.random.default_rng(seed)
-    stats_ = np.empty(n_resamples)
     n = len(groups)
-    for b in range(n_resamples):
-        drawn = [groups[i] for i in rng.integers(n, size=n)]
-        stats_[b] = np.median(np.concatenate([g[rng.integers(g.size, size=g.size)] for g in drawn]))
+    if stages == 2:
+        values = np.empty(n_resamples)
+        for b in range(n_resamples):
+            drawn = [groups[i] for i in rng.integers(n, size=n)]
+            values[b] = statistic(
+                np.concatenate([g[rng.integers(g.size, size=g.size)] for g in drawn])
+            )
+    else:
+        draws = rng.integers(0, n, size=(n_resamples, n))
+        if len({g.size for g in groups}) == 1:  # equal sizes: one vectorised pass
+            stacked = np.stack(groups)  # (seeds, m)
+            values = statistic(stacked[draws].reshape(n_resamples, -1), axis=-1)
+        else:
+            values = np.array([statistic(np.concatenate([groups[i] for i in d])) for d in draws])
     alpha = (1.0 - confidence) / 2.0
-    lo, hi = np.quantile(stats_, [alpha, 1.0 - alpha])
+    lo, hi = np.quantile(values, [alpha, 1.0 - alpha])
     return point, float(lo), float(hi)
 
 

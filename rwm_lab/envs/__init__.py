@@ -2,8 +2,9 @@
 
 Every environment follows the same small interface (`Env`): `reset(seed) -> obs`,
 `step(action) -> (obs, reward, done, info)`, plus the raw MuJoCo `model` / `data` that the
-viewer draws. Perturbations are applied by the session to the action *before* `step`, so an
-environment never knows about them and a controller never sees them.
+viewer draws. Perturbations are applied to the action *before* `step` by the one rollout
+wrapper, `rwm_lab.envs.perturbed.PerturbedEnv`, so an environment never knows about them and a
+controller never sees them; `rwm_lab.envs.seeds` states every rollout's seeds.
 """
 
 from __future__ import annotations

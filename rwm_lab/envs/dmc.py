@@ -14,6 +14,7 @@ from collections.abc import Callable
 # importing dm_control on a headless machine tries GLFW and warns about a missing DISPLAY.
 os.environ.setdefault("MUJOCO_GL", "disable")
 
+import mujoco
 import numpy as np
 from dm_control import suite
 from dm_control.rl.control import PhysicsError
@@ -96,6 +97,27 @@ class DMCEnv:
     @property
     def sim_time(self) -> float:
         return float(self._env.physics.data.time)
+
+    @property
+    def n_substeps(self) -> int:
+        """MuJoCo steps per agent step: the suite's per control step times the action repeat."""
+        return int(self._env._n_sub_steps) * self.action_repeat
+
+    def set_state(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        """Put the body at (qpos, qvel) with a cold solver warm start, for `physics_step`. The
+        task's episode is not told: `reset` before stepping the env again."""
+        data = self.data
+        data.qpos[:], data.qvel[:] = qpos, qvel
+        data.qacc_warmstart[:] = 0.0
+
+    def physics_step(self, ctrl: np.ndarray) -> np.ndarray:
+        """One agent step of raw MuJoCo with `ctrl` held (`n_substeps` `mj_step`s; no task, no
+        reward, no episode count, no bound applied): the state [qpos, qvel] after it."""
+        model, data = self.model, self.data
+        data.ctrl[:] = ctrl
+        for _ in range(self.n_substeps):
+            mujoco.mj_step(model, data)
+        return np.concatenate([data.qpos, data.qvel])
 
     def reset(self, seed: int | None = None) -> np.ndarray:
         """Start an episode; a seed reseeds the task's initial-state randomness."""

@@ -1,154 +1,155 @@
-"""The panel's live uPlot charts: one look for all of them, and plots whose series never change.
-
-viser's page keeps each chart's x range *relative* to its data across updates (to keep a
-user's zoom). A chart whose series are replaced in place (another scene's actuators, the twin's
-extra series) can carry a relative range over from data of another scale: the x range then
-drifts to millions of steps while the data covers a few hundred (a blank plot). So a plot
-here never changes its series: `PlotVariants` keeps one chart per series layout, shows the one
-in use and hides the others (a hidden chart is unmounted by the page, so it starts afresh).
-"""
+"""The Live plots folder: reward, latent error, |a_c|, the gains and (reaching) the rotation,
+each over named columns of a rolling window, with the No-Adaptation twin's series beside the
+adapted body's while a twin runs."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
 
 import numpy as np
-from viser import uplot
 
-LOG_FLOOR = 1e-12
-"""Values drawn as log10 are kept at or above this (the measured error); a bound that is not
-known yet is not drawn at all (NaN: a gap), never at the floor."""
-PLOT_ASPECT, LARGE_PLOT_ASPECT = 1.6, 1.1
-"""Width / height of the live plots; the larger one for a projector ("Large plots")."""
-AXIS_FONT = "12px sans-serif"
-Y_INCRS = tuple(
-    round(m * 10.0**e, 3) for e in range(-3, 10) for m in (1, 2, 2.5, 5) if (m, e) != (2.5, -3)
+from rwm_lab.panel.charts import LOG_FLOOR, PlotVariants, series
+from rwm_lab.panel.page import Columns, Page
+from rwm_lab.sim.families import family_of
+from rwm_lab.sim.session import Session, StepRecord
+
+COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2")
+TWIN_COLOUR = "rgba(90, 90, 90, 0.7)"
+"""The twin's series: grey, as its ghost (the reach plot's rotation is orange)."""
+MAX_GAIN_SERIES = 6
+"""More actuators than this are drawn as their min, mean and max gain."""
+PLOTS = (  # key, title, y label, y_soft: the axis reaches at least this far
+    ("reward", "reward", "reward / step", (0.0, None)),
+    ("latent_error", "latent error (log10)", "log10 mean sq.", (None, None)),
+    ("ac", "|a_c|", "action units", (0.0, 0.01)),
+    ("gains", "gains (1 + p)", "gain", (0.0, 1.2)),
+    ("rotation", "rotation (deg)", "degrees", (None, None)),
 )
-"""Steps between y ticks: none below 0.001, since the page prints tick values with at most
-three decimals (finer steps would label two ticks alike)."""
-Y_LABEL_MAX_CHARS = 16
-"""A y-axis label longer than this does not fit beside a plot of the default size."""
+"""(0 for quantities >= 0, so a steady value is seen against 0, not zoomed into its rounding
+noise)"""
 
 
-def series(label: str, stroke: str, points: bool = False, width: float = 1.5) -> uplot.Series:
-    """A line (or, `points=True`, points only) series."""
-    if points:
-        return uplot.Series(
-            label=label,
-            stroke=stroke,
-            width=0,
-            points=uplot.Series_Points(show=True, size=5, fill=stroke),
-        )
-    return uplot.Series(label=label, stroke=stroke, width=width)
+def log10(x: np.ndarray) -> np.ndarray:
+    """log10 drawn on a linear axis (uPlot's own log axis labels 1e-5 as "0")."""
+    return np.log10(np.maximum(x, LOG_FLOOR))
 
 
-def add_plot(
-    gui,
-    title: str,
-    specs: Sequence[uplot.Series],
-    x_label: str = "step",
-    y_label: str = "",
-    order: float | None = None,
-    y_range: tuple[float, float] | None = None,
-    visible: bool = True,
-    y_soft: tuple[float | None, float | None] = (None, None),
-):
-    """A live uPlot: axis titles that fit, at least two y ticks, room above the top tick.
-
-    `y_range`: a fixed y range; `y_soft` (low, high): the y axis reaches at least down to low
-    and up to high (a near-constant signal keeps several distinct ticks instead of one)."""
-    if len(y_label) > Y_LABEL_MAX_CHARS:
-        raise ValueError(f"y label {y_label!r} is longer than {Y_LABEL_MAX_CHARS} characters")
-    scales = {"x": uplot.Scale(time=False, auto=True)}
-    if y_range is not None:
-        scales["y"] = uplot.Scale(auto=False, range=y_range)
-    elif y_soft != (None, None):
-        # uPlot's range config: a soft limit in mode 1 is used whenever the data lie inside it
-        lo, hi = y_soft
-        part = lambda v: {"pad": 0.1} if v is None else {"pad": 0.1, "soft": v, "mode": 1}
-        scales["y"] = uplot.Scale(auto=True, range={"min": part(lo), "max": part(hi)})
-    axis = {"font": AXIS_FONT, "labelFont": AXIS_FONT, "labelSize": 16, "labelGap": 2}
-    return gui.add_uplot(
-        data=tuple(np.zeros(1) for _ in range(len(specs) + 1)),
-        series=(uplot.Series(label=x_label), *specs),
-        title=title,
-        scales=scales,
-        axes=(
-            uplot.Axis(label=x_label, size=36, space=50, **axis),
-            # space: the least pixels between y ticks (uPlot's default 30 leaves one tick on
-            # a short plot)
-            uplot.Axis(label=y_label, size=52, space=22, incrs=Y_INCRS, **axis),
-        ),
-        padding=(14, 22, 0, 0),
-        aspect=PLOT_ASPECT,
-        order=order,
-        visible=visible,
-    )
+def finite(x: np.ndarray) -> np.ndarray:
+    return np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
 
 
-class PlotVariants:
-    """One chart per series layout (key), all at the same place in the panel; one shown."""
+class LivePlots:
+    """The Live plots folder and the columns it plots."""
 
-    def __init__(
-        self,
-        gui,
-        folder,
-        title: str,
-        x_label: str,
-        y_label: str,
-        order: float,
-        y_soft: tuple[float | None, float | None] = (None, None),
-    ):
-        self.gui, self.folder, self.title, self.y_soft = gui, folder, title, y_soft
-        self.x_label, self.y_label, self.order = x_label, y_label, order
-        self.handles: dict[tuple, object] = {}
-        self.key: tuple | None = None
-        self.generation = 0
-        """Flipped by `renew`: the next `use` shows a chart the page mounts afresh."""
-        self.aspect = PLOT_ASPECT
-        self.visible = True
-
-    def renew(self) -> None:
-        """After a scene switch: the next `use` shows the other of two charts per layout
-        (hidden until now, so the page mounts it with no x range carried over)."""
-        self.generation ^= 1
-
-    def use(self, key: tuple, specs: Sequence[uplot.Series], y_range=None):
-        """Show the chart for `key` (made the first time, with `specs`); hide the others."""
-        key = (self.generation, *key)
-        if key not in self.handles:
-            with self.folder:
-                self.handles[key] = add_plot(
-                    self.gui,
-                    self.title,
-                    specs,
-                    self.x_label,
-                    self.y_label,
-                    order=self.order + 1e-3 * len(self.handles),
-                    y_range=y_range,
-                    visible=False,
-                    y_soft=self.y_soft,
+    def __init__(self, page: Page):
+        self.page = page
+        gui = page.gui
+        with gui.add_folder("Live plots") as self.folder:
+            # One chart per series layout, never re-configured (see rwm_lab.panel.charts).
+            self.variants = {
+                key: PlotVariants(
+                    gui, self.folder, title, "step", y_label, order=3e4 + i, y_soft=soft
                 )
-            self.handles[key].aspect = self.aspect
-        for k, h in self.handles.items():
-            want = self.visible and k == key
-            if h.visible != want:
-                h.visible = want
-        self.key = key
-        return self.handles[key]
+                for i, (key, title, y_label, soft) in enumerate(PLOTS)
+            }
+        n = page.window
+        self.steps = Columns(n, ("step", "reward", "latent_error", "ac", "rotation"))
+        self.twin = Columns(n, ("step", "reward", "latent_error"))
+        self.gains = Columns(n, ("gain",))
+        self.gain_labels: tuple[str, ...] = ()
+        self.reaching = True
+        self._rotation_range: tuple[float, float] | None = None
 
     @property
-    def active(self):
-        return self.handles[self.key]
+    def active(self) -> dict:
+        """The charts shown now: reward, latent_error, ac, gains (and rotation)."""
+        return {k: v.active for k, v in self.variants.items() if v.key is not None and v.visible}
 
-    def set_visible(self, on: bool) -> None:
-        self.visible = on
-        for k, h in self.handles.items():
-            want = on and k == self.key
-            if h.visible != want:
-                h.visible = want
+    def install(self, session: Session) -> None:
+        """A new session: its actuators' gains, empty windows, charts the page mounts afresh."""
+        names = session.env.actuator_names
+        self.gains = Columns(self.page.window, names)
+        self.gain_labels = tuple(
+            [f"gain {n}" for n in names]
+            if len(names) <= MAX_GAIN_SERIES
+            else ["gain min", "gain mean", "gain max"]
+        )
+        self.steps.clear()
+        self.twin.clear()
+        self.reaching = family_of(session.scene).reaching
+        for variants in self.variants.values():  # no x range kept from the old scene
+            variants.renew()
+        self.variants["rotation"].set_visible(self.reaching)
+        self._rotation_range = None
+
+    def add(self, r: StepRecord) -> None:
+        ac = float(np.linalg.norm(r.ac))
+        self.steps.append(
+            step=r.step, reward=r.reward, latent_error=r.latent_error, ac=ac, rotation=r.angle_deg
+        )
+        self.gains.append(**dict(zip(self.gains.names, np.asarray(r.gains, np.float64))))
+
+    def add_twin(self, r: StepRecord) -> None:
+        self.twin.append(step=r.step, reward=r.reward, latent_error=r.latent_error)
+
+    def show(self, twin: bool) -> None:
+        """The charts for this scene (its actuators), with the twin's series or without."""
+        v = self.variants
+        tw = (series("No-Adaptation twin", TWIN_COLOUR),) if twin else ()
+        key = ("twin",) if twin else ()
+        v["reward"].use(key, (series("reward", "#2ca02c"), *tw))
+        v["latent_error"].use(key, (series("latent error", "#d62728"), *tw))
+        v["ac"].use((), (series("|a_c|", "#1f77b4"),))
+        v["gains"].use(
+            self.gain_labels,
+            tuple(series(lb, c) for lb, c in zip(self.gain_labels, COLOURS * 3)),
+        )
+        if self.reaching:
+            self._use_rotation_plot(0.0, 0.0)
+
+    def _use_rotation_plot(self, low: float, high: float):
+        """The rotation plot with a y range that holds [low, high] and 0 (several ticks even
+        while the rotation is constant): a new range only when the data leave the old one."""
+        r = self._rotation_range
+        if r is None or low < r[0] or high > r[1]:
+            span = max(abs(low), abs(high), 45.0)
+            top = 10.0 * math.ceil(1.1 * span / 10.0)
+            r = (-top if low < 0 else -5.0, top if high >= 0 else 5.0)
+            self._rotation_range = r
+        return self.variants["rotation"].use(
+            ("range", *r), (series("rotation", "#ff7f0e"),), y_range=r
+        )
+
+    def draw(self, twin: bool) -> None:
+        """Loop thread, each frame with new steps: hand the windows to the charts."""
+        m = finite(self.steps.table())
+        col = {name: m[:, i] for i, name in enumerate(self.steps.names)}
+        v = self.variants
+        if twin:
+            t = finite(self.twin.table("reward", "latent_error"))
+            n = min(len(t), len(m))
+            step = col["step"][-n:]
+            v["reward"].active.data = (step, col["reward"][-n:], t[-n:, 0])
+            v["latent_error"].active.data = (
+                step,
+                log10(col["latent_error"][-n:]),
+                log10(t[-n:, 1]),
+            )
+        else:
+            v["reward"].active.data = (col["step"], col["reward"])
+            v["latent_error"].active.data = (col["step"], log10(col["latent_error"]))
+        step = col["step"]
+        v["ac"].active.data = (step, col["ac"])
+        gains = finite(self.gains.table())
+        if len(self.gains.names) <= MAX_GAIN_SERIES:
+            v["gains"].active.data = (step, *gains.T)
+        else:
+            v["gains"].active.data = (step, gains.min(1), gains.mean(1), gains.max(1))
+        if self.reaching:
+            angle = col["rotation"]
+            plot = self._use_rotation_plot(float(angle.min()), float(angle.max()))
+            plot.data = (step, angle)
 
     def set_aspect(self, aspect: float) -> None:
-        self.aspect = aspect
-        for h in self.handles.values():
-            h.aspect = aspect
+        for variants in self.variants.values():
+            variants.set_aspect(aspect)

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-CONTROLLERS = ("none", "rwm", "jacobian", "identify", "oracle")
-PERTURBATION_MODES = ("off", "step", "drift", "rotation", "curl")
+from rwm_lab.config.scene import ControllerConfig, field_range
+from rwm_lab.config.sections import CONTROLLERS, PERTURBATION_MODES
 
 
 @dataclass(frozen=True)
@@ -108,7 +108,9 @@ COMMANDS = CommandTable(
             lambda s, name: s.set_controller(name), _check_choice("name", CONTROLLERS)
         ),
         "reset_controller": Command(lambda s: s.reset_controller(), _no_check),
-        "set_lr": Command(lambda s, lr: s.set_lr(lr), _check_number("lr", 1e-6, 10.0)),
+        "set_lr": Command(
+            lambda s, lr: s.set_lr(lr), _check_number("lr", *field_range(ControllerConfig, "lr"))
+        ),
         "set_drift_speed": Command(
             lambda s, factor: s.set_drift_speed(factor), _check_number("factor", 0.01, 100.0)
         ),

@@ -266,3 +266,56 @@ def condition_session(scene: Scene, condition: Condition | str, seed: int) -> Se
         agent = OnlineTDMPC2Agent(load_checked_path(scene), seed=seed)
         return Session(scene, controller="none", seed=seed, agent=agent)
     return Session(condition_scene(scene, condition), controller=condition.controller, seed=seed)
+
+
+class Conditions(str):
+    """Comma-separated conditions of the registry (`rwm,none`, `rwm[lr=1e-3]`): the one type
+    of every `--controllers` (names, fields and the form of their values checked as parsed);
+    the text as written, its conditions in `labels`."""
+
+    METAVAR = "CONDITIONS"
+
+    @classmethod
+    def parse(cls, text: str) -> Conditions:
+        check_conditions(text)
+        return cls(text)
+
+    @property
+    def labels(self) -> list[str]:
+        return split_conditions(self)
+
+
+class OneCondition(str):
+    """One condition of the registry (`--controller`), checked as parsed."""
+
+    METAVAR = "CONDITION"
+
+    @classmethod
+    def parse(cls, text: str) -> OneCondition:
+        labels = check_conditions(text)
+        if len(labels) != 1:
+            raise ConditionError(f"{text!r}: accepted: one condition")
+        return cls(labels[0])
+
+
+def on_scene(scene: Scene, labels) -> list[str] | None:
+    """The conditions `labels` names (a list, a `Conditions` or one label), each checked on
+    `scene` with its values (ConditionError, one line, before any work otherwise); None stays
+    None."""
+    if labels is None:
+        return None
+    if isinstance(labels, Conditions):
+        labels = labels.labels
+    labels = [labels] if isinstance(labels, str) else list(labels)
+    for label in labels:
+        check_condition(label, scene)
+    return labels
+
+
+HELP = {
+    "names": ", ".join(CONDITIONS),
+    "registry": "; ".join(f"{n} ({c.help})" for n, c in CONDITIONS.items()),
+    "form": "`name[field=value;...]` sets [controller] fields on top, e.g. "
+    "rwm[lr=1e-3;hidden=[64,64]]",
+}
+"""What option help texts say of conditions: {names}, {registry} and {form} in a docstring."""

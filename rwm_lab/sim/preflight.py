@@ -82,3 +82,30 @@ def build_session(
         ) from exc
     check_agent(session)
     return session
+
+
+def build_condition_session(
+    scene: Scene,
+    condition: str | None = None,
+    perturbation: str | None = None,
+    seed: int | None = None,
+) -> Session:
+    """A checked Session of `scene` running the registry's `condition` (`rwm-paper`,
+    `rwm[lr=0.01]`, ...; None: the scene's own controller), checked as `build_session` checks."""
+    from rwm_lab.sim.conditions import condition_scene, condition_session, parse_condition
+
+    if condition is None:
+        return build_session(scene, perturbation=perturbation, seed=seed)
+    cond = parse_condition(condition)[0]
+    if cond.controller != "online":
+        return build_session(
+            condition_scene(scene, cond), cond.controller, perturbation=perturbation, seed=seed
+        )
+    if perturbation not in (None, "scene"):
+        scene = scene.replace("perturbation", mode=perturbation)
+    if seed is not None:
+        check_seed(seed)
+    check_env(scene, seed)
+    session = condition_session(scene, cond, scene.run.seed if seed is None else seed)
+    check_agent(session)
+    return session

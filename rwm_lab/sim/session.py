@@ -19,6 +19,7 @@ last good state, never zeros; `Session.resets` and `StepRecord.resets` count the
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,13 +34,15 @@ from rwm_lab.core.controllers import (
     JacobianController,
     NoController,
     OracleController,
+    RWMConfig,
     RWMController,
     Transition,
 )
 from rwm_lab.core.dynamics import dynamics_adapter
 from rwm_lab.core.metrics import Reach
-from rwm_lab.core.perturb import Perturbation, PerturbationState, apply_perturbation
+from rwm_lab.core.perturb import Perturbation, PerturbationState
 from rwm_lab.envs import SimulationDiverged
+from rwm_lab.envs.perturbed import PerturbedEnv
 from rwm_lab.envs.registry import build_env
 from rwm_lab.sim.commands import COMMANDS, CONTROLLERS, PERTURBATION_MODES
 
@@ -119,25 +122,17 @@ def _inner_controller(
             agent.action_dim, cfg.eta, cfg.jacobian_mode, cfg.jacobian_leak, cfg.damping
         )
     if name == "rwm":
-        return RWMController(
-            agent.latent_dim,
-            agent.action_dim,
-            agent.next,
-            cfg.hidden,
-            cfg.lr,
-            cfg.optimizer,
-            cfg.horizon,
-            cfg.rho,
-            cfg.leak,
-            cfg.init_gain,
-            cfg.update_every,
-            seed=seed,
-            precondition=cfg.precondition,
-            damping=cfg.damping,
-            windup_gain=cfg.windup_gain,
-            max_step=cfg.max_step,
-        )
+        return RWMController(rwm_config(cfg, agent.latent_dim, agent.action_dim, seed), agent.next)
     raise ValueError(f"unknown controller {name!r}; accepted: {', '.join(CONTROLLERS)}")
+
+
+def rwm_config(cfg: ControllerConfig, latent_dim: int, action_dim: int, seed: int) -> RWMConfig:
+    """pi_c's `RWMConfig` from a scene's `[controller]` (the fields both name alike)."""
+    shared = {f.name for f in dataclasses.fields(RWMConfig)} & {
+        f.name for f in dataclasses.fields(ControllerConfig)
+    }
+    values = {k: getattr(cfg, k) for k in shared if k not in ("latent_dim", "action_dim", "seed")}
+    return RWMConfig(latent_dim=latent_dim, action_dim=action_dim, seed=seed, **values)
 
 
 class Session:
@@ -164,6 +159,8 @@ class Session:
             self.agent.next, self.agent.fast_dynamics(), self.agent.action_jacobian
         )
         self.perturbation = Perturbation(scene.perturbation, self.env.actuator_names, self.seed)
+        self.body = PerturbedEnv(self.env, self.perturbation)
+        """The env as every step executes on it: the action through the perturbation."""
         self._drift_base = (
             scene.perturbation.drift_tau_steps,
             scene.perturbation.drift_sin_period_steps,
@@ -268,13 +265,11 @@ class Session:
         # a_c corrects the base action as executed (a0 clipped to the bound); the outer clamp
         # only guards rounding, since a_c lies in usable_range(a0, bound)
         action = np.clip(np.clip(a0.numpy(), -bound, bound) + ac.numpy(), -bound, bound)
-        effective = apply_perturbation(action, pert)
-        if hasattr(env, "curl"):  # a velocity-dependent force field, applied by the body
-            env.curl = pert.curl
-        try:
-            obs_next, reward, done, info = env.step(effective)
+        try:  # the state drawn above, so the step applies what the oracle was told
+            obs_next, reward, done, info = self.body.step(action, pert)
         except SimulationDiverged as exc:
-            return self._diverged(exc, obs, z, a0, ac, action, effective, pert)
+            return self._diverged(exc, obs, z, a0, ac, action, self.body.effective_action, pert)
+        effective = self.body.effective_action
         agent.observe(obs, action, reward, obs_next, done)  # the online baseline learns here
         model_obs = info.get("model_obs", obs_next)
         with torch.no_grad():

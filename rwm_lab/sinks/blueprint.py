@@ -102,15 +102,30 @@ def blueprint(layout: Layout) -> rrb.Blueprint:
     `trail_s` seconds, one log-scaled density tensor per condition, and the reaches (point mass)
     or forward speed and height (dm_control). Time series show the whole history up to the
     time cursor."""
-    lay = layout
+    right = [_path_view(layout), _density_tabs(layout), *_task_series(layout)]
+    shares = [1.0, 1.4] + [1.0] * (len(right) - 2)  # the density image a little larger
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(*_left_series(layout)),
+            rrb.Vertical(*right, row_shares=shares),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline="step", state="collapsed"),
+        collapse_panels=True,
+    )
 
-    def both(path: str) -> list[str]:
-        return [path, f"/twin{path}"] if lay.twin else [path]
 
+def _both(lay: Layout, path: str) -> list[str]:
+    """`path` and, with a twin, the twin's."""
+    return [path, f"/twin{path}"] if lay.twin else [path]
+
+
+def _left_series(lay: Layout) -> list[rrb.TimeSeriesView]:
+    """The time series: errors, reward, |a_c|, the perturbation, returns, Theorem 1."""
     left = [
-        _series("latent error (mean squared, latent units)", both("/metrics/latent_error")),
-        _series("reward per agent step (task reward, unitless)", both("/metrics/reward")),
-        _series("controller |a_c| (action units)", both("/controller/ac_norm")),
+        _series("latent error (mean squared, latent units)", _both(lay, "/metrics/latent_error")),
+        _series("reward per agent step (task reward, unitless)", _both(lay, "/metrics/reward")),
+        _series("controller |a_c| (action units)", _both(lay, "/controller/ac_norm")),
         _series(
             "perturbation: gains 1 + p (unitless) and ON (0/1)",
             ["/perturbation/gain/**", "/perturbation/on"],
@@ -118,9 +133,11 @@ def blueprint(layout: Layout) -> rrb.Blueprint:
     ]
     if lay.planar:
         left.append(_series("perturbation: rotation (deg)", ["/perturbation/rotation_deg"]))
-    left.append(_series("episode return (sum of reward per step)", both("/episode/return")))
+    left.append(_series("episode return (sum of reward per step)", _both(lay, "/episode/return")))
     if lay.fell:
-        left.append(_series("episode ended in a fall (1 = fell, 0 = stood)", both("/episode/fell")))
+        left.append(
+            _series("episode ended in a fall (1 = fell, 0 = stood)", _both(lay, "/episode/fell"))
+        )
     if lay.theory:
         left += [
             _series(
@@ -138,10 +155,15 @@ def blueprint(layout: Layout) -> rrb.Blueprint:
                 ],
             ),
         ]
+    return left
+
+
+def _path_view(lay: Layout) -> rrb.Spatial2DView:
+    """The trajectory over the last `trail_s` seconds: the x-y workspace, or a body's path."""
     trail = f"{lay.trail_s:.2g} s"
     if lay.planar:
         x0, x1, y0, y1 = lay.extent
-        path_view = rrb.Spatial2DView(
+        return rrb.Spatial2DView(
             origin="/",
             contents=[
                 "/task/path",
@@ -155,21 +177,24 @@ def blueprint(layout: Layout) -> rrb.Blueprint:
             # the path's frame is flipped (y up, `task` is logged with scale y = -1)
             visual_bounds=rrb.VisualBounds2D(x_range=[x0, x1], y_range=[-y1, -y0]),
         )
-    else:
-        x0, x1, h0, h1 = lay.path_extent
-        path_view = rrb.Spatial2DView(
-            origin="/",
-            contents=[
-                "/task/path",
-                "/task/body",
-                "/task/ground",
-                "/task/scale_bar",
-                *(["/twin/task/path", "/twin/task/body"] if lay.twin else []),
-            ],
-            name=f"{lay.body} path, last {trail}: x relative to now, height (m)",
-            visual_bounds=rrb.VisualBounds2D(x_range=[x0, x1], y_range=[-h1, -h0]),
-        )
-    density = rrb.Tabs(
+    x0, x1, h0, h1 = lay.path_extent
+    return rrb.Spatial2DView(
+        origin="/",
+        contents=[
+            "/task/path",
+            "/task/body",
+            "/task/ground",
+            "/task/scale_bar",
+            *(["/twin/task/path", "/twin/task/body"] if lay.twin else []),
+        ],
+        name=f"{lay.body} path, last {trail}: x relative to now, height (m)",
+        visual_bounds=rrb.VisualBounds2D(x_range=[x0, x1], y_range=[-h1, -h0]),
+    )
+
+
+def _density_tabs(lay: Layout) -> rrb.Tabs:
+    """One log-scaled density tensor per condition, as tabs."""
+    return rrb.Tabs(
         *(
             rrb.TensorView(
                 origin=f"/density/{cond}",
@@ -183,27 +208,21 @@ def blueprint(layout: Layout) -> rrb.Blueprint:
         ),
         name="trajectory density",
     )
-    right: list = [path_view, density]
+
+
+def _task_series(lay: Layout) -> list[rrb.TimeSeriesView]:
+    """The reaches' directional error (point mass), or forward speed and height."""
     if lay.planar:
         # no legend: the baseline's reaches lie near 0, where a legend box would hide them
         twin = ", grey: No-Adaptation twin" if lay.twin else ""
-        right.append(
+        return [
             _series(
                 f"reach directional error (deg){twin}",
-                both("/reach/directional_error_deg"),
+                _both(lay, "/reach/directional_error_deg"),
                 legend=False,
             )
-        )
-    else:
-        right += [
-            _series("forward speed (m/s)", both("/task/forward_speed")),
-            _series(f"{lay.body} height (m)", both("/task/head_height")),
         ]
-    shares = [1.0, 1.4] + [1.0] * (len(right) - 2)  # the density image a little larger
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(*left), rrb.Vertical(*right, row_shares=shares), column_shares=[3, 2]
-        ),
-        rrb.TimePanel(timeline="step", state="collapsed"),
-        collapse_panels=True,
-    )
+    return [
+        _series("forward speed (m/s)", _both(lay, "/task/forward_speed")),
+        _series(f"{lay.body} height (m)", _both(lay, "/task/head_height")),
+    ]

@@ -17,7 +17,7 @@ Layout (a public interface, documented in the README):
   `task` carries a static y-flip so that rerun's 2-D view (y down) shows y and height up
 - `theory/L`, `theory/alpha`, `theory/epsilon`, `theory/P`, `theory/bound`,
   `theory/error_norm`, `theory/assumption_holds`: Theorem 1's gauge, every step while
-  `run.theory` is on (rwm_lab.core.theory)
+  `run.theory` is on (rwm_lab.core.theorem1)
 - `density/<condition>`: trajectory-density heatmaps, log(1 + steps per bin), dimensions named
   by the scene's `run.density_labels` with their ranges, condition "unperturbed" or
   "perturbed-<controller>", refreshed every `run.density_every` steps
@@ -44,9 +44,7 @@ where the reserve allows, so the file stays readable with every step up to the f
 from __future__ import annotations
 
 import errno
-import math
 import os
-import re
 import time
 import uuid
 from collections import defaultdict
@@ -57,24 +55,35 @@ import rerun as rr
 
 from rwm_lab.config.scene import Scene
 from rwm_lab.core.metrics import TrajectoryDensity
+from rwm_lab.sim.families import POINTMASS_DT, family_of
+from rwm_lab.sim.families import TRAIL_S as DMC_TRAIL_S
 from rwm_lab.sim.session import StepRecord
-from rwm_lab.sinks.blueprint import (
-    COLOURS,
-    TWIN,
-    TWIN_COLOUR,
-    Layout,
-    actuator_colours,
-    blueprint,
+from rwm_lab.sinks.blueprint import COLOURS, TWIN_COLOUR, Layout, blueprint
+from rwm_lab.sinks.files import (
+    RESERVE_BYTES,
+    RecordingWriteError,
+    check_destination,
+    default_recording_path,
+    safe_file_stem,
 )
 from rwm_lab.sinks.labels import density_axis_labels
+from rwm_lab.sinks.record_static import log_static
+from rwm_lab.sinks.trail import TRAIL_POINTS, Trail
 
-POINTMASS_DT = 0.01
-"""The point mass's agent step, seconds (only for the length of its trail)."""
-DMC_TRAIL_S = 2.0
-"""Seconds of a dm_control body's path in `task/path`."""
-TRAIL_POINTS = 24
-"""Most points in one `task/path` strip (a longer window is thinned, the newest point kept):
-~200 bytes a step, so that a full disk still leaves room for the last buffer and the footer."""
+__all__ = [
+    "DMC_TRAIL_S",
+    "POINTMASS_DT",
+    "RESERVE_BYTES",
+    "TRAIL_POINTS",
+    "RecordingWriteError",
+    "RerunRecorder",
+    "check_destination",
+    "default_recording_path",
+    "density_conditions",
+    "layout",
+    "safe_file_stem",
+    "trail_seconds",
+]
 
 
 def density_conditions(scene: Scene, twin: bool = False) -> tuple[str, ...]:
@@ -90,91 +99,22 @@ def density_conditions(scene: Scene, twin: bool = False) -> tuple[str, ...]:
 def layout(scene: Scene, twin: bool = False, conditions: tuple[str, ...] | None = None) -> Layout:
     """The `Layout` of a recording of `scene`."""
     run, env = scene.run, scene.env
-    planar = env.kind == "pointmass"
     return Layout(
-        planar=planar,
+        planar=family_of(scene).reaching,
         conditions=density_conditions(scene, twin) if conditions is None else conditions,
         extent=run.density_extent,
         twin=twin,
         theory=run.theory,
-        fell=env.kind == "dmc" and env.domain == "humanoid",
+        fell=not family_of(scene).reaching and env.domain == "humanoid",
         body="head" if env.domain == "humanoid" else "torso",
         trail_s=trail_seconds(scene),
     )
 
 
 def trail_seconds(scene: Scene) -> float:
-    """Seconds of trajectory in `task/path`: one trial (out and back) for the point mass, else
-    DMC_TRAIL_S."""
-    if scene.env.kind == "pointmass":
-        return round(scene.env.trial_steps * POINTMASS_DT, 6)
-    return DMC_TRAIL_S
-
-
-RESERVE_BYTES = 384 * 1024
-"""Free space kept on the recording's file system for the last buffer and the footer, per
-session recorded (a twin doubles the buffer): ~200 kB measured at a full disk, with margin."""
-
-
-class RecordingWriteError(OSError):
-    """The recording could not be written (full disk, I/O error); the run must stop."""
-
-
-def check_destination(path: str | Path, overwrite: bool = False) -> Path:
-    """`path` if a recording can be written there, else an OSError naming the problem.
-
-    Refused: a directory, anything that is not a regular file, an existing file unless
-    `overwrite`, a folder that cannot be created or written to."""
-    p = Path(path)
-    if p.is_dir():
-        raise IsADirectoryError(errno.EISDIR, "is a directory; accepted: a file path", str(p))
-    if p.exists() or p.is_symlink():
-        if not p.is_file():
-            raise OSError(errno.EINVAL, "is not a regular file; accepted: a file path", str(p))
-        if not overwrite:
-            raise FileExistsError(
-                errno.EEXIST, "exists; pass --overwrite to replace it, or another --out", str(p)
-            )
-        if not os.access(p, os.W_OK):
-            raise PermissionError(errno.EACCES, "is not writable", str(p))
-    parent = p.parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise type(exc)(exc.errno, f"cannot create the folder ({exc.strerror})", str(parent))
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise PermissionError(errno.EACCES, "the folder is not writable", str(parent))
-    probe = parent / f".rwm-lab-probe-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    try:  # os.access says yes to root on a read-only mount: try it
-        probe.write_bytes(b"x")
-    except OSError as exc:
-        raise type(exc)(exc.errno, f"cannot write in the folder ({exc.strerror})", str(parent))
-    finally:
-        probe.unlink(missing_ok=True)
-    return p
-
-
-def safe_file_stem(name: str) -> str:
-    """A scene name reduced to A-Z a-z 0-9 . _ - (never a path, never hidden)."""
-    stem = re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip(".-_")[:64]
-    return stem or "recording"
-
-
-def default_recording_path(
-    directory: str | Path, scene_name: str, stamp: str | None = None
-) -> Path:
-    """`directory/<scene>-<time>.rrd` from a sanitised scene name, numbered if it exists;
-    always inside `directory`."""
-    base = Path(directory).resolve()
-    stamp = stamp or time.strftime("%Y%m%d-%H%M%S")
-    stem = f"{safe_file_stem(scene_name)}-{stamp}"
-    path, k = base / f"{stem}.rrd", 1
-    while path.exists():
-        k += 1
-        path = base / f"{stem}-{k}.rrd"
-    if path.resolve().parent != base:  # cannot happen with a safe stem; kept as the rule
-        raise ValueError(f"recording name {path.name!r} would leave {base}")
-    return path
+    """Seconds of trajectory in `task/path`: one trial (out and back) for a reach, else
+    DMC_TRAIL_S (the task family's `trail_seconds`)."""
+    return family_of(scene).trail_seconds(scene)
 
 
 SCALAR_TASK_VALUES = ("head_height", "forward_speed")
@@ -205,11 +145,11 @@ class RerunRecorder:
         self._size = -1
         self.scene = scene
         self.actuator_names = actuator_names
-        self.planar = scene.env.kind == "pointmass"
+        self.planar = family_of(scene).reaching
         self.rec = rr.RecordingStream("rwm_lab", recording_id=str(uuid.uuid4()))
         self.rec.save(str(self.path), default_blueprint=blueprint(layout(scene, twin)))
         self.trail_s = trail_seconds(scene)
-        self._trails: dict[str, _Trail] = {}
+        self._trails: dict[str, Trail] = {}
         self.flush_every = flush_every
         self.flush_seconds = flush_seconds
         self._last_flush = time.monotonic()
@@ -221,7 +161,7 @@ class RerunRecorder:
         self._density_axes = None
         self.steps_written = 0
         self.steps_seen = 0
-        self._log_static()
+        log_static(self.rec, scene, layout(scene), actuator_names, self._prefixes)
 
     @property
     def _prefixes(self) -> tuple[str, ...]:
@@ -231,152 +171,6 @@ class RerunRecorder:
     def _buf(self) -> dict[str, list]:
         """The main session's buffer (the twin's is `_bufs["twin/"]`)."""
         return self._bufs[""]
-
-    def _log_static(self) -> None:
-        """Series names (with units) and colours, the path views' frame and references."""
-        rec = self.rec
-        names = {
-            "metrics/latent_error": "latent error",
-            "metrics/reward": "reward",
-            "controller/ac_norm": "|a_c|",
-            "controller/resets": "divergence-guard events",
-        }
-        lay = layout(self.scene)
-        if not self.planar:
-            names["task/forward_speed"] = "forward speed (m/s)"
-            names["task/head_height"] = f"{lay.body} height (m)"
-        if lay.fell:
-            names["episode/fell"] = "fell (0/1)"
-        points = {"episode/return": "episode return"}
-        if self.planar:
-            points["reach/directional_error_deg"] = "directional error (deg)"
-        for p in self._prefixes:
-            tag = TWIN if p else ""
-
-            def colour(key, p=p):
-                return TWIN_COLOUR if p else COLOURS[key]
-
-            for key, name in names.items():
-                rec.log(
-                    f"{p}{key}",
-                    rr.SeriesLines(
-                        names=name + tag, colors=[colour(key)], widths=1.0 if p else 2.5
-                    ),
-                    static=True,
-                )
-            for key, name in points.items():
-                rec.log(
-                    f"{p}{key}",
-                    rr.SeriesPoints(
-                        names=name + tag, colors=[colour(key)], marker_sizes=3 if p else 4
-                    ),
-                    static=True,
-                )
-            # 2-D views draw y downwards: the task's frame is flipped so that y (or height) is up
-            rec.log(f"{p}task", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
-            rec.log(
-                f"{p}task/path",
-                rr.LineStrips2D.from_fields(
-                    colors=[colour("task/path")], radii=[0.0012 if self.planar else 0.012]
-                ),
-                static=True,
-            )
-        if not self.planar:
-            for p in self._prefixes:
-                rec.log(
-                    f"{p}task/body",
-                    rr.Points2D.from_fields(
-                        colors=[TWIN_COLOUR if p else COLOURS["task/path"]], radii=[0.04]
-                    ),
-                    static=True,
-                )
-        colours = actuator_colours(len(self.actuator_names))
-        for name, rgb in zip(self.actuator_names, colours, strict=True):
-            rec.log(
-                f"perturbation/gain/{name}",
-                rr.SeriesLines(names=f"gain {name}", colors=[rgb]),
-                static=True,
-            )
-        rec.log(
-            "perturbation/on",
-            rr.SeriesLines(names="ON (0/1)", colors=[COLOURS["perturbation/on"]], widths=2),
-            static=True,
-        )
-        if self.planar:
-            rec.log(
-                "perturbation/rotation_deg",
-                rr.SeriesLines(
-                    names="rotation (deg)", colors=[COLOURS["perturbation/rotation_deg"]], widths=2
-                ),
-                static=True,
-            )
-        for key in ("bound", "error_norm", "L", "alpha", "P", "epsilon", "assumption_holds"):
-            if not self.scene.run.theory:
-                break
-            rec.log(
-                f"theory/{key}",
-                rr.SeriesLines(names=key, colors=[COLOURS[f"theory/{key}"]]),
-                static=True,
-            )
-        self._log_references()
-        rec.log(
-            "scene",
-            rr.TextDocument(
-                f"scene {self.scene.name}: {self.scene.description}\nfile: {self.scene.path}"
-            ),
-            static=True,
-        )
-
-    def _log_references(self) -> None:
-        """What the 2-D path view is read against: the point mass's 8 targets and a 5 cm bar;
-        a dm_control body's ground line and a 1 m bar."""
-        rec = self.rec
-        if self.planar:
-            from rwm_lab.envs.pointmass import target_positions
-
-            targets = target_positions(self.scene.env.target_radius)
-            rec.log(
-                "task/targets",
-                rr.Points2D(targets, radii=0.005, colors=[[200, 200, 200]]),
-                static=True,
-            )
-            x0, _, y0, _ = self.scene.run.density_extent
-            bx, by = x0 + 0.03, y0 + 0.04
-            rec.log(
-                "task/scale_bar",
-                rr.LineStrips2D(
-                    [[[bx, by], [bx + 0.05, by]]],
-                    radii=0.0008,
-                    colors=[[60, 60, 60]],
-                    labels=["5 cm"],
-                    show_labels=True,
-                ),
-                static=True,
-            )
-            return
-        x0, x1, _, _ = Layout(planar=False).path_extent
-        rec.log(
-            "task/ground",
-            rr.LineStrips2D(
-                [[[x0, 0.0], [x1, 0.0]]],
-                radii=0.01,
-                colors=[[120, 90, 60]],
-                labels=["ground (height 0)"],
-                show_labels=True,
-            ),
-            static=True,
-        )
-        rec.log(
-            "task/scale_bar",
-            rr.LineStrips2D(
-                [[[x1 - 0.25, 0.0], [x1 - 0.25, 1.0]]],
-                radii=0.008,
-                colors=[[60, 60, 60]],
-                labels=["1 m"],
-                show_labels=True,
-            ),
-            static=True,
-        )
 
     def __call__(self, r: StepRecord) -> None:
         self.steps_seen += 1
@@ -413,7 +207,7 @@ class RerunRecorder:
             b["perturbation/rotation_deg"].append(r.angle_deg)
             b["task/position"].append(r.task["position"])
             b["task/target"].append(r.task["target"])
-        trail = self._trails.setdefault(prefix, _Trail(self.trail_s, relative=not self.planar))
+        trail = self._trails.setdefault(prefix, Trail(self.trail_s, relative=not self.planar))
         if self.planar:
             b["task/path"].append(trail.add(r, *r.task["position"]))
         elif "head_height" in r.task and "forward_speed" in r.task:
@@ -471,7 +265,7 @@ class RerunRecorder:
     def density_dim_names(self) -> tuple[str, str]:
         """The density tensors' (row, column) names: the y and x axes and the ranges they span,
         margins included (rows run from the highest y down, columns from the lowest x)."""
-        x, y = density_axis_labels(self.scene.run, self.density)
+        x, y = density_axis_labels(self.scene, self.density)
         x0, x1, y0, y1 = self.density.extent
         m = self.density_margin() / self.density.bins
         dx, dy = m * (x1 - x0), m * (y1 - y0)
@@ -479,7 +273,7 @@ class RerunRecorder:
 
     def _log_density(self, step: int) -> None:
         self.rec.set_time("step", sequence=step)
-        axes = self.density.axis_labels(), self.density.extent
+        axes = density_axis_labels(self.scene, self.density), self.density.extent
         if self.density.counts and axes != self._density_axes:  # once fitted (latent-pca)
             (x, y), (x0, x1, y0, y1) = axes
             self.rec.log(
@@ -612,43 +406,3 @@ class RerunRecorder:
         finally:
             rec.disconnect()
             self.rec = None
-
-
-class _Trail:
-    """The last `seconds` of a body's 2-D trajectory, restarted at each episode.
-
-    `relative`: x is the integral of the forward speed over the trail, shown relative to now
-    (a dm_control body walks tens of metres an episode; the walker's observation holds no x);
-    otherwise (x, y) as given. Each `add` returns the strip to log: every `stride`-th step's
-    point (the same steps from one strip to the next, so the drawn path does not shimmer) and
-    the newest, at most TRAIL_POINTS points (a recording's size grows with them every step)."""
-
-    def __init__(self, seconds: float, relative: bool):
-        self.seconds, self.relative = seconds, relative
-        self.steps: list[int] = []
-        self.t: list[float] = []
-        self.xy: list[tuple[float, float]] = []
-        self.episode = -1
-        self.x = 0.0
-        self.stride = 0
-
-    def add(self, r: StepRecord, x: float | None, y: float) -> np.ndarray:
-        if r.episode != self.episode:
-            self.steps, self.t, self.xy, self.episode, self.x = [], [], [], r.episode, 0.0
-        else:
-            dt = r.sim_time - self.t[-1]
-            if not self.stride and dt > 0:  # from the agent step's length, once
-                self.stride = max(1, math.ceil(self.seconds / dt / (TRAIL_POINTS - 2)))
-            if self.relative:
-                self.x += float(r.task["forward_speed"]) * dt
-        self.steps.append(r.step)
-        self.t.append(r.sim_time)
-        self.xy.append((self.x if x is None else float(x), float(y)))
-        while self.t[0] < r.sim_time - self.seconds - 1e-9:
-            del self.steps[0], self.t[0], self.xy[0]
-        keep = np.asarray(self.steps) % max(self.stride, 1) == 0
-        keep[-1] = True
-        pts = np.asarray(self.xy, dtype=np.float32)[keep][-TRAIL_POINTS:]
-        if self.relative:
-            pts[:, 0] -= self.x
-        return pts

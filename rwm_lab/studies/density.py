@@ -135,7 +135,7 @@ def run_density(scene: Scene, controllers: list[str], steps: int, seed: int, out
     summary = {"scene": scene.name, "seed": seed, **summarise(density, runs)}
     out_dir.mkdir(parents=True, exist_ok=True)
     png = out_dir / f"{scene.name}-density.png"
-    labels = density_axis_labels(scene.run, density)
+    labels = density_axis_labels(scene, density)
     summary["axis_labels"] = list(labels)  # what `axes` (the observation indices) are
     plot(density, summary, png, f"{scene.name}, seed {seed}: trajectory density", labels)
     (out_dir / f"{scene.name}-density.json").write_text(json.dumps(summary, indent=2))

@@ -3,47 +3,15 @@
 Every condition runs the same scene and seed, so it meets the same perturbation schedule. For
 each cycle k, No Adaptation's mean reward while ON maps to 0 and while OFF (the OFF period that
 follows) to 1; its control error ON maps to 1 and OFF to 0. Medians over cycles come with
-bootstrapped 95% intervals.
+bootstrapped 95% intervals. The runs' per-step traces are `rwm_lab.studies.traces`.
 """
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass
-
 import numpy as np
 
 from rwm_lab.core.metrics import median_ci, normalise_error, normalise_reward
-from rwm_lab.sim.run import run
-from rwm_lab.sim.session import Session, StepRecord
-
-
-@dataclass
-class Trace:
-    """Per-step arrays of one run."""
-
-    reward: np.ndarray
-    latent_error: np.ndarray
-    ac_norm: np.ndarray
-    on: np.ndarray
-    cycle: np.ndarray
-    wall_s: float
-
-    @classmethod
-    def collect(cls, session: Session, steps: int, sinks=()) -> Trace:
-        """Run `session` for `steps` agent steps through `run`, keeping the per-step arrays."""
-        rows: list[tuple] = []
-
-        def sink(r: StepRecord) -> None:
-            rows.append(
-                (r.reward, r.latent_error, float(np.linalg.norm(r.ac)), r.perturbation_on, r.cycle)
-            )
-
-        t = time.perf_counter()
-        run(session, steps, (sink, *sinks))
-        wall = time.perf_counter() - t
-        a = np.array(rows, dtype=np.float64)
-        return cls(a[:, 0], a[:, 1], a[:, 2], a[:, 3] > 0.5, a[:, 4].astype(int), wall)
+from rwm_lab.studies.traces import Trace
 
 
 def cycle_means(t: Trace, k: int) -> dict[str, float]:

@@ -1,10 +1,10 @@
 """Measurements for the humanoid scenes: falls and stand reward per controller, through the
 Session, so that the lab reproduces every number.
 
-    python -m rwm_lab.studies.humanoid episodes --variants none,rwm,jacobian --seeds 0-19
-    python -m rwm_lab.studies.humanoid long --variants none,rwm --seeds 0-2 --steps 5000
-    python -m rwm_lab.studies.humanoid models --checkpoints A.safetensors,B.safetensors
-    python -m rwm_lab.studies.humanoid combine A.json B.json --out AB.json
+    rwm-lab humanoid episodes --variants none,rwm,jacobian --seeds 0-19
+    rwm-lab humanoid long --variants none,rwm --seeds 0-2 --steps 5000
+    rwm-lab humanoid models --checkpoints A.safetensors,B.safetensors
+    rwm-lab humanoid combine A.json B.json --out AB.json
 
 `episodes`: one Session per seed (the scene's perturbation, the seed's gains and initial state),
 run until its first episode ends (500 agent steps or a fall); the same seed meets the same
@@ -15,13 +15,12 @@ actuators while the perturbation is ON (the scene's `perturbation.swap`).
 never reset): falls and reward in ON and OFF periods, |a_c| at the end of each OFF period.
 `combine`: `long` results of the same scene, steps and overrides on other seeds, reported as one
 (the comparisons to `none` take every seed).
-`models`: the world models' k-step prediction errors on fresh held-out rollouts, and their latent
-error with and without the scene's perturbation (how visible the perturbation is to F).
+`models` (`rwm_lab.studies.humanoid_models`): the world models' k-step prediction errors on
+fresh held-out rollouts, and their latent error with and without the scene's perturbation.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -29,28 +28,13 @@ from pathlib import Path
 
 import numpy as np
 
-from rwm_lab.agents.lqr import compute_standing_lqr
-from rwm_lab.agents.world_models import load_world_model
-from rwm_lab.config.process import configure_process
+from rwm_lab.config.options import parse_seeds
 from rwm_lab.config.scene import Scene, load_scene
-from rwm_lab.core.metrics import binomial_ci, normalise_reward, seed_bootstrap_ci
-from rwm_lab.envs.registry import build_env
-from rwm_lab.sim.conditions import CONDITIONS, condition_session, split_conditions
+from rwm_lab.core.metrics import binomial_ci, normalise_reward, seed_bootstrap
+from rwm_lab.sim.conditions import condition_session, split_conditions
 from rwm_lab.sim.run import run
 from rwm_lab.sim.run import run_episode as run_episode_records
-from rwm_lab.sim.session import Session
-from rwm_lab.training.fit_world_model import collect_rollouts, validate
 from rwm_lab.training.runfolder import git_commit
-
-
-def parse_seeds(text: str) -> list[int]:
-    """'0-19' or '1,2,5' or '0-4,10'."""
-    seeds = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        seeds += list(range(int(a), int(b) + 1)) if b else [int(a)]
-    return seeds
-
 
 UPRIGHT_HEAD_HEIGHT = 1.0
 """A step counts as upright while the head is above this (m), as in the walk trainer's eval."""
@@ -257,7 +241,7 @@ def normalised_on_reward(none: list[dict], other: list[dict]) -> dict:
         normalise_reward(o["reward_per_step_on"], n["reward_per_step_on"], n["reward_per_step_off"])
         for n, o in zip(none, other, strict=True)
     ]
-    median, lo, hi = seed_bootstrap_ci([[v] for v in values])
+    median, lo, hi = seed_bootstrap([[v] for v in values], stages=2)
     return {"per_seed": values, "median": median, "ci95": [lo, hi]}
 
 
@@ -480,87 +464,12 @@ def cmd_combine(args) -> int:
     return 0
 
 
-def cmd_models(args) -> int:
-    """F's accuracy on fresh held-out rollouts and the perturbation's visibility in the latent."""
-    scene = load_scene(args.scene, args.overrides)
-    env = build_env(scene, 12345)
-    controller = compute_standing_lqr(env)
-    data = collect_rollouts(
-        env, controller, args.steps, (0.0, 0.05, 0.1, 0.2, 0.3), (0.0, 0.9), seed=777
-    )
-    out = {}
-    for ckpt in args.checkpoints.split(","):
-        model, meta = load_world_model(ckpt)
-        row = validate(model, data, 3)
-        # Latent error with the scene's perturbation vs without, No Adaptation, first 100 steps.
-        for mode in ("off", "scene"):
-            s = scene.replace("agent", checkpoint=ckpt)
-            errs = []
-            for seed in parse_seeds(args.seeds):
-                session = Session(s, controller="none", perturbation=mode, seed=seed)
-                errs += [r.latent_error for r in run_episode_records(session, 100)]
-            row[f"latent_error_{mode}"] = float(np.mean(errs))
-        row["perturbation_snr"] = row["latent_error_scene"] / row["latent_error_off"]
-        out[ckpt] = {"kind": meta["kind"], **row}
-        print(ckpt, json.dumps(out[ckpt]), flush=True)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(out, indent=1) + "\n")
-    return 0
-
-
-def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m rwm_lab.studies.humanoid", description=__doc__.split("\n\n")[0]
-    )
-    sub = p.add_subparsers(dest="command", required=True)
-    e = sub.add_parser("episodes", help="falls and reward per controller variant")
-    e.add_argument(
-        "--variants",
-        default="none,rwm,jacobian",
-        help=f"comma-separated conditions: {', '.join(CONDITIONS)} (optionally "
-        "name[key=value;...])",
-    )
-    e.add_argument("--swap", default="", help="two actuator names exchanged while ON")
-    g = sub.add_parser("long", help="one long Session per seed over the ON/OFF schedule")
-    g.add_argument("--variants", default="none,rwm,jacobian", help="as for `episodes`")
-    g.add_argument("--steps", type=int, default=5000, help="agent steps per seed")
-    g.add_argument("--figure", type=Path, default=None, help="PNG: falls and reward per seed")
-    m = sub.add_parser("models", help="world-model accuracy and perturbation visibility")
-    m.add_argument("--checkpoints", required=True, help="comma-separated world-model files")
-    m.add_argument("--steps", type=int, default=10_000, help="agent steps of held-out rollouts")
-    for q in (e, g, m):
-        q.add_argument("--scene", default="humanoid-stand", help="scene name or path")
-        q.add_argument(
-            "--set",
-            dest="overrides",
-            action="append",
-            default=[],
-            help="scene override section.key=value (repeatable)",
-        )
-        q.add_argument("--seeds", default="0-19", help="e.g. 0-19 or 100-129")
-        q.add_argument("--out", type=Path, default=None, help="JSON results file")
-    for q in (e, g):
-        q.add_argument("--checkpoint", default="", help="world model (default: the scene's)")
-    c = sub.add_parser("combine", help="`long` results of the same settings on other seeds as one")
-    c.add_argument(
-        "files",
-        nargs="+",
-        help="JSON files written by `long --out`, each optionally FILE:VARIANTS (only those "
-        "variants from it)",
-    )
-    c.add_argument("--variants", default="", help="keep only these (default: all)")
-    c.add_argument("--out", type=Path, default=None, help="JSON results file")
-    c.add_argument("--figure", type=Path, default=None, help="PNG: falls and reward per seed")
-    return p
-
-
 def main(argv: list[str] | None = None) -> int:
-    configure_process()
-    args = parser().parse_args(argv)
-    commands = {"episodes": cmd_episodes, "long": cmd_long, "models": cmd_models,
-                "combine": cmd_combine}  # fmt: skip
-    return commands[args.command](args)
+    """`python -m rwm_lab.studies.humanoid` = `rwm-lab humanoid` (episodes, long, models,
+    combine)."""
+    from rwm_lab.studies.options import alias
+
+    return alias("humanoid", argv)
 
 
 if __name__ == "__main__":

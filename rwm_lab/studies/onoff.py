@@ -10,14 +10,14 @@ Adaptation hardly drops, which the normalisation must leave out.
 
 from __future__ import annotations
 
-import argparse
 import re
 from pathlib import Path
 
 import numpy as np
 
-from rwm_lab.studies.experiment import Trace, complete_cycles, cycle_means
-from rwm_lab.studies.sweep import seed_bootstrap
+from rwm_lab.core.metrics import seed_bootstrap
+from rwm_lab.studies.experiment import complete_cycles, cycle_means
+from rwm_lab.studies.traces import Trace
 
 NAME = re.compile(r"^(?P<scene>.+)-seed(?P<seed>\d+)-(?P<condition>.+)\.npz$")
 
@@ -45,30 +45,33 @@ def on_off(traces: dict[int, Trace]) -> dict[str, tuple[float, float, float]]:
             on.append([np.mean([c["reward_on"] for c in cycles])])
             off.append([np.mean([c["reward_off"] for c in cycles])])
     return {
-        "on": seed_bootstrap(on, np.mean),
-        "off": seed_bootstrap(off, np.mean),
+        "on": seed_bootstrap(on, np.mean, stages=1),
+        "off": seed_bootstrap(off, np.mean, stages=1),
         "seeds": len(on),
     }
 
 
+def report(folder: Path) -> str:
+    """The ON and OFF reward of each condition in `folder`, one line each."""
+    table = read_folder(folder)
+    if not table:
+        return f"{folder}: no experiment traces (<scene>-seed<S>-<condition>.npz)"
+    lines = [f"{folder}: reward per agent step, mean over seeds [95%: one-stage seed bootstrap]"]
+    for cond, traces in table.items():
+        r = on_off(traces)
+        on, off = r["on"], r["off"]
+        lines.append(
+            f"  {cond:16s} seeds {r['seeds']}  ON {on[0]:.3f} [{on[1]:.3f}, {on[2]:.3f}]  "
+            f"OFF {off[0]:.3f} [{off[1]:.3f}, {off[2]:.3f}]"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m rwm_lab.studies.onoff", description=__doc__)
-    p.add_argument("folders", type=Path, nargs="+", help="`rwm-lab experiment --out-dir` folders")
-    args = p.parse_args(argv)
-    for folder in args.folders:
-        table = read_folder(folder)
-        if not table:
-            print(f"{folder}: no experiment traces (<scene>-seed<S>-<condition>.npz)")
-            continue
-        print(f"{folder}: reward per agent step, mean over seeds [seed-bootstrap 95%]")
-        for cond, traces in table.items():
-            r = on_off(traces)
-            on, off = r["on"], r["off"]
-            print(
-                f"  {cond:16s} seeds {r['seeds']}  ON {on[0]:.3f} [{on[1]:.3f}, {on[2]:.3f}]  "
-                f"OFF {off[0]:.3f} [{off[1]:.3f}, {off[2]:.3f}]"
-            )
-    return 0
+    """`python -m rwm_lab.studies.onoff` = `rwm-lab onoff`."""
+    from rwm_lab.studies.options import alias
+
+    return alias("onoff", argv)
 
 
 if __name__ == "__main__":

@@ -23,7 +23,6 @@ runnable scene file covers (the humanoid one with TD-MPC2's sizes, heavier than 
 
 from __future__ import annotations
 
-import argparse
 import math
 import statistics
 import tempfile
@@ -37,7 +36,6 @@ import viser
 import websockets.sync.client
 from viser import _messages
 
-from rwm_lab.config.process import configure_process
 from rwm_lab.config.scene import Scene, available_scenes, load_scene, scene_from_dict
 from rwm_lab.panel.app import LabApp
 
@@ -190,7 +188,7 @@ def _latency(app: LabApp, client: RawClient, repeats: int) -> tuple[list[float],
             want = "none" if app.session.controller.name == "rwm" else "rwm"
             first_step.clear()
             t0 = time.perf_counter()
-            client.send_gui_value(app.rwm_cb._impl.uuid, want == "rwm")
+            client.send_gui_value(app.controller.rwm_cb._impl.uuid, want == "rwm")
             while app.session.controller.name != want:
                 if time.perf_counter() - t0 > 5:
                     raise RuntimeError("the RWM toggle was not applied within 5 s")
@@ -211,7 +209,7 @@ def bench_scene(scene: Scene, seconds: float, repeats: int) -> dict:
     app = LabApp(server, scene, recordings_dir=Path(tempfile.mkdtemp()))
     clients: list[RawClient] = []
     try:
-        app._set_controller("rwm")
+        app.controller.set_controller("rwm")
         app.start()
         clients.append(RawClient(server.get_port()))
         time.sleep(1.0)  # the first client's initial state goes out
@@ -220,7 +218,7 @@ def bench_scene(scene: Scene, seconds: float, repeats: int) -> dict:
         time.sleep(1.0)
         three = _measure(app, clients, seconds)
         applied, stepped = _latency(app, clients[0], repeats)
-        app._set_controller("rwm")
+        app.controller.set_controller("rwm")
         app.runner.set_speed(math.inf)
         time.sleep(0.5)
         fast = _measure(app, clients[:1], seconds)
@@ -254,7 +252,7 @@ def bench_demo(scene: Scene, controller: str, twin: bool = False) -> dict:
         step_s.append(time.perf_counter() - s0)
 
     try:
-        app.twin_cb.value = twin
+        app.controller.twin_cb.value = twin
         app.start()
         client = RawClient(server.get_port())
         time.sleep(1.0)
@@ -266,7 +264,7 @@ def bench_demo(scene: Scene, controller: str, twin: bool = False) -> dict:
         app._frame_costs.clear()
         frames0 = app.runner.frames
         app.runner._step_once = timed_step
-        while not app.demo_md.content.startswith("demo done"):
+        while not app.demo.md.content.startswith("demo done"):
             if time.perf_counter() - t0 > 600:
                 raise RuntimeError("the demo did not finish within 600 s")
             time.sleep(0.005)
@@ -355,9 +353,12 @@ def loop_floor(scene: Scene, steps: int = 3000, repeats: int = 3) -> dict:
     for _ in range(repeats):
         for c, session in sessions.items():
             best[c] = max(best[c], steps_per_second(session, steps))
-    p = scene.perturbation
-    demo_steps = p.offset_steps + p.on_steps + (p.off_steps or p.on_steps)
-    return {"ms": {c: 1e3 / sps for c, sps in best.items()}, "demo_steps": demo_steps}
+    from rwm_lab.panel.demo import demo_steps
+
+    return {
+        "ms": {c: 1e3 / sps for c, sps in best.items()},
+        "demo_steps": demo_steps(scene.perturbation),
+    }
 
 
 def _report_floor(r: dict) -> str:
@@ -408,34 +409,14 @@ def _fmt(rates: list[float]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    configure_process()
-    p = argparse.ArgumentParser(
-        prog="python -m rwm_lab.studies.panel_bench",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument(
-        "--scenes",
-        default=None,
-        help="comma-separated scenes (default: every scene file, plus "
-        "walker-untrained / humanoid-untrained where no scene file covers them)",
-    )
-    p.add_argument("--seconds", type=float, default=4.0, help="seconds per measurement")
-    p.add_argument("--repeats", type=int, default=10, help="RWM toggles for the latency")
-    p.add_argument(
-        "--demo",
-        action="store_true",
-        help="only time the after-effect demo (RWM, then No Adaptation) on pointmass-aftereffect",
-    )
-    p.add_argument(
-        "--twin", action="store_true", help="with --demo: also time RWM with its twin ticked"
-    )
-    p.add_argument(
-        "--max",
-        action="store_true",
-        help="only compare Speed max with the loop alone (rwm-lab bench) on each scene",
-    )
-    args = p.parse_args(argv)
+    """`python -m rwm_lab.studies.panel_bench` = `rwm-lab panel-bench`."""
+    from rwm_lab.studies.options import alias
+
+    return alias("panel-bench", argv)
+
+
+def run(args) -> int:
+    """`rwm-lab panel-bench` with its options (`studies.options.PanelBenchOptions`)."""
     if args.max:
         names = [n.strip() for n in args.scenes.split(",")] if args.scenes else default_scenes()
         for name in names:

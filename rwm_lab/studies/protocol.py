@@ -7,17 +7,17 @@ and one seed's reward trace) and the raw traces as `.npz`.
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
 import json
 from pathlib import Path
 
 import numpy as np
 
 from rwm_lab.config.scene import Scene
-from rwm_lab.sim.conditions import condition_session, parse_condition
+from rwm_lab.core.metrics import BOOTSTRAP_STAGES
+from rwm_lab.sim.conditions import condition_session
 from rwm_lab.sinks.progress import ProgressBar
-from rwm_lab.studies.experiment import Trace, half_recovery_steps, normalised_table
+from rwm_lab.studies.experiment import half_recovery_steps, normalised_table
+from rwm_lab.studies.traces import Trace, as_trace, fingerprint, load_trace, save_trace
 
 
 def unperturbed_check(
@@ -44,34 +44,6 @@ def unperturbed_check(
     return result
 
 
-def trace_digest(scene: Scene, condition: str, seed: int, steps: int) -> str:
-    """What a saved trace was made with: the scene's env, agent and perturbation, the
-    controller settings (not for `none`, which ignores them), the condition, seed and steps."""
-    parts = {k: dataclasses.asdict(getattr(scene, k)) for k in ("env", "agent", "perturbation")}
-    if condition != "none":
-        parts["controller"] = dataclasses.asdict(scene.controller)
-        fields = parse_condition(condition)[0].fields
-        if fields:  # the condition's own settings (the same digest as before for plain names)
-            parts["condition_fields"] = {
-                k: list(v) if isinstance(v, tuple) else v for k, v in sorted(fields.items())
-            }
-    parts["run"] = [condition, seed, steps]
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
-
-
-def _load_trace(path: Path, digest: str) -> Trace | None:
-    """A saved trace, or None (with a note) when it was made with other settings."""
-    with np.load(path) as d:
-        saved = str(d["digest"]) if "digest" in d.files else None
-        trace = Trace(**{k: d[k] for k in d.files if k != "digest"})
-    if saved is None:
-        print(f"note: {path} predates trace fingerprints; reused as it is")
-    elif saved != digest:
-        print(f"note: {path} was made with other scene settings, seed or steps: not reused")
-        return None
-    return trace
-
-
 PROTOCOL_LEGEND = """\
 columns: (n) complete cycles pooled; reward: ON reward per cycle, 0 = No Adaptation's ON mean,
   1 = its OFF mean (higher is better); control error: ON latent prediction error, 1 = No
@@ -92,7 +64,7 @@ def pooled_table(per_seed: dict[int, dict[str, Trace]], min_drop: float = MIN_DR
     Adaptation drop is below `min_drop`; then, seeds as the unit: per-seed medians and a
     two-stage bootstrap (seeds, then cycles within them) of the pooled median. The cycle-level
     interval (cycles treated as independent) is kept as `reward_cycles_ci` for comparison."""
-    from rwm_lab.core.metrics import median_ci, seed_bootstrap_ci
+    from rwm_lab.core.metrics import median_ci, seed_bootstrap
 
     pooled: dict[str, dict] = {}
     excluded: list[dict] = []
@@ -126,8 +98,8 @@ def pooled_table(per_seed: dict[int, dict[str, Trace]], min_drop: float = MIN_DR
         p["per_seed_error_median"] = {
             s: float(np.median(v)) for s, v in by_seed["norm_error_on"].items()
         }
-        p["reward"] = seed_bootstrap_ci(by_seed["norm_reward_on"])
-        p["control_error"] = seed_bootstrap_ci(by_seed["norm_error_on"])
+        p["reward"] = seed_bootstrap(by_seed["norm_reward_on"], stages=2)
+        p["control_error"] = seed_bootstrap(by_seed["norm_error_on"], stages=2)
         p["reward_cycles_ci"] = median_ci(rew)
         p["control_error_cycles_ci"] = median_ci(err)
         p["min_drop"] = min_drop
@@ -140,6 +112,30 @@ def pooled_table(per_seed: dict[int, dict[str, Trace]], min_drop: float = MIN_DR
         p["half_recovery_never"] = int(np.isnan(rec).sum())
         p["ac_off_end"] = [r["ac_off_end"] for r in p["cycles"]]
     return pooled
+
+
+def _traces(
+    scene: Scene, conditions: list[str], seed: int, steps: int, out_dir: Path, reuse: str
+) -> dict[str, Trace]:
+    """One seed's trace of each condition: stored ones reused (`reuse` "yes" or "only") under
+    the same fingerprint (`rwm_lab.studies.traces`), the others run and stored."""
+    out: dict[str, Trace] = {}
+    for cond in conditions:
+        saved = out_dir / f"{scene.name}-seed{seed}-{cond}.npz"
+        key = fingerprint(scene, cond, seed, steps)
+        if reuse != "no" and saved.exists():
+            stored = load_trace(saved, key)
+            if stored is not None:
+                out[cond] = as_trace(stored)
+                continue
+        if reuse == "only":
+            continue
+        session = condition_session(scene, cond, seed)
+        with ProgressBar(steps, f"seed {seed} {cond}", mininterval=2) as bar:
+            out[cond] = Trace.collect(session, steps, [bar])
+        settings = {"scene": scene.name, "condition": cond, "seed": seed, "steps": steps}
+        save_trace(saved, out[cond].arrays(), key, settings)
+    return out
 
 
 def run_step_protocol(
@@ -157,24 +153,7 @@ def run_step_protocol(
     if "none" not in conditions:
         conditions = ["none", *conditions]  # the normalisation needs it
     out_dir.mkdir(parents=True, exist_ok=True)
-    per_seed: dict[int, dict[str, Trace]] = {}
-    for seed in seeds:
-        per_seed[seed] = {}
-        for cond in conditions:
-            saved = out_dir / f"{scene.name}-seed{seed}-{cond}.npz"
-            digest = trace_digest(scene, cond, seed, steps)
-            if reuse != "no" and saved.exists():
-                trace = _load_trace(saved, digest)
-                if trace is not None:
-                    per_seed[seed][cond] = trace
-                    continue
-            if reuse == "only":
-                continue
-            session = condition_session(scene, cond, seed)
-            with ProgressBar(steps, f"seed {seed} {cond}", mininterval=2) as bar:
-                trace = Trace.collect(session, steps, [bar])
-            per_seed[seed][cond] = trace
-            np.savez(saved, digest=digest, **trace.__dict__)
+    per_seed = {s: _traces(scene, conditions, s, steps, out_dir, reuse) for s in seeds}
     if unperturbed_steps:
         unperturbed_check(scene, conditions, seeds[0], unperturbed_steps, out_dir)
     if scene.perturbation.mode == "drift":
@@ -183,7 +162,14 @@ def run_step_protocol(
     path = out_dir / f"{scene.name}-protocol.json"
     path.write_text(
         json.dumps(
-            {"scene": scene.name, "seeds": seeds, "steps": steps, "conditions": table}, indent=2
+            {
+                "scene": scene.name,
+                "seeds": seeds,
+                "steps": steps,
+                "interval": BOOTSTRAP_STAGES[2],
+                "conditions": table,
+            },
+            indent=2,
         )
     )
     print(
@@ -273,7 +259,7 @@ def _report_drift(
 ) -> int:
     """Slow (drifting) perturbations have no OFF periods: report per-episode returns (500
     agent steps) and control error, medians over episodes of all seeds with 95% intervals."""
-    from rwm_lab.core.metrics import seed_bootstrap_ci
+    from rwm_lab.core.metrics import seed_bootstrap
 
     block = 500
     table: dict[str, dict] = {}
@@ -286,8 +272,8 @@ def _report_drift(
             rets[seed] = t.reward[: n * block].reshape(n, block).sum(1)
             errs[seed] = np.nanmean(t.latent_error[: n * block].reshape(n, block), axis=1)
         table[name] = {
-            "episode_return": seed_bootstrap_ci(rets),
-            "control_error": seed_bootstrap_ci(errs),
+            "episode_return": seed_bootstrap(rets, stages=2),
+            "control_error": seed_bootstrap(errs, stages=2),
             "per_seed_return_median": {s: float(np.median(v)) for s, v in rets.items()},
             "episodes": int(sum(len(v) for v in rets.values())),
             "returns": [float(x) for v in rets.values() for x in v],
@@ -302,7 +288,14 @@ def _report_drift(
     path = out_dir / f"{scene.name}-protocol.json"
     path.write_text(
         json.dumps(
-            {"scene": scene.name, "seeds": seeds, "steps": steps, "conditions": table}, indent=2
+            {
+                "scene": scene.name,
+                "seeds": seeds,
+                "steps": steps,
+                "interval": BOOTSTRAP_STAGES[2],
+                "conditions": table,
+            },
+            indent=2,
         )
     )
     print(

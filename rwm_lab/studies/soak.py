@@ -10,8 +10,6 @@ means nothing accumulates per step. Then `rerun rrd verify` is the check of the 
 
 from __future__ import annotations
 
-import argparse
-import tempfile
 import time
 from pathlib import Path
 
@@ -75,18 +73,10 @@ def soak(scene_name: str, steps: int, out: Path, overrides: list[str]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m rwm_lab.studies.soak", description=__doc__)
-    p.add_argument("--steps", type=int, default=1_000_000, help="agent steps (default 1M)")
-    p.add_argument("--scene", default="pointmass-aftereffect", help="scene (default point mass)")
-    p.add_argument("--out", type=Path, default=None, help="the .rrd (default: a temp file)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], help="scene override")
-    args = p.parse_args(argv)
-    if args.out is None:
-        with tempfile.TemporaryDirectory() as d:
-            soak(args.scene, args.steps, Path(d) / "soak.rrd", args.overrides)
-    else:
-        soak(args.scene, args.steps, args.out, args.overrides)
-    return 0
+    """`python -m rwm_lab.studies.soak` = `rwm-lab soak`."""
+    from rwm_lab.studies.options import alias
+
+    return alias("soak", argv)
 
 
 if __name__ == "__main__":

@@ -19,21 +19,21 @@ restore a full-scale base action (|a0| = 1), whatever the controller learns.
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import numpy as np
 
+from rwm_lab.core.metrics import BOOTSTRAP_STAGES, seed_bootstrap
 from rwm_lab.studies.experiment import complete_cycles, cycle_means
-from rwm_lab.studies.sweep import as_trace, load_result, run_sweep, seed_bootstrap
+from rwm_lab.studies.options import STRENGTH_CONTROLLERS as CONTROLLERS  # noqa: F401
+from rwm_lab.studies.options import STRENGTH_SEEDS as EVALUATION_SEEDS  # noqa: F401
+from rwm_lab.studies.sweep import run_sweep
+from rwm_lab.studies.traces import as_trace, load_trace
 
 STRENGTHS = ("-0.5:0.5", "-0.6:-0.2", "-0.75:-0.35", "-0.9:-0.6")
 """(gain_low:gain_high) of p in 1 + p, harmless to damaging."""
 GRID = "perturbation.gain_low+perturbation.gain_high=" + ",".join(STRENGTHS)
-CONTROLLERS = ("none", "rwm", "jacobian", "jacobian-gain", "rwm-paper")
-EVALUATION_SEEDS = "200-204"
-"""Evaluation seeds of walker-step (scenes/walker-step.toml): never used to choose a setting."""
 
 
 def mean_gain(point: dict[str, str]) -> float:
@@ -75,7 +75,7 @@ def curve(summary: dict, traces_dir: Path) -> list[dict]:
             folder = Path(pt.get("folders", {}).get(cond, traces_dir))
             on_means, off_means = [], []
             for key in by_seed.values():
-                result = load_result(folder / f"{key}.npz")
+                result = load_trace(folder / f"{key}.npz", key)
                 if result is None:
                     continue
                 t = as_trace(result)
@@ -86,8 +86,8 @@ def curve(summary: dict, traces_dir: Path) -> list[dict]:
             boot = entry.get("seed_bootstrap", {})
             row["conditions"][cond] = {
                 "seeds": len(on_means),
-                "reward_on": seed_bootstrap(on_means, np.mean),
-                "reward_off": seed_bootstrap(off_means, np.mean),
+                "reward_on": seed_bootstrap(on_means, np.mean, stages=1),
+                "reward_off": seed_bootstrap(off_means, np.mean, stages=1),
                 "norm_reward_on": boot.get("reward"),
                 "norm_control_error": boot.get("control_error"),
                 "cycles_counted": len(entry.get("cycles", [])),
@@ -172,91 +172,32 @@ def plot(rows: list[dict], controllers: list[str], seeds: list[int], path: Path)
     plt.close(fig)
 
 
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value}: accepted: an integer >= 1")
-    return value
-
-
-def main(argv: list[str] | None = None) -> int:
-    from rwm_lab.config.process import configure_process
-    from rwm_lab.sim.conditions import parse_condition
-    from rwm_lab.studies.sweep import parse_seeds
-
-    p = argparse.ArgumentParser(prog="python -m rwm_lab.studies.strength", description=__doc__)
-    p.add_argument(
-        "--out-dir",
-        type=Path,
-        default=Path("recordings/strength"),
-        help="the sweep's traces, summary and the figure (default: recordings/strength)",
-    )
-    p.add_argument(
-        "--seeds",
-        default=EVALUATION_SEEDS,
-        help=f"seeds, a list with ranges (default: the evaluation seeds {EVALUATION_SEEDS})",
-    )
-    p.add_argument(
-        "--controllers",
-        default=",".join(CONTROLLERS),
-        help=f"comma-separated conditions (default: {','.join(CONTROLLERS)})",
-    )
-    p.add_argument(
-        "--steps", type=_positive, default=None, help="agent steps per run (default: the scene's)"
-    )
-    p.add_argument(
-        "--workers",
-        type=_positive,
-        default=None,
-        help="local Ray workers (default: one per core)",
-    )
-    p.add_argument("--figure", type=Path, default=None, help="default: OUT_DIR/walker-strength.png")
-    p.add_argument(
-        "--also",
-        type=Path,
-        action="append",
-        default=[],
-        help="another sweep's OUT_DIR over the same grid: its conditions join the figure",
-    )
-    p.add_argument(
-        "--from-sweep",
-        action="store_true",
-        help="only draw, from the sweep already in OUT_DIR (e.g. one run with --address)",
-    )
-    args = p.parse_args(argv)
-    configure_process()
-    try:
-        seeds = parse_seeds(args.seeds)
-    except ValueError as exc:
-        p.error(str(exc))
-    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    try:
-        for c in controllers:
-            parse_condition(c)
-    except ValueError as exc:
-        p.error(f"--controllers: {exc}")
+def run(opts, seeds: list[int], controllers: list[str]) -> int:
+    """`rwm-lab strength`: the sweep over the mean gain (unless `opts.from_sweep`), then the
+    figure and table of reward against strength."""
     code = 0
-    if not args.from_sweep:
+    if not opts.from_sweep:
         code = run_sweep(
             "walker-step",
             [],
             controllers,
             seeds,
             [GRID],
-            args.steps,
-            args.out_dir,
-            workers=args.workers,
+            opts.steps,
+            opts.out_dir,
+            workers=opts.workers,
         )
-    dirs = [args.out_dir, *args.also]
+    dirs = [opts.out_dir, *opts.also]
     summary = merge(
         [(json.loads((d / "walker-step-sweep.json").read_text()), d / "traces") for d in dirs]
     )
     seeds = summary["seeds"]
-    rows = curve(summary, args.out_dir / "traces")
-    figure = args.figure or args.out_dir / "walker-strength.png"
+    rows = curve(summary, opts.out_dir / "traces")
+    figure = opts.figure or opts.out_dir / "walker-strength.png"
     plot(rows, summary["controllers"], seeds, figure)
     out = figure.with_suffix(".json")
-    out.write_text(json.dumps({"seeds": seeds, "grid": GRID, "rows": rows}, indent=2))
+    table = {"seeds": seeds, "grid": GRID, "interval": BOOTSTRAP_STAGES[1], "rows": rows}
+    out.write_text(json.dumps(table, indent=2))
     for r in rows:
         cells = []
         for cond, c in r["conditions"].items():
@@ -268,6 +209,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"gain {r['mean_gain']:.3f}: " + "; ".join(cells))
     print(f"figure: {figure}\ntable: {out}")
     return code
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m rwm_lab.studies.strength` = `rwm-lab strength`."""
+    from rwm_lab.studies.options import alias
+
+    return alias("strength", argv)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Theorem 1 checked live: `python -m rwm_lab.studies.theory SCENE [--steps N] [--out-dir DIR]`.
 
 Runs the scene's step protocol with its controller through `run`, Theorem 1's gauge
-(`rwm_lab.sinks.theory.TheorySink`) filling in every step, and draws the theorem's bound
+(`rwm_lab.sinks.theorem1_gauge.TheorySink`) filling in every step, and draws the theorem's bound
 `sqrt(epsilon^2 + P^2 / alpha^2)` against the measured `||e||`, with L, alpha, P and where the
 assumption `alpha > L P` holds; writes `<scene>-theory.png` and `<scene>-theory.json` (medians
 of each quantity with the perturbation ON and OFF, and the share of steps where the assumption
@@ -10,18 +10,15 @@ holds and where the error stays under the bound). Also times the loop with and w
 
 from __future__ import annotations
 
-import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from rwm_lab.config.process import configure_process
 from rwm_lab.config.scene import load_scene
 from rwm_lab.sim.conditions import condition_session
 from rwm_lab.sim.run import run
-from rwm_lab.sinks.theory import TheorySink
+from rwm_lab.sinks.theorem1_gauge import TheorySink
 
 
 def measure(scene_name: str, steps: int, overrides: list[str], seed: int | None) -> dict:
@@ -123,33 +120,10 @@ def plot(result: dict, path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
-        prog="python -m rwm_lab.studies.theory",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("scene", help="scene name or .toml path")
-    p.add_argument("--steps", type=int, default=4000, help="agent steps (default 4000)")
-    p.add_argument("--seed", type=int, default=None, help="seed (default: the scene's)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        help="scene override section.key=value (repeatable)",
-    )
-    p.add_argument("--out-dir", type=Path, default=Path("recordings"), help="output folder")
-    args = p.parse_args(argv)
-    configure_process()
-    result = measure(args.scene, args.steps, args.overrides, args.seed)
-    args.out_dir.mkdir(parents=True, exist_ok=True)
-    s = result["summary"]
-    png = args.out_dir / f"{s['scene']}-theory.png"
-    plot(result, png)
-    (args.out_dir / f"{s['scene']}-theory.json").write_text(json.dumps(s, indent=2) + "\n")
-    print(json.dumps(s, indent=2))
-    print(f"figure: {png}")
-    return 0
+    """`python -m rwm_lab.studies.theory` = `rwm-lab theory`."""
+    from rwm_lab.studies.options import alias
+
+    return alias("theory", argv)
 
 
 if __name__ == "__main__":

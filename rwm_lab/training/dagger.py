@@ -1,6 +1,6 @@
 """Distil the MPPI planner into a fast walking policy (`rwm-lab train humanoid-walk --dagger`).
 
-DAgger (Ross et al. 2011): the planner of the scene `scene` (its `[agent]` `mppi_*` settings, on
+DAgger (Ross et al. 2011): the planner of the scene `scene` (its `[agent.mppi]` settings, on
 the nominal body, no perturbation) labels every state the rollouts visit with its action; the
 rollouts of iteration k execute the planner's action with probability `beta ** k` per step and
 the learner's otherwise, so iteration 0 is behaviour cloning and later iterations visit the
@@ -37,7 +37,9 @@ from rwm_lab.agents.lqr import compute_standing_lqr
 from rwm_lab.agents.mppi import MPPIPlanner
 from rwm_lab.config.scene import load_scene
 from rwm_lab.envs import SimulationDiverged
+from rwm_lab.envs.perturbed import PerturbedEnv
 from rwm_lab.envs.registry import build_env
+from rwm_lab.envs.seeds import episode_seed, evaluation_env_seed
 from rwm_lab.training.options import TrainerCommand
 from rwm_lab.training.runfolder import (
     Loop,
@@ -50,6 +52,8 @@ from rwm_lab.training.runfolder import (
 
 UPRIGHT_HEAD_HEIGHT = 1.0
 """An evaluation step counts as upright while the head is above this height (m)."""
+EVAL_START = episode_seed(0, 0, "evaluation")
+"""Reset seed of the first evaluation episode: the same starts for every run seed."""
 WARM_STARTS = ("planner", "learner")
 """`DaggerConfig.warm_start`'s choices."""
 CURVE_KEYS = ("iteration", "labels", "mean_return", "mean_upright_frac", "mean_forward_speed",
@@ -161,8 +165,9 @@ class Learner:
         self.labels = list(state["labels"].numpy()) if state["labels"].numel() else []
 
 
-def evaluate(learner: Learner, env, episodes: int, steps: int, seed: int) -> dict:
-    """The policy alone from standing starts (module docstring)."""
+def evaluate(learner: Learner, env: PerturbedEnv, episodes: int, steps: int, seed: int) -> dict:
+    """The policy alone from standing starts (module docstring); episode i from reset seed
+    `seed` + i."""
     returns, upright, speeds, falls = [], [], [], 0
     for ep in range(episodes):
         obs, ret, up, speed = env.reset(seed=seed + ep), 0.0, 0, []
@@ -191,14 +196,36 @@ def evaluate(learner: Learner, env, episodes: int, steps: int, seed: int) -> dic
     }
 
 
+def _fit_and_evaluate(
+    learner, eval_env, cfg: DaggerConfig, loop, rng, iteration, p_planner, export
+):
+    """After iteration `iteration`'s labels: fit the policy to every label, evaluate it alone."""
+    state = loop.state
+    t0 = time.perf_counter()
+    mse = learner.fit(rng)
+    state["update_time_s"] += time.perf_counter() - t0
+    state["updates"] += 1
+    state["iteration"] = iteration + 1
+    ev = evaluate(learner, eval_env, cfg.eval_episodes, cfg.eval_steps, EVAL_START)
+    ev.update(iteration=iteration + 1, labels=len(learner.labels), fit_mse=mse,
+              p_planner=p_planner, warm_start=cfg.warm_start)  # fmt: skip
+    loop.evaluated(ev, export)
+    tqdm.write(
+        f"iteration {iteration + 1}: {len(learner.labels)} labels, fit mse "
+        f"{mse:.4f}; alone: return {ev['mean_return']:.1f}, upright "
+        f"{ev['mean_upright_frac']:.2f}, v_x {ev['mean_forward_speed']:.2f} m/s, "
+        f"falls {ev['falls']}/{ev['episodes']}"
+    )
+
+
 def train(run: Path, cfg: DaggerConfig, resume: bool, command: list[str]) -> dict:
     """The DAgger loop; returns the final loop state."""
     scene = load_scene(cfg.scene, ["perturbation.mode=off"])
     if scene.agent.kind != "mppi":
         raise ValueError(f"--scene {cfg.scene}: agent.kind is {scene.agent.kind!r}, not 'mppi'")
     folder = RunFolder(run)
-    env = build_env(scene, cfg.seed)
-    eval_env = build_env(scene, cfg.seed + 10_000)
+    env = PerturbedEnv(build_env(scene, cfg.seed))
+    eval_env = PerturbedEnv(build_env(scene, evaluation_env_seed(cfg.seed)))
     lqr = compute_standing_lqr(env)
     planner = MPPIPlanner(scene.agent, env, lqr.q_ref, lqr.u_ref, cfg.seed)
     learner = Learner(cfg, env.obs_dim, env.action_dim, float(env.action_bound))
@@ -222,7 +249,7 @@ def train(run: Path, cfg: DaggerConfig, resume: bool, command: list[str]) -> dic
             iteration = state["step"] // cfg.iteration_steps
             p_planner = cfg.beta**iteration
             end = min((iteration + 1) * cfg.iteration_steps, cfg.steps)
-            obs = env.reset(seed=cfg.seed * 1_000_003 + state["episode"])
+            obs = env.reset(seed=episode_seed(cfg.seed, state["episode"]))
             planner.reset()
             ret, length, fell, upright, speed = 0.0, 0, False, 0, 0.0
             while length < cfg.episode_steps and state["step"] < end:
@@ -255,21 +282,7 @@ def train(run: Path, cfg: DaggerConfig, resume: bool, command: list[str]) -> dic
                    "mean_forward_speed": speed / max(length, 1)},
             )  # fmt: skip
             if state["step"] >= end:  # an iteration's labels are in: fit and evaluate
-                t0 = time.perf_counter()
-                mse = learner.fit(rng)
-                state["update_time_s"] += time.perf_counter() - t0
-                state["updates"] += 1
-                state["iteration"] = iteration + 1
-                ev = evaluate(learner, eval_env, cfg.eval_episodes, cfg.eval_steps, 20_000)
-                ev.update(iteration=iteration + 1, labels=len(learner.labels), fit_mse=mse,
-                          p_planner=p_planner, warm_start=cfg.warm_start)  # fmt: skip
-                loop.evaluated(ev, export)
-                tqdm.write(
-                    f"iteration {iteration + 1}: {len(learner.labels)} labels, fit mse "
-                    f"{mse:.4f}; alone: return {ev['mean_return']:.1f}, upright "
-                    f"{ev['mean_upright_frac']:.2f}, v_x {ev['mean_forward_speed']:.2f} m/s, "
-                    f"falls {ev['falls']}/{ev['episodes']}"
-                )
+                _fit_and_evaluate(learner, eval_env, cfg, loop, rng, iteration, p_planner, export)
             loop.checkpoint(learner, rng, lambda _: None)  # every episode end: labels are dear
     except KeyboardInterrupt:  # Ctrl-C, SIGTERM, SIGHUP: keep every label taken so far
         loop.checkpoint(learner, rng, lambda _: None)

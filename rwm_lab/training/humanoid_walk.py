@@ -33,23 +33,23 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from rwm_lab.agents.checkpoint import read_safetensors
 from rwm_lab.agents.lqr import compute_standing_lqr
-from rwm_lab.agents.sac import SAC, ResidualLQR, ResidualLQREnv, SACConfig
+from rwm_lab.agents.sac import ResidualLQR, ResidualLQREnv, SACConfig
 from rwm_lab.core.replay import action_cost
 from rwm_lab.envs import SimulationDiverged
 from rwm_lab.envs.dmc import DMCEnv
-from rwm_lab.envs.standing import FOOT_GEOMS, standing_pose
+from rwm_lab.envs.perturbed import PerturbedEnv
+from rwm_lab.envs.seeds import episode_seed, evaluation_env_seed
+from rwm_lab.envs.standing import set_standing_state
 from rwm_lab.training.options import TrainerCommand
 from rwm_lab.training.runfolder import (
     Loop,
@@ -59,6 +59,8 @@ from rwm_lab.training.runfolder import (
     run_manifest,
     write_manifest,
 )
+from rwm_lab.training.sac import SAC
+from rwm_lab.training.sac_replay import Replay
 
 UPRIGHT_HEAD_HEIGHT = 1.0
 """Evaluation counts a step as upright while the head is above this height (m; ~1.47 standing)."""
@@ -142,111 +144,24 @@ def training_reward(env: DMCEnv, action: np.ndarray, cfg: TrainConfig) -> float:
     )
 
 
-@functools.lru_cache(maxsize=4)
-def _reference(model_id: int, model: mujoco.MjModel) -> tuple[np.ndarray, float]:
-    q = standing_pose(model)
-    return q, _lowest_foot_point(model, q)
-
-
-def _lowest_foot_point(model: mujoco.MjModel, q: np.ndarray) -> float:
-    """Height of the lowest point of the foot capsules in pose q."""
-    data = mujoco.MjData(model)
-    data.qpos[:] = q
-    mujoco.mj_kinematics(model, data)
-    ids = [model.geom(n).id for n in FOOT_GEOMS]
-    # A capsule's axis is its local z; half-length size[1], radius size[0].
-    axis_z = np.abs(data.geom_xmat[ids, 8])
-    return float(np.min(data.geom_xpos[ids, 2] - model.geom_size[ids, 1] * axis_z
-                        - model.geom_size[ids, 0]))  # fmt: skip
-
-
-def standing_start(env: DMCEnv, seed: int, pose_noise: float, velocity_noise: float) -> None:
-    """`DMCEnv.initial_state` hook: the standing pose with seeded noise, facing +x."""
-    model, physics = env.model, env.physics
-    q_ref, foot_ref = _reference(id(model), model)
-    rng = np.random.default_rng(seed)
-    dq = rng.normal(0.0, pose_noise, model.nv)
-    dq[:3] = dq[5] = 0.0  # no root translation, no heading change
-    q = q_ref.copy()
-    mujoco.mj_integratePos(model, q, dq, 1.0)
-    q[2] += foot_ref - _lowest_foot_point(model, q)
-    with physics.reset_context():
-        physics.data.qpos[:] = q
-        physics.data.qvel[:] = rng.normal(0.0, velocity_noise, model.nv)
-
-
-def make_env(cfg: TrainConfig, seed: int, fall_height: float) -> DMCEnv | ResidualLQREnv:
-    """Humanoid-walk, action repeat 2, bound [-2, 2], standing starts; with `residual_lqr` the
-    state-obs env behind `ResidualLQREnv`."""
+def make_env(cfg: TrainConfig, seed: int, fall_height: float) -> PerturbedEnv | ResidualLQREnv:
+    """Humanoid-walk, action repeat 2, bound [-2, 2], standing starts (`envs.standing`, with
+    this config's noise), through the rollout wrapper; with `residual_lqr` the state-obs env
+    behind `ResidualLQREnv`."""
     hook = functools.partial(
-        standing_start, pose_noise=cfg.pose_noise, velocity_noise=cfg.velocity_noise
+        set_standing_state, pose_noise=cfg.pose_noise, velocity_noise=cfg.velocity_noise
     )
-    env = DMCEnv("humanoid", "walk", action_repeat=2, action_bound=2.0, seed=seed,
-                 initial_state=hook, fall_height=fall_height,
-                 obs_mode="state" if cfg.residual_lqr else "features")  # fmt: skip
+    env = PerturbedEnv(DMCEnv("humanoid", "walk", action_repeat=2, action_bound=2.0, seed=seed,
+                              initial_state=hook, fall_height=fall_height,
+                              obs_mode="state" if cfg.residual_lqr else "features"))  # fmt: skip
     if not cfg.residual_lqr:
         return env
     return ResidualLQREnv(env, ResidualLQR(compute_standing_lqr(env), cfg.residual_scale))
 
 
-class Replay:
-    """Transitions in numpy arrays, persisted as append-only chunks plus a tail."""
-
-    FIELDS = ("obs", "action", "reward", "next_obs", "discount")
-
-    def __init__(self, capacity: int, obs_dim: int, action_dim: int, chunk: int = 5_000):
-        self.obs = np.zeros((capacity, obs_dim), np.float32)
-        self.action = np.zeros((capacity, action_dim), np.float32)
-        self.reward = np.zeros(capacity, np.float32)
-        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
-        self.discount = np.zeros(capacity, np.float32)
-        self.size, self.chunk, self.chunks_saved = 0, chunk, 0
-
-    def add(self, obs, action, reward: float, next_obs, discount: float) -> None:
-        """Append one transition (the buffer holds the whole run: no overwriting)."""
-        i = self.size
-        if i >= len(self.reward):
-            raise ValueError(f"replay is full ({i} transitions); raise its capacity")
-        self.obs[i], self.action[i], self.reward[i] = obs, action, reward
-        self.next_obs[i], self.discount[i] = next_obs, discount
-        self.size = i + 1
-
-    def sample(self, rng: np.random.Generator, batch: int) -> tuple[torch.Tensor, ...]:
-        """Uniform minibatch: (B, obs), (B, act), (B,), (B, obs), (B,) tensors."""
-        idx = rng.integers(0, self.size, batch)
-        return tuple(torch.from_numpy(getattr(self, f)[idx]) for f in self.FIELDS)
-
-    def _slice(self, lo: int, hi: int) -> dict[str, np.ndarray]:
-        return {f: getattr(self, f)[lo:hi] for f in self.FIELDS}
-
-    def save(self, folder: Path, tail_path: Path) -> None:
-        """Write the complete chunks not yet on disk, and the rest to `tail_path`."""
-        folder.mkdir(parents=True, exist_ok=True)
-        while (self.chunks_saved + 1) * self.chunk <= self.size:
-            k = self.chunks_saved
-            tmp = folder / f"chunk_{k:05d}.tmp.npz"
-            np.savez(tmp, **self._slice(k * self.chunk, (k + 1) * self.chunk))
-            os.replace(tmp, folder / f"chunk_{k:05d}.npz")
-            self.chunks_saved += 1
-        lo = self.chunks_saved * self.chunk
-        np.savez(tail_path, size=np.array(self.size), **self._slice(lo, self.size))
-
-    def load(self, folder: Path, tail_path: Path) -> None:
-        """Inverse of `save` (chunks beyond the tail's size are ignored)."""
-        with np.load(tail_path, allow_pickle=False) as t:
-            size = int(t["size"])
-            n_chunks = size // self.chunk
-            for k in range(n_chunks):
-                with np.load(folder / f"chunk_{k:05d}.npz", allow_pickle=False) as c:
-                    for f in self.FIELDS:
-                        getattr(self, f)[k * self.chunk : (k + 1) * self.chunk] = c[f]
-            for f in self.FIELDS:
-                getattr(self, f)[n_chunks * self.chunk : size] = t[f]
-        self.size, self.chunks_saved = size, n_chunks
-
-
-def evaluate(learner: SAC, env: DMCEnv, episodes: int, seed: int) -> dict:
-    """Mean-action episodes of full length: task return, upright fraction, forward speed."""
+def evaluate(learner: SAC, env: PerturbedEnv | ResidualLQREnv, episodes: int, seed: int) -> dict:
+    """Mean-action episodes of full length (episode i from reset seed `seed` + i): task return,
+    upright fraction, forward speed."""
     returns, upright, torso_up, speed, hspeed, first_fall, actions = [], [], [], [], [], [], []
     diverged = []
     for i in range(episodes):
@@ -310,7 +225,8 @@ def train(run: Path, cfg: TrainConfig, sac_cfg: SACConfig, resume: bool, command
     """The training loop; returns the final loop state."""
     folder = RunFolder(run)
     env = make_env(cfg, cfg.seed, cfg.fall_height)
-    eval_env = make_env(cfg, cfg.seed + 10_000, 0.0)
+    eval_env = make_env(cfg, evaluation_env_seed(cfg.seed), 0.0)
+    torch.manual_seed(cfg.seed)  # the initial weights (torch starts from a random seed)
     learner = SAC(env.obs_dim, env.action_dim, sac_cfg)
     if cfg.residual_lqr:  # mean residual 0 (pi0 starts as the LQR stand), log-std mid-range
         with torch.no_grad():
@@ -336,7 +252,7 @@ def train(run: Path, cfg: TrainConfig, sac_cfg: SACConfig, resume: bool, command
     metrics: dict = {}
     gamma = sac_cfg.gamma
     while state["step"] < cfg.steps and not out_of_time():
-        obs = env.reset(seed=cfg.seed * 1_000_003 + state["episode"])
+        obs = env.reset(seed=episode_seed(cfg.seed, state["episode"]))
         ep_return, ep_train, ep_len, done, fell = 0.0, 0.0, 0, False, False
         while not done:
             if state["step"] < cfg.seed_steps:
@@ -369,7 +285,8 @@ def train(run: Path, cfg: TrainConfig, sac_cfg: SACConfig, resume: bool, command
         )  # fmt: skip
         last = state["step"] >= cfg.steps or out_of_time()
         if loop.due("last_eval", cfg.eval_every, last):
-            ev = evaluate(learner, eval_env, cfg.eval_episodes, seed=cfg.seed + 20_000)
+            first = episode_seed(cfg.seed, 0, "evaluation")
+            ev = evaluate(learner, eval_env, cfg.eval_episodes, first)
             loop.evaluated(ev, lambda path: learner.export(path, cfg.policy_metadata()))
             tqdm.write(
                 f"eval step {state['step']}: return {ev['mean_return']:.1f} "

@@ -1,6 +1,7 @@
-"""The trainers' command lines: options generated from config dataclasses (one `--field-name`
-per field, its docstring, the string literal right after the field, as the help, the dataclass's
-default) and `TrainerCommand`, the command of a trainer with a run folder.
+"""The trainers' command lines: options generated from config dataclasses by
+`config.options` (one `--field-name` per field, its docstring as the help, the dataclass's
+default), the run folder's own `RunOptions`, and `TrainerCommand`, the command of a trainer
+with a run folder.
 
 Every generated option parses to None when it is not given, so that a trainer can tell the
 options given on the command line (`given`) from the defaults (`build`); `--resume` uses that to
@@ -10,115 +11,26 @@ change only what was asked for.
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
-import functools
-import inspect
-import itertools
 import sys
-import textwrap
 import typing
 from collections.abc import Iterable
 from pathlib import Path
 
 import torch
 
+from rwm_lab.config import options
+from rwm_lab.config.options import field_docs, flag, given, show  # noqa: F401 - the trainers' names
+from rwm_lab.config.program import guarded
 from rwm_lab.training.runfolder import RunFolder
-
-
-@functools.cache
-def field_docs(cls: type) -> dict[str, str]:
-    """Each field's docstring (whitespace collapsed) from the class source, base classes first."""
-    docs: dict[str, str] = {}
-    for klass in reversed(cls.__mro__):
-        if not dataclasses.is_dataclass(klass):
-            continue
-        body = ast.parse(textwrap.dedent(inspect.getsource(klass))).body[0].body
-        for stmt, nxt in itertools.pairwise(body):
-            if (
-                isinstance(stmt, ast.AnnAssign)
-                and isinstance(stmt.target, ast.Name)
-                and isinstance(nxt, ast.Expr)
-                and isinstance(nxt.value, ast.Constant)
-                and isinstance(nxt.value.value, str)
-            ):
-                docs[stmt.target.id] = " ".join(nxt.value.value.split())
-    return docs
-
-
-def flag(name: str) -> str:
-    """The option of a field: `--seed-steps` for `seed_steps`."""
-    return "--" + name.replace("_", "-")
-
-
-def _tuple_of(item: type):
-    def parse(text: str) -> tuple:
-        return tuple(item(x) for x in text.split(","))
-
-    parse.__name__ = f"comma-separated {item.__name__}"  # argparse's "invalid ... value"
-    return parse
-
-
-def _show(value) -> str:
-    if isinstance(value, tuple):
-        return ",".join(f"{x:g}" if isinstance(x, float) else str(x) for x in value)
-    return f"{value:g}" if isinstance(value, float) else str(value)
-
-
-def _argument(kind, default) -> dict:
-    """argparse keywords for a field of type `kind`."""
-    if kind is bool:
-        return (
-            {"action": "store_true"} if not default else {"action": argparse.BooleanOptionalAction}
-        )
-    if typing.get_origin(kind) is typing.Literal:
-        choices = typing.get_args(kind)
-        return {"type": type(choices[0]), "choices": choices}
-    if typing.get_origin(kind) is tuple:
-        item, rest = typing.get_args(kind)[0], typing.get_args(kind)[1:]
-        if rest != (Ellipsis,):
-            raise TypeError(f"only tuple[X, ...] fields become options, got {kind}")
-        return {"type": _tuple_of(item), "metavar": f"{item.__name__.upper()},..."}
-    if kind in (int, float, str):
-        return {"type": kind}
-    raise TypeError(f"no command-line form for a field of type {kind}")
-
-
-def _help(doc: str, cls: type) -> str:
-    """A docstring as argparse help: `field` names become their options, % is escaped."""
-    for f in dataclasses.fields(cls):
-        doc = doc.replace(f"`{f.name}`", flag(f.name))
-    return doc.replace("%", "%%")
 
 
 def add_options(
     parser: argparse.ArgumentParser, cls: type, defaults: dict | None = None
 ) -> argparse._ArgumentGroup:
-    """One option per field of dataclass `cls`, in a group titled by its docstring's first line.
-
-    `defaults` replaces the dataclass's default of some fields (shown in the help, used by
-    `build`)."""
-    defaults = defaults or {}
-    docs, hints = field_docs(cls), typing.get_type_hints(cls, vars(sys.modules[cls.__module__]))
-    group = parser.add_argument_group(cls.__name__, (cls.__doc__ or "").split("\n")[0])
-    for f in dataclasses.fields(cls):
-        if f.name not in docs:
-            raise TypeError(f"{cls.__name__}.{f.name} has no docstring to be its --help")
-        default = defaults.get(f.name, f.default)
-        help = _help(docs[f.name], cls) + f" (default: {_show(default)})"
-        group.add_argument(
-            flag(f.name), dest=f.name, default=None, help=help, **_argument(hints[f.name], default)
-        )
-    return group
-
-
-def given(args: argparse.Namespace, cls: type) -> dict:
-    """The fields of `cls` whose options were given on the command line."""
-    return {
-        f.name: getattr(args, f.name)
-        for f in dataclasses.fields(cls)
-        if getattr(args, f.name, None) is not None
-    }
+    """One option per field of dataclass `cls` (`config.options.add_options`), each parsing to
+    None when not given (see `given`); `defaults` replaces some fields' defaults."""
+    return options.add_options(parser, cls, defaults, unset=True)
 
 
 def build(cls: type, args: argparse.Namespace, defaults: dict | None = None, **overrides):
@@ -136,40 +48,44 @@ def resumed(stored, args: argparse.Namespace, changeable: Iterable[str], command
     for name, value in new.items():
         if name not in changeable and value != getattr(stored, name):
             print(
-                f"{command}: {flag(name)} {_show(value)} ignored on --resume: the run keeps "
-                f"{_show(getattr(stored, name))}",
+                f"{command}: {flag(name)} {show(value)} ignored on --resume: the run keeps "
+                f"{show(getattr(stored, name))}",
                 file=sys.stderr,
             )
     return dataclasses.replace(stored, **{k: v for k, v in new.items() if k in changeable})
 
 
+@dataclasses.dataclass(frozen=True)
+class RunOptions:
+    """The options of a trainer's run folder (not config fields)."""
+
+    out: str = ""
+    """run folder (checkpoints, logs) (default: {out})"""
+    resume: bool = False
+    """continue from the run folder's latest checkpoint with its stored settings ({resumable}
+    may change)"""
+    threads: int = dataclasses.field(default=1, metadata={"range": (1, None)})
+    """torch CPU threads (default 1: on 2 shared cores, 2 threads ran 10x slower whenever
+    another job was busy)"""
+    export_only: bool = False
+    """export from the run folder, no training"""
+    export_to: str | None = None
+    """write weights + manifest here after training or with --export-only (default {export_to}
+    with --export-only)"""
+    export_which: typing.Literal["best", "latest"] = "best"
+    """which weights to export"""
+    smoke: bool = False
+    """{smoke}"""
+
+
 def add_run_options(
-    parser: argparse.ArgumentParser, out: str, export_to: str, resumable: Iterable[str]
+    parser: argparse.ArgumentParser, out: str, export_to: str, resumable: Iterable[str], smoke=""
 ) -> None:
-    """The options of a trainer's run folder (not config fields): --out, --resume, --threads
-    and the export's."""
-    p = parser
-    p.add_argument("--out", default=out, help="run folder (checkpoints, logs)")
-    p.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue from the run folder's latest checkpoint with its stored settings "
-        f"({', '.join(flag(f) for f in resumable)} may change)",
-    )
-    # One thread: on 2 shared cores, 2 threads ran 10x slower whenever another job was busy.
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
-    p.add_argument(
-        "--export-only", action="store_true", help="export from the run folder, no training"
-    )
-    p.add_argument(
-        "--export-to",
-        default=None,
-        help="write weights + manifest here after training or with --export-only "
-        f"(default {export_to} with --export-only)",
-    )
-    p.add_argument(
-        "--export-which", choices=["best", "latest"], default="best", help="which weights to export"
-    )
+    """The options of a trainer's run folder (`RunOptions`): --out, --resume, --threads, the
+    export's and --smoke."""
+    fmt = {"out": out, "export_to": export_to, "smoke": smoke or "a tiny run (a test)"}
+    fmt["resumable"] = ", ".join(flag(f) for f in resumable)
+    options.add_options(parser, RunOptions, {"out": out}, fmt=fmt, group=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,9 +111,8 @@ class TrainerCommand:
     """The trainer's defaults where they differ from the dataclasses'."""
 
     def parser(self) -> argparse.ArgumentParser:
-        p = argparse.ArgumentParser(prog=self.prog, description=self.description)
-        add_run_options(p, self.out, self.export_to, self.resumable)
-        p.add_argument("--smoke", action="store_true", help=self.smoke_help)
+        p = options.Parser(prog=self.prog, description=self.description)
+        add_run_options(p, self.out, self.export_to, self.resumable, self.smoke_help)
         for cls in self.configs.values():
             add_options(p, cls, self.defaults)
         return p
@@ -221,10 +136,17 @@ class TrainerCommand:
         return tuple(out)
 
     def main(self, argv: list[str] | None, train, export, exported) -> int:
-        """Parse `argv`, then export (`--export-only`) or train and maybe export.
+        """Parse `argv`, then export (`--export-only`) or train and maybe export, inside the
+        command line's error boundary (a user error: one line on stderr, exit 2).
 
         `train(run, *configs, resume, command)` returns the final loop state, `export(run,
         dest, which)` the manifest, which `exported(manifest)` describes in a few words."""
+        argv = list(sys.argv[1:] if argv is None else argv)
+        debug = "--debug" in argv
+        argv = [a for a in argv if a != "--debug"]
+        return guarded(lambda: self._main(argv, train, export, exported), debug)
+
+    def _main(self, argv: list[str], train, export, exported) -> int:
         args = self.parser().parse_args(argv)
         torch.set_num_threads(args.threads)
         torch.set_flush_denormal(True)
@@ -237,8 +159,8 @@ class TrainerCommand:
         try:
             configs = self.settings(args, stored)
         except ValueError as exc:  # a config's own check of its values: a usage error
-            self.parser().error(str(exc))
-        command = [*self.prog.split(), *(sys.argv[1:] if argv is None else argv)]
+            raise options.UsageError(f"{self.prog}: {exc}") from None
+        command = [*self.prog.split(), *argv]
         state = train(run, *configs, args.resume, command)
         if args.export_to:
             export(run, Path(args.export_to), args.export_which)

@@ -25,6 +25,8 @@ from rwm_lab.agents.checkpoint import read_safetensors
 from rwm_lab.agents.tdmpc2 import TDMPC2, TDMPC2Config
 from rwm_lab.core.replay import Replay, action_cost
 from rwm_lab.envs.dmc import DMCEnv
+from rwm_lab.envs.perturbed import PerturbedEnv
+from rwm_lab.envs.seeds import episode_seed, evaluation_env_seed, stream
 from rwm_lab.training.options import TrainerCommand
 from rwm_lab.training.runfolder import (
     Loop,
@@ -80,12 +82,13 @@ def episode_gains(cfg: TrainConfig, episode: int, n: int) -> np.ndarray:
     """The actuator gains of training episode `episode` (all 1 without domain randomisation)."""
     if cfg.gain_low == cfg.gain_high == 0.0:
         return np.ones(n)
-    p = np.random.default_rng([cfg.seed, episode, 3]).uniform(cfg.gain_low, cfg.gain_high, n)
+    p = stream(cfg.seed, "episode-gains", episode).uniform(cfg.gain_low, cfg.gain_high, n)
     return 1.0 + p
 
 
-def evaluate(learner: TDMPC2, env: DMCEnv, episodes: int, seed: int) -> dict:
-    """Mean-action returns (true task reward) and pi0's saturation fractions."""
+def evaluate(learner: TDMPC2, env: PerturbedEnv, episodes: int, seed: int) -> dict:
+    """Mean-action returns (true task reward) and pi0's saturation fractions; episode i starts
+    from reset seed `seed` + i."""
     returns, actions = [], []
     for i in range(episodes):
         obs, total, done = env.reset(seed=seed + i), 0.0, False
@@ -113,8 +116,10 @@ def _finished(state: dict, cfg: TrainConfig) -> bool:
 def train(run: Path, cfg: TrainConfig, model_cfg: TDMPC2Config, resume: bool, command: list[str]):
     """The training loop; returns the final loop state."""
     folder = RunFolder(run)
-    env = DMCEnv("walker", "walk", action_repeat=2, action_bound=2.0, seed=cfg.seed)
-    eval_env = DMCEnv("walker", "walk", action_repeat=2, action_bound=2.0, seed=cfg.seed + 10_000)
+    env = PerturbedEnv(DMCEnv("walker", "walk", action_repeat=2, action_bound=2.0, seed=cfg.seed))
+    eval_seed = evaluation_env_seed(cfg.seed)
+    eval_env = PerturbedEnv(DMCEnv("walker", "walk", action_repeat=2, seed=eval_seed))
+    torch.manual_seed(cfg.seed)  # the initial weights (torch starts from a random seed)
     learner = TDMPC2(env.obs_dim, env.action_dim, model_cfg)
     episodes = cfg.steps // env.episode_steps + 2
     replay = Replay(episodes, env.episode_steps, env.obs_dim, env.action_dim)
@@ -133,8 +138,8 @@ def train(run: Path, cfg: TrainConfig, model_cfg: TDMPC2Config, resume: bool, co
     loop = Loop(folder, state, cfg.steps, mininterval=5, smoothing=0.05)
     metrics: dict = {}
     while not _finished(state, cfg):
-        obs = env.reset(seed=cfg.seed * 1_000_003 + state["episode"])
-        gains = episode_gains(cfg, state["episode"], env.action_dim)
+        obs = env.reset(seed=episode_seed(cfg.seed, state["episode"]))
+        env.set_gains(episode_gains(cfg, state["episode"], env.action_dim))  # the body's, a as is
         replay.start_episode(obs)
         ep_return, ep_cost, done = 0.0, 0.0, False
         while not done:
@@ -142,7 +147,7 @@ def train(run: Path, cfg: TrainConfig, model_cfg: TDMPC2Config, resume: bool, co
                 a = rng.uniform(-1.0, 1.0, env.action_dim).astype(np.float32)
             else:
                 a = learner.act(obs, eval_mode=False)
-            obs, r, done, _ = env.step(a * gains)  # the body executes a with these gains
+            obs, r, done, _ = env.step(a)
             cost = action_cost(a, cfg.action_cost, cfg.action_threshold)
             replay.add(a, r - cost, obs)
             ep_return, ep_cost = ep_return + r, ep_cost + cost
@@ -158,7 +163,8 @@ def train(run: Path, cfg: TrainConfig, model_cfg: TDMPC2Config, resume: bool, co
         )
         last = state["step"] >= cfg.steps
         if loop.due("last_eval", cfg.eval_every, last):
-            ev = evaluate(learner, eval_env, cfg.eval_episodes, seed=cfg.seed + 20_000)
+            first = episode_seed(cfg.seed, 0, "evaluation")
+            ev = evaluate(learner, eval_env, cfg.eval_episodes, first)
             state["streak"] = state["streak"] + 1 if ev["mean_return"] >= cfg.target_return else 0
             loop.evaluated(ev, lambda path: learner.export(path, env.obs_dim, env.action_dim))
             tqdm.write(

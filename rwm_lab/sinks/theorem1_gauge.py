@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from rwm_lab.core.dynamics import fd_action_jacobian
-from rwm_lab.core.theory import KEYS, TheoryGauge
+from rwm_lab.core.theorem1 import KEYS, TheoryGauge
 from rwm_lab.sim.session import Session, StepRecord
 
 
