@@ -99,3 +99,21 @@ def test_only_run_steps_a_session():
                 if "session" in receiver.lower() or receiver in ("s", "sess"):
                     offenders.append(f"{path.name}:{node.lineno} {receiver}.step()")
     assert not offenders, "sessions stepped outside run():\n" + "\n".join(offenders)
+
+
+MAX_FILE_LINES, MAX_FUNCTION_LINES = 500, 80
+
+
+def test_no_module_or_function_outgrows_its_reader():
+    """No module of the package over 500 lines, no function over 80 (docs/architecture.md)."""
+    long_files, long_functions = [], []
+    for path in MODULES.values():
+        text = path.read_text()
+        if text.count("\n") > MAX_FILE_LINES:
+            long_files.append(f"{path.relative_to(PACKAGE.parent)}: {text.count(chr(10))} lines")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_FUNCTION_LINES:
+                    long_functions.append(f"{path.name}:{node.lineno} {node.name}: {n} lines")
+    assert not long_files and not long_functions, "\n".join(long_files + long_functions)

@@ -85,6 +85,7 @@ def test_ctrl_c_closes_the_file_cleanly(tmp_path):
         stderr=subprocess.PIPE,
         text=True,
     )
+
     def steps_on_disk() -> int:  # the file's static part (models, blueprint) comes first
         try:
             return rows(out, "/metrics/latent_error") if out.exists() else 0
