@@ -64,6 +64,10 @@ class ServeOptions(SceneOptions):
     controller: OneCondition | None = None
     """a condition of `rwm-lab conditions`: {names}; {form} (default: the scene's
     [controller])"""
+    replay: Path | None = field(default=None, metadata={"metavar": "FILE.rrd"})
+    """a recording (.rrd) that `rwm-lab record` or the panel wrote: open it in the Replay
+    folder at once, on the scene it was recorded on (SCENE, --set and --controller are then
+    not used)"""
 
 
 @dataclass(frozen=True)
@@ -87,6 +91,9 @@ class RecordOptions(SceneOptions):
     twin: bool = False
     """also run a No-Adaptation twin (same scene, seed and perturbation, controller none) in
     lockstep; its entities go under twin/ (twin/metrics/reward, ...)"""
+    no_state: bool = False
+    """leave out the physics state per step (replay/state): a smaller file that replay, export
+    and video refuse"""
 
 
 @dataclass(frozen=True)
@@ -99,6 +106,8 @@ class TrainOptions:
 
 def _serve(opts: ServeOptions) -> int:
     overrides, cond = list(opts.overrides), None
+    if opts.replay is not None:
+        return _serve_replay(opts)
     if opts.controller is not None:  # checked on the scene before the port or the loop
         from rwm_lab.sim.conditions import condition_names, condition_overrides
 
@@ -125,6 +134,26 @@ def _serve(opts: ServeOptions) -> int:
     configure_process()
     serve(opts.scene, host=opts.host, port=opts.port, overrides=overrides, seed=opts.seed,
           condition=cond)  # fmt: skip
+    return 128 + signal_seen[0] if signal_seen else 0
+
+
+def _serve_replay(opts: ServeOptions) -> int:
+    """`serve --replay FILE`: the recording checked before the port is taken."""
+    from rwm_lab.panel import serve
+    from rwm_lab.panel.replay import check_replayable
+    from rwm_lab.panel.security import check_bind
+
+    try:
+        check_bind(opts.host, opts.port)
+        check_replayable(opts.replay)
+    except OSError:
+        raise
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    from rwm_lab.config.process import configure_process
+
+    configure_process()
+    serve(host=opts.host, port=opts.port, seed=opts.seed, replay=opts.replay)
     return 128 + signal_seen[0] if signal_seen else 0
 
 
@@ -229,7 +258,9 @@ def _record_run(opts: RecordOptions, session, twin, out: Path, stop: list[int]) 
     done, failure = 0, None
     try:
         recorder = RerunRecorder(out, session.scene, session.env.actuator_names,
-                                 twin=twin is not None)  # fmt: skip
+                                 twin=twin is not None, env=session.env,
+                                 condition=opts.controller or session.controller.name,
+                                 state=not opts.no_state)  # fmt: skip
         planar = family_of(session.scene).reaching
         reaches = _ReachFigureSink() if planar else None
         twin_reaches = _ReachFigureSink() if planar and twin is not None else None

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up rwm-lab on a fresh machine: a virtual environment in .venv with the package, its test
-# tools, the CPU build of torch, and Debian's chromium for the real-browser test of the panel.
+# tools, the CPU build of torch, Debian's chromium for the real-browser test of the panel, and
+# Debian's Mesa EGL for `rwm-lab video` (MuJoCo's renderer on the CPU).
 #
 # The browser is needed by one test only (tests/test_browser.py): if it cannot be installed
 # (no root, no network, apt busy beyond the wait below) the set-up still finishes, with a note.
@@ -17,19 +18,23 @@ apt_get() { # apt-get with a bounded wait for the dpkg lock, its output shown as
   "${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get -o DPkg::Lock::Timeout="$APT_WAIT" "$@"
 }
 
+# Mesa's EGL renders `rwm-lab video` on the CPU (MuJoCo's offscreen renderer, MUJOCO_GL=egl).
+MESA_EGL="libegl1 libegl-mesa0 libgl1-mesa-dri"
+
 install_browser() {
-  if command -v chromium >/dev/null 2>&1; then
+  if command -v chromium >/dev/null 2>&1 && { ldconfig -p 2>/dev/null | grep libEGL_mesa >/dev/null; }; then
     return 0
   fi
   if [ "$(id -u)" != 0 ] && ! command -v sudo >/dev/null 2>&1; then
     browser_note="chromium is not installed and cannot be installed without root"
     return 0
   fi
-  echo "installing chromium for the browser test (apt; waits up to ${APT_WAIT} s for the dpkg lock)..."
-  if apt_get update && apt_get install -y chromium fonts-liberation; then
-    echo "chromium installed"
+  echo "installing chromium (browser test) and Mesa's EGL (video) (apt; waits up to ${APT_WAIT} s for the dpkg lock)..."
+  # shellcheck disable=SC2086 # MESA_EGL is a list of package names
+  if apt_get update && apt_get install -y chromium fonts-liberation $MESA_EGL; then
+    echo "chromium and Mesa's EGL installed"
   else
-    browser_note="installing chromium failed (apt exit $?): another process may hold the dpkg lock, or there is no network; re-run ./scripts/setup.sh later, or: apt-get install chromium fonts-liberation"
+    browser_note="installing chromium and Mesa's EGL failed (apt exit $?): another process may hold the dpkg lock, or there is no network; re-run ./scripts/setup.sh later, or: apt-get install chromium fonts-liberation $MESA_EGL"
   fi
 }
 
@@ -45,5 +50,5 @@ echo "installing rwm-lab and its test tools..."
 .venv/bin/pip install -e '.[test]'
 echo "rwm-lab is set up in .venv"
 if [ -n "$browser_note" ]; then
-  echo "note: $browser_note; everything else works, tests/test_browser.py is skipped" >&2
+  echo "note: $browser_note; everything else works, tests/test_browser.py is skipped and rwm-lab video needs those packages" >&2
 fi

@@ -20,6 +20,7 @@ from dm_control import suite
 from dm_control.rl.control import PhysicsError
 
 from rwm_lab.envs import SimulationDiverged, check_finite
+from rwm_lab.envs.push import apply_body_force
 
 
 def flatten_observation(obs: dict) -> np.ndarray:
@@ -103,10 +104,39 @@ class DMCEnv:
         """MuJoCo steps per agent step: the suite's per control step times the action repeat."""
         return int(self._env._n_sub_steps) * self.action_repeat
 
-    def set_state(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
-        """Put the body at (qpos, qvel) with a cold solver warm start, for `physics_step`. The
-        task's episode is not told: `reset` before stepping the env again."""
+    def get_state(self) -> np.ndarray:
+        """The physics state [qpos, qvel] (float64, a copy): what a recording keeps per step."""
         data = self.data
+        return np.concatenate([data.qpos, data.qvel])
+
+    def apply_force(self, body: int, force: np.ndarray, point: np.ndarray) -> None:
+        """Hold an external `force` (N, world frame) at world `point` on `body` until changed
+        or `clear_forces` (a push with the mouse; `rwm_lab.envs.push`)."""
+        apply_body_force(self.model, self.data, body, force, point)
+
+    def clear_forces(self) -> None:
+        """No external force on any body (`apply_force` undone)."""
+        self.data.xfrc_applied[:] = 0.0
+
+    def set_state(self, qpos: np.ndarray, qvel: np.ndarray | None = None) -> None:
+        """Put the body at (qpos, qvel) with a cold solver warm start, for `physics_step`. The
+        task's episode is not told: `reset` before stepping the env again.
+
+        `set_state(state)` with one `get_state()` vector also runs `mj_forward`, so that body
+        positions (`data.xpos`, `head_height()`) are those of the state, e.g. to draw a
+        recorded step."""
+        data = self.data
+        if qvel is None:
+            state = np.asarray(qpos, dtype=np.float64)
+            nq, nv = self.model.nq, self.model.nv
+            if state.shape != (nq + nv,):
+                raise ValueError(
+                    f"state of shape {state.shape}; accepted: ({nq + nv},) = qpos, qvel"
+                )
+            data.qpos[:], data.qvel[:] = state[:nq], state[nq:]
+            data.qacc_warmstart[:] = 0.0
+            mujoco.mj_forward(self.model, data)
+            return
         data.qpos[:], data.qvel[:] = qpos, qvel
         data.qacc_warmstart[:] = 0.0
 

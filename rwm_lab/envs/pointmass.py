@@ -19,6 +19,7 @@ import numpy as np
 
 from rwm_lab.core.metrics import ReachTracker
 from rwm_lab.envs import check_finite
+from rwm_lab.envs.push import apply_body_force
 
 GEAR = 2.0  # newtons per unit of action
 
@@ -115,6 +116,31 @@ class PointMassReach:
     def task_values(self) -> dict:
         """Per-step task values for the records: the puck's position and the current goal."""
         return {"position": self.position, "target": self.target.copy()}
+
+    def get_state(self) -> np.ndarray:
+        """The puck's physics state [x, y, vx, vy] (float64, a copy): what a recording keeps."""
+        data = self.data
+        return np.concatenate([data.qpos[:2], data.qvel[:2]])
+
+    def apply_force(self, body: int, force: np.ndarray, point: np.ndarray) -> None:
+        """Hold an external `force` (N, world frame) at world `point` on `body` until changed
+        or `clear_forces` (a push with the mouse; `rwm_lab.envs.push`)."""
+        apply_body_force(self.model, self.data, body, force, point)
+
+    def clear_forces(self) -> None:
+        """No external force on any body (`apply_force` undone)."""
+        self.data.xfrc_applied[:] = 0.0
+
+    def set_state(self, state: np.ndarray) -> None:
+        """Put the puck at a `get_state()` state (positions computed, `mj_forward`); the trial
+        counters are not told: `reset` before stepping the env again."""
+        state = np.asarray(state, dtype=np.float64)
+        if state.shape != (4,):
+            raise ValueError(f"state of shape {state.shape}; accepted: (4,) = x, y, vx, vy")
+        data = self.data
+        data.qpos[:2], data.qvel[:2] = state[:2], state[2:]
+        data.qacc_warmstart[:] = 0.0
+        mujoco.mj_forward(self.model, data)
 
     def observe(self) -> np.ndarray:
         pos, vel = self.data.qpos[:2], self.data.qvel[:2]

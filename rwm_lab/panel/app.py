@@ -33,7 +33,9 @@ from rwm_lab.panel.geometry import geom_specs
 from rwm_lab.panel.page import Columns, Page, clamp
 from rwm_lab.panel.perturbation import PerturbationControls
 from rwm_lab.panel.plots import LivePlots
+from rwm_lab.panel.push import MousePush
 from rwm_lab.panel.recording import RecordingControls
+from rwm_lab.panel.replay import ReplayControls
 from rwm_lab.panel.runner import MIN_MEASURED_S, LabRunner
 from rwm_lab.panel.scenes import SceneSwitcher, Switch
 from rwm_lab.panel.security import LOCAL_HOSTS, check_bind, start_server
@@ -97,9 +99,12 @@ class LabApp:
         self.perturbation = PerturbationControls(page, session)
         self.demo = AfterEffectDemo(page, self.result_md, lambda: self.run_aftereffect_demo())
         self.recorder = RecordingControls(page, recordings_dir)
+        self.replay = ReplayControls(page, self, recordings_dir, order=self.message_md.order + 0.5)
         self.density = DensityView(page)
         self.theory = TheoryGauge(page, session)
         self.live = LivePlots(page)
+        self.push = MousePush(page)
+        """Push with the mouse: dragging a body part in the 3D view."""
         self.install(session, geom_specs(session.env.model))
         self.sync(session)
         self.perturbation.stop_schedule_at_start(session.scene)
@@ -181,6 +186,7 @@ class LabApp:
         update, every component's windows empty, this run's texts only."""
         with self.server.atomic():
             self.view.install(session, specs)
+            self.push.install(session, self.view.nodes, specs)
             self.perturbation.install(session)
             self.controller.install(session)
             self.live.install(session)
@@ -250,6 +256,16 @@ class LabApp:
         t0 = time.perf_counter()
         s, page = runner.session, self.page
         page.changed = bool(records)
+        if self.replay.active:  # the live loop is paused; the recording is drawn
+            with self.server.atomic():
+                self.replay.draw(t0)
+                page.show(self.status, self.replay.status_text())
+                page.show(self.message_md, messages_text(runner.current_messages(), s.scene.name))
+            self.server.flush()
+            self.frames_with_news += page.changed
+            self._frame_costs.append((time.perf_counter() - t0) * 1e3)
+            del self._frame_costs[:-FRAME_COSTS_KEPT]
+            return
         with self.server.atomic():
             if records:
                 self._add_records(runner, records)
@@ -278,6 +294,7 @@ class LabApp:
             self.live.add(r)
             self.theory.add(r)
             self.view.add(r)
+            self.push.add(r)
             self.demo.add(r)
         for r in runner.twin_records:
             self.live.add_twin(r)
@@ -331,6 +348,7 @@ def serve(
     recordings_dir: Path = RECORDINGS_DIR,
     playing: bool = True,
     condition: str | None = None,
+    replay: Path | None = None,
 ) -> LabApp:
     """Start the live lab on `scene` and print its URL.
 
@@ -341,11 +359,17 @@ def serve(
     stops the loop, closes any open recording and stops the server; otherwise it returns the
     running LabApp (call `.stop()`). Raises SceneError for a scene that does not load,
     CheckpointError for a checkpoint that does not fit. `condition` names the condition that
-    `overrides` came from (`rwm-paper`), for the status line.
+    `overrides` came from (`rwm-paper`), for the status line. `replay`: a recording to open
+    in the Replay folder at once, on its own scene (RecordingError when it cannot be replayed).
     """
     from rwm_lab.sim.preflight import check_env
 
-    loaded = load_scene(scene, overrides)
+    if replay is not None:
+        from rwm_lab.sinks.readback import load_recording
+
+        loaded = load_recording(replay).scene
+    else:
+        loaded = load_scene(scene, overrides)
     check_bind(host, port)
     check_env(loaded, seed)  # before the port is taken: a scene that does not fit costs nothing
     if host not in LOCAL_HOSTS:
@@ -368,6 +392,9 @@ def serve(
     except BaseException:
         server.stop()
         raise
+    if replay is not None and not app.replay.open(Path(replay)):
+        app.stop()
+        raise ValueError(app.replay.md.content.removeprefix("refused: "))
     shown = f"[{host}]" if ":" in host else host
     url = f"http://{shown}:{server.get_port()}"
     if not block:

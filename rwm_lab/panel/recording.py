@@ -50,7 +50,9 @@ class RecordingControls:
         s = runner.session
         try:  # a sanitised scene name, always inside the recordings folder
             path = check_destination(default_recording_path(self.recordings_dir, s.scene.name))
-            recorder = RerunRecorder(path, s.scene, s.env.actuator_names)
+            recorder = RerunRecorder(
+                path, s.scene, s.env.actuator_names, env=s.env, condition=s.controller.name
+            )
         except (OSError, ValueError) as exc:
             self.page.note(f"recording refused: {exc}")
             return

@@ -17,6 +17,7 @@ import numpy as np
 
 from rwm_lab.config.scene import ControllerConfig, field_range
 from rwm_lab.config.sections import CONTROLLERS, PERTURBATION_MODES
+from rwm_lab.envs.push import finite_point
 
 
 @dataclass(frozen=True)
@@ -89,6 +90,32 @@ def _check_mode(session, mode=None) -> None:
         raise ValueError("mode='curl' needs a point-mass scene (a planar body with a velocity)")
 
 
+PUSH_PHASES = ("start", "update", "end")
+
+
+def _push(session, phase: str, body: int | None = None, point=None, target=None) -> None:
+    if phase == "start":
+        session.start_push(body, point, target)
+    elif phase == "update":
+        session.move_push(target)
+    else:
+        session.end_push()
+
+
+def _check_push(session, phase=None, body=None, point=None, target=None) -> None:
+    """A push with the mouse (`Session.start_push`): the phase, the moving body grabbed, the
+    grabbed point and the pointer's target, finite world coordinates in metres."""
+    _check_choice("phase", PUSH_PHASES)(session, phase=phase)
+    if phase == "end":
+        return
+    nbody = session.env.model.nbody
+    if phase == "start" and not (isinstance(body, int) and 0 < body < nbody):
+        raise ValueError(f"body={body!r}; accepted: a moving body, 1 to {nbody - 1}")
+    for name, value in (("point", point), ("target", target)):
+        if phase == "start" or name == "target":
+            finite_point(value, name)
+
+
 class CommandTable(dict):
     """name -> Command, with the one check every entry point uses."""
 
@@ -125,6 +152,7 @@ COMMANDS = CommandTable(
             _check_number("angle_deg", -180.0, 180.0),
         ),
         "reset_episode": Command(lambda s: s.reset_episode(), _no_check),
+        "push": Command(_push, _check_push),
     }
 )
 

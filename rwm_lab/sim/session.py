@@ -43,6 +43,7 @@ from rwm_lab.core.metrics import Reach
 from rwm_lab.core.perturb import Perturbation, PerturbationState
 from rwm_lab.envs import SimulationDiverged
 from rwm_lab.envs.perturbed import PerturbedEnv
+from rwm_lab.envs.push import Push, PushSummary, finite_point, to_local
 from rwm_lab.envs.registry import build_env
 from rwm_lab.sim.commands import COMMANDS, CONTROLLERS, PERTURBATION_MODES
 
@@ -89,6 +90,13 @@ class StepRecord:
     """Theorem 1's gauge at this step, when a `TheorySink` (`run.theory`) filled it in."""
     clamp: bool = False
     """An error-clamp step: the adaptation update saw zero error."""
+    state: np.ndarray | None = None
+    """The env's physics state after the step (`env.get_state()`: dm_control qpos then qvel,
+    the point mass x, y, vx, vy), before an episode end resets it; what replay draws."""
+    push_force: np.ndarray | None = None
+    """N (world x, y, z): the push with the mouse held over this step, None when none."""
+    push: PushSummary | None = None
+    """A push that ended before this step (its body, duration and force), once."""
 
 
 def build_controller(
@@ -160,6 +168,7 @@ class Session:
         )
         self.perturbation = Perturbation(scene.perturbation, self.env.actuator_names, self.seed)
         self.body = PerturbedEnv(self.env, self.perturbation)
+        self._get_state = getattr(self.env, "get_state", None)
         """The env as every step executes on it: the action through the perturbation."""
         self._drift_base = (
             scene.perturbation.drift_tau_steps,
@@ -180,6 +189,9 @@ class Session:
         """The perturbation in force at the step being made (set before the controller acts)."""
         self._encoded: tuple[np.ndarray, torch.Tensor] | None = None
         """(observation, its latent) of the last step's z_{t+1}: encoded once, used twice."""
+        self.push: Push | None = None
+        """The push with the mouse in progress (`start_push` ... `end_push`), or None."""
+        self._push_done: PushSummary | None = None
 
     # ---- commands ------------------------------------------------------------------------------
     def apply(self, command: str, /, **kwargs) -> None:
@@ -233,6 +245,43 @@ class Session:
         )
         self.perturbation.reconfigure(self.scene.perturbation)
 
+    def start_push(self, body: int, point, target) -> None:
+        """Grab `body` at world `point` and pull it towards world `target` (a damped spring,
+        `rwm_lab.envs.push`) at every step until `end_push`; a push in progress ends first."""
+        model, data = self.env.model, self.env.data
+        if not isinstance(body, int) or not 0 < body < model.nbody:
+            raise ValueError(f"body={body!r}; accepted: a moving body, 1 to {model.nbody - 1}")
+        self.end_push()
+        local = to_local(data, body, finite_point(point, "point"))
+        name = model.body(body).name or f"body{body}"
+        target = finite_point(target, "target")
+        self.push = Push(body, name, local, target, self.step_count, self.sim_time)
+
+    def move_push(self, target) -> None:
+        """The pointer moved: the push pulls towards world `target` from now on."""
+        if self.push is not None:
+            self.push.target = finite_point(target, "target")
+
+    def end_push(self) -> None:
+        """Release the push in progress (its summary goes with the next step's record)."""
+        push, self.push = self.push, None
+        self.env.clear_forces()
+        if push is not None and push.forces:
+            self._push_done = push.summary(self.env.control_dt)
+
+    def _push_force(self) -> np.ndarray | None:
+        """Set the push's force for the coming step; None without a push."""
+        if self.push is None:
+            return None
+        try:
+            force, point = self.push.force(self.env.model, self.env.data)
+            self.env.apply_force(self.push.body, force, point)
+        except ValueError as exc:
+            self.messages.append(str(exc))
+            self.end_push()
+            return None
+        return force
+
     def reset_episode(self) -> None:
         self.obs = self.env.reset()
         self.episode += 1
@@ -265,6 +314,7 @@ class Session:
         # a_c corrects the base action as executed (a0 clipped to the bound); the outer clamp
         # only guards rounding, since a_c lies in usable_range(a0, bound)
         action = np.clip(np.clip(a0.numpy(), -bound, bound) + ac.numpy(), -bound, bound)
+        pushed = self._push_force()
         try:  # the state drawn above, so the step applies what the oracle was told
             obs_next, reward, done, info = self.body.step(action, pert)
         except SimulationDiverged as exc:
@@ -295,6 +345,7 @@ class Session:
             obs, z, a0, ac, action, effective, pert, zhat, latent_error, reward, done, info, events
         )
         record.z_next = z_next.numpy()
+        record.push_force, record.push, self._push_done = pushed, self._push_done, None
         self.obs = obs_next
         self._after_step(record, info)
         return record
@@ -345,6 +396,7 @@ class Session:
             task=task,
             events=tuple(events),
             resets=self.resets,
+            state=self._get_state() if self._get_state is not None else None,
         )
 
     def _guard_event(self, reason: str, events: list[str], restore: bool = True) -> None:
@@ -394,6 +446,7 @@ class Session:
             episode_return=self.episode_return,
             events=("diverged",),
             resets=self.resets,
+            state=self._get_state() if self._get_state is not None else None,
         )
         self.step_count += 1
         self.reset_episode()

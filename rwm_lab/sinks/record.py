@@ -25,6 +25,13 @@ Layout (a public interface, documented in the README):
   entities under `twin/` with the same paths (`twin/metrics/reward`, `twin/metrics/latent_error`,
   `twin/task/position`, `twin/reach/directional_error_deg`, ...), on the same timelines; its
   perturbed steps fill `density/perturbed-none`
+- what replay needs (`rwm_lab.sinks.readback`): `replay/identity` (static: the scene as it ran,
+  the condition, the seed, checkpoint sha256s, the rwm-lab version, the format's version),
+  `replay/state` (every step: the env's physics state, float64; `twin/replay/state`) and
+  `episode/start` (each episode's first step)
+- a push with the mouse (the panel), logged when it ends at the step it began:
+  `perturbation/push/force` (its peak force, N), `perturbation/push/duration` (s) and
+  `perturbation/push/body` (a text: the body, the duration, the peak and mean force vector)
 The layout (`rwm_lab.sinks.blueprint`) is written when the file opens and again at `close`,
 then with one density view per condition that got data.
 Scalars and events are buffered and sent with `send_columns` every `flush_every` steps or
@@ -44,6 +51,7 @@ where the reserve allows, so the file stays readable with every step up to the f
 from __future__ import annotations
 
 import errno
+import json
 import os
 import time
 import uuid
@@ -51,6 +59,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 
 from rwm_lab.config.scene import Scene
@@ -67,6 +76,7 @@ from rwm_lab.sinks.files import (
     safe_file_stem,
 )
 from rwm_lab.sinks.labels import density_axis_labels
+from rwm_lab.sinks.readback import EPISODE_START_ENTITY, IDENTITY_ENTITY, STATE_ENTITY, identity
 from rwm_lab.sinks.record_static import log_static
 from rwm_lab.sinks.trail import TRAIL_POINTS, Trail
 
@@ -117,6 +127,8 @@ def trail_seconds(scene: Scene) -> float:
     return family_of(scene).trail_seconds(scene)
 
 
+PUSH_ENTITY = "perturbation/push/"
+"""Where a push with the mouse is logged (`rwm_lab.sinks.readback` reads it as an event)."""
 SCALAR_TASK_VALUES = ("head_height", "forward_speed")
 """Task values recorded as `task/<key>` scalars when the environment reports them."""
 POINT_ENTITIES = ("task/position", "task/target", "task/body")
@@ -136,7 +148,13 @@ class RerunRecorder:
         flush_every: int = 256,
         flush_seconds: float = 2.0,
         twin: bool = False,
+        condition: str | None = None,
+        env=None,
+        state: bool = True,
     ):
+        """`condition`: the condition's label (default: the scene's controller); `env`: the
+        session's environment, whose state layout the identity names; `state=False` leaves
+        out `replay/state` (what it costs: README, "Recordings")."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.failed: RecordingWriteError | None = None
@@ -154,6 +172,7 @@ class RerunRecorder:
         self.flush_seconds = flush_seconds
         self._last_flush = time.monotonic()
         self._events: dict[str, list[tuple]] = defaultdict(list)
+        self._push_texts: list[tuple[str, int, float, str]] = []
         self.twin = twin
         self._bufs: dict[str, dict[str, list]] = {p: defaultdict(list) for p in self._prefixes}
         run = scene.run
@@ -161,7 +180,11 @@ class RerunRecorder:
         self._density_axes = None
         self.steps_written = 0
         self.steps_seen = 0
+        self._state_width = 0
+        self.keep_state = state
         log_static(self.rec, scene, layout(scene), actuator_names, self._prefixes)
+        ident = identity(scene, condition or scene.controller.name, env, actuator_names)
+        self.rec.log(IDENTITY_ENTITY, rr.AnyValues(identity=json.dumps(ident)), static=True)
 
     @property
     def _prefixes(self) -> tuple[str, ...]:
@@ -199,6 +222,17 @@ class RerunRecorder:
         b["controller/ac_norm"].append(float(np.linalg.norm(r.ac)))
         b["controller/resets"].append(float(r.resets))
         b["perturbation/on"].append(float(r.perturbation_on))
+        if not self.keep_state:
+            pass
+        elif r.state is not None:
+            b[STATE_ENTITY].append(r.state)
+            self._state_width = len(r.state)
+        elif self._state_width:  # keep one row per step: a step without a state is NaN
+            b[STATE_ENTITY].append(np.full(self._state_width, np.nan))
+        if r.episode_step == 0:
+            self._events[f"{prefix}{EPISODE_START_ENTITY}"].append(
+                (r.step, r.sim_time, float(r.episode), None)
+            )
         for i, name in enumerate(self.actuator_names):
             b[f"perturbation/gain/{name}"].append(float(r.gains[i]))
             b[f"controller/ac/{name}"].append(float(r.ac[i]))
@@ -221,7 +255,7 @@ class RerunRecorder:
         if not prefix or r.perturbation_on:  # the twin adds its perturbed steps only
             cond = TrajectoryDensity.condition(r.perturbation_on, r.controller)
             self.density.add(r.obs, cond, r.z)
-        if r.done or r.reach is not None:
+        if r.done or r.reach is not None or r.push is not None:
             self._log_event(r, prefix)
 
     def _log_event(self, r: StepRecord, prefix: str = "") -> None:
@@ -235,6 +269,11 @@ class RerunRecorder:
                 events[f"{prefix}episode/fell"].append(
                     (r.step, r.sim_time, float(r.task["fell"]), None)
                 )
+        if r.push is not None:  # at the step the push began
+            at = (r.push.start_step, r.push.start_time)
+            events[f"{prefix}{PUSH_ENTITY}force"].append((*at, r.push.peak_force, None))
+            events[f"{prefix}{PUSH_ENTITY}duration"].append((*at, r.push.duration_s, None))
+            self._push_texts.append((f"{prefix}{PUSH_ENTITY}body", *at, r.push.text()))
         if r.reach is not None:
             events[f"{prefix}reach/directional_error_deg"].append(
                 (r.step, r.sim_time, r.reach.directional_error_deg, r.reach.index)
@@ -255,6 +294,16 @@ class RerunRecorder:
                 path, indexes=idx, columns=rr.Scalars.columns(scalars=np.asarray(value))
             )
         self._events = defaultdict(list)
+        for path, step, sim_time, text in self._push_texts:
+            self.rec.send_columns(
+                path,
+                indexes=[
+                    rr.TimeColumn("step", sequence=[step]),
+                    rr.TimeColumn("sim_time", duration=[sim_time]),
+                ],
+                columns=rr.TextLog.columns(text=[text]),
+            )
+        self._push_texts = []
 
     def density_margin(self) -> int:
         """Empty bins around each density tensor: rerun's tensor view draws the dimension
@@ -355,7 +404,13 @@ class RerunRecorder:
             if key in ("step", "sim_time"):
                 continue
             path = f"{prefix}{key}"
-            if key in STRIP_ENTITIES:
+            if key == STATE_ENTITY:  # one float64 vector per step, read back by readback.py
+                state = np.asarray(values, dtype=np.float64)
+                # as an Arrow fixed-size list: rerun converts a NumPy batch value by value
+                # (~50 us a row), this one in one go (~0.1 us)
+                rows = pa.FixedSizeListArray.from_arrays(pa.array(state.ravel()), state.shape[1])
+                self.rec.send_columns(path, indexes=idx, columns=rr.AnyValues.columns(state=rows))
+            elif key in STRIP_ENTITIES:
                 cols = rr.LineStrips2D.columns(strips=values)
                 self.rec.send_columns(path, indexes=idx, columns=cols.partition([1] * n))
             elif key in POINT_ENTITIES:

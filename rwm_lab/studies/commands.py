@@ -217,3 +217,35 @@ def panel_bench(opts) -> int:
     from rwm_lab.studies.panel_bench import run
 
     return run(opts)
+
+
+def replay_bench(opts) -> int:
+    configure_process()
+    from rwm_lab.studies.replay_bench import run
+
+    return run(opts)
+
+
+def export(opts) -> int:
+    from rwm_lab.sinks.readback import RecordingError, load_recording
+    from rwm_lab.studies.export import check_out, export_page
+
+    try:
+        check_out(opts.out, opts.overwrite)
+        rec = load_recording(opts.recording)
+        configure_process()
+        info = export_page(rec, opts.out, opts.overwrite)
+    except RecordingError as exc:
+        raise UsageError(str(exc)) from None
+    except OSError as exc:
+        raise UsageError(os_message(exc)) from None
+    print(f"wrote {opts.out}/index.html: {len(info['frame_steps'])} frames of steps "
+          f"{info['caption']['steps']} (serve the folder, e.g. `python -m http.server "
+          f"--directory {opts.out}`, and open it)")  # fmt: skip
+    return 0
+
+
+def video(opts) -> int:
+    from rwm_lab.studies.video import video as render
+
+    return render(opts)

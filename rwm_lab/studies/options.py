@@ -245,6 +245,17 @@ class SoakOptions:
 
 
 @dataclass(frozen=True)
+class ReplayBenchOptions:
+    scenes: str | None = None
+    """comma-separated scenes (default: every scene file)"""
+    recordings: Path | None = None
+    """folder of <scene>.rrd files (missing ones are recorded there; default: a new temporary
+    folder)"""
+    seconds: float = field(default=4.0, metadata={"range": (0.1, None)})
+    """wall seconds per measurement"""
+
+
+@dataclass(frozen=True)
 class PanelBenchOptions:
     scenes: str | None = None
     """comma-separated scenes (default: every scene file, plus walker-untrained /
@@ -259,6 +270,33 @@ class PanelBenchOptions:
     """with --demo: also time RWM with its twin ticked"""
     max: bool = False
     """only compare Speed max with the loop alone (rwm-lab bench) on each scene"""
+
+
+@dataclass(frozen=True)
+class ExportOptions:
+    recording: Path = field(metadata={"positional": True, "metavar": "FILE.rrd"})
+    """a recording written by `rwm-lab record` (or the panel's Record button)"""
+    out: Path = field(metadata={"required": True, "metavar": "DIR"})
+    """the folder to write (index.html, viewer/); serve it with any static file server"""
+    overwrite: bool = False
+    """replace DIR if an earlier export wrote it"""
+
+
+@dataclass(frozen=True)
+class VideoOptions:
+    recording: Path = field(metadata={"positional": True, "metavar": "FILE.rrd"})
+    """a recording written by `rwm-lab record` (or the panel's Record button)"""
+    out: Path = field(metadata={"required": True, "metavar": "FILE.mp4"})
+    """the video to write (H.264, 30 frames per second of simulated time); an existing file
+    is refused unless --overwrite"""
+    overwrite: bool = False
+    """replace an existing --out file"""
+    width: int = field(default=640, metadata={"range": (16, 3840)})
+    """frame width in pixels, even (default 640)"""
+    height: int = field(default=480, metadata={"range": (16, 2160)})
+    """frame height in pixels, even (default 480)"""
+    no_progress: bool = False
+    """hide the progress bar"""
 
 
 # ---- the table --------------------------------------------------------------------------------
@@ -372,6 +410,32 @@ STUDIES: dict[str, Command] = {
         f"{_C}:soak",
         SoakOptions,
         "Record a long run to a .rrd and report the process's memory at the start and end.",
+    ),
+    "export": Command(
+        "a folder that plays a recording in a browser with no Python and no network",
+        f"{_C}:export",
+        ExportOptions,
+        "Write DIR/index.html: the run's 3-D view posed from the recorded physics state "
+        "(viser's prebuilt client playing a .viser scene file at the simulated pace), the "
+        "reward and latent-error curves and a caption of the scene, controller and "
+        "perturbation. Serve DIR with any static file server (e.g. `python -m http.server "
+        "--directory DIR`) and open it; nothing is fetched from the internet.",
+    ),
+    "video": Command(
+        "render a recording offscreen into an .mp4 video",
+        f"{_C}:video",
+        VideoOptions,
+        "Render FILE.rrd with MuJoCo's renderer on the CPU (Mesa's EGL, else OSMesa; "
+        "MUJOCO_GL picks one) at 30 frames per second of simulated time: the body posed from "
+        "the recorded physics state, the No-Adaptation twin as a grey ghost when recorded, and "
+        "an overlay of the step, the controller, RWM on/off and the actuator gains.",
+    ),
+    "replay-bench": Command(
+        "replay's frame rate per scene",
+        f"{_C}:replay_bench",
+        ReplayBenchOptions,
+        "Frames per second drawn and received per client while the panel replays a recording "
+        "at 1x, with 1 and with 3 clients, per scene (missing recordings are made first).",
     ),
     "panel-bench": Command(
         "the live panel's frame rate and latency per scene",
