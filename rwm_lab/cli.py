@@ -205,7 +205,7 @@ def _record(opts: RecordOptions) -> int:
     scene = load_scene(opts.scene, opts.overrides)  # first: a bad scene costs no heavy import
     configure_process()
     on_scene(scene, opts.controller)
-    from rwm_lab.sim.preflight import build_session
+    from rwm_lab.sim.preflight import build_condition_session, build_session
 
     out = _destination(opts, scene)
     twin = None
@@ -213,7 +213,7 @@ def _record(opts: RecordOptions) -> int:
         twin = build_session(
             scene, controller="none", perturbation=opts.perturbation, seed=opts.seed
         )
-    session = _condition_build(scene, opts.controller, opts.perturbation, opts.seed)
+    session = build_condition_session(scene, opts.controller, opts.perturbation, opts.seed)
     label = opts.controller or session.controller.name
     stop: list[int] = []
 
@@ -292,26 +292,6 @@ def _record_run(opts: RecordOptions, session, twin, out: Path, stop: list[int]) 
     if failure is not None:
         raise failure
     return done, reaches, twin_reaches
-
-
-def _condition_build(scene, label: str | None, perturbation: str, seed: int | None):
-    """A checked session of `scene` running the condition `label` (None: the scene's own)."""
-    from rwm_lab.sim.conditions import condition_scene, condition_session, parse_condition
-    from rwm_lab.sim.preflight import build_session, check_agent, check_env
-
-    if label is None:
-        return build_session(scene, perturbation=perturbation, seed=seed)
-    cond = parse_condition(label)[0]
-    if cond.controller != "online":
-        return build_session(
-            condition_scene(scene, cond), cond.controller, perturbation=perturbation, seed=seed
-        )
-    if perturbation not in (None, "scene"):
-        scene = scene.replace("perturbation", mode=perturbation)
-    check_env(scene, seed)
-    session = condition_session(scene, cond, scene.run.seed if seed is None else seed)
-    check_agent(session)
-    return session
 
 
 class _ReachFigureSink:

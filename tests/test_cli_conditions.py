@@ -178,7 +178,7 @@ def test_record_runs_a_named_condition(tmp_path):
 
 
 def test_record_builds_the_condition_it_names():
-    from rwm_lab.cli import _condition_build
+    from rwm_lab.sim.preflight import build_condition_session as _condition_build
 
     scene = load_scene(PM, ["agent.fit_steps=1000"])
     session = _condition_build(scene, "rwm-paper", "scene", 0)
