@@ -4,24 +4,35 @@
 
 A user error (scene, checkpoint, file system, option values, a blow-up while building a
 session) prints one line `rwm-lab: error: ...` and exits 2; a runtime failure exits 1;
-`--debug` (anywhere on the line) shows the traceback. SIGTERM and SIGHUP are handled like
-Ctrl-C: `record` closes its file with its footer, `serve` stops and closes an open recording,
-other commands stop; the exit status is 128 + the signal's number (130 for Ctrl-C, 143 for
-SIGTERM, 129 for SIGHUP).
+`--debug` (anywhere on the line) shows the traceback. SIGTERM, SIGHUP and SIGQUIT are handled
+like Ctrl-C: `record` closes its file with its footer, `serve` stops and closes an open
+recording, other commands stop between steps and keep what they finished; the exit status is
+128 + the first signal's number (130 for Ctrl-C, 143 for SIGTERM, 129 for SIGHUP, 131 for
+SIGQUIT).
 """
 
 from __future__ import annotations
 
 import signal
 import sys
-import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
 from rwm_lab.config.options import Command, Host, UsageError
-from rwm_lab.config.program import guarded, os_message, run_program, signal_seen
+from rwm_lab.config.program import (
+    between_steps,
+    finishing,
+    guarded,
+    os_message,
+    run_program,
+    shielded,
+    signal_seen,
+    stop_requested,
+    stopped_signal,
+)
 from rwm_lab.config.scene import PERTURBATION_MODES, SceneError, available_scenes, load_scene
+from rwm_lab.config.text import printable
 from rwm_lab.sim.conditions import HELP, OneCondition, on_scene
 from rwm_lab.sim.families import family_of
 from rwm_lab.studies.options import (
@@ -163,7 +174,7 @@ def _scenes(opts) -> int:
             desc = load_scene(path).description
         except SceneError as exc:
             desc = f"(invalid: {exc})"
-        print(f"{name:28s} {desc}")
+        print(printable(f"{name:28s} {desc}"))  # one line, no terminal escapes
     return 0
 
 
@@ -186,11 +197,15 @@ def _list_conditions(opts) -> int:
 
 def _destination(opts: RecordOptions, scene) -> Path:
     """Where `record` writes, refused (UsageError) before any work when unusable."""
+    from rwm_lab.sinks.files import claim
     from rwm_lab.sinks.record import check_destination, default_recording_path
 
     try:
         if opts.out is None:
-            return check_destination(default_recording_path(RECORDINGS_DIR, scene.name))
+            out = default_recording_path(RECORDINGS_DIR, scene.name)
+            claim(out)  # this process's alone until it exits: a second writer is refused
+            return check_destination(out)
+        claim(opts.out)
         out = check_destination(opts.out, overwrite=opts.overwrite)
         if family_of(scene).reaching:
             check_destination(out.with_suffix(".reaches.png"), overwrite=opts.overwrite)
@@ -215,45 +230,38 @@ def _record(opts: RecordOptions) -> int:
         )
     session = build_condition_session(scene, opts.controller, opts.perturbation, opts.seed)
     label = opts.controller or session.controller.name
-    stop: list[int] = []
-
-    def on_signal(signum, frame):  # stop between steps, so every written step is whole
-        if stop:  # a second signal: stop now
-            raise KeyboardInterrupt
-        stop.append(signum)
-
-    # installed before the file is opened: a signal from here on stops the run between steps
-    main_thread = threading.current_thread() is threading.main_thread()
-    stop_signals = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-    previous = {s: signal.signal(s, on_signal) for s in stop_signals} if main_thread else {}
-    try:
-        done, reaches, twin_reaches = _record_run(opts, session, twin, out, stop)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    # a stop signal from here on (the file opening included) stops the run between steps
+    done, reaches, twin_reaches = _record_run(opts, session, twin, out)
+    finishing()  # the file is closed: a further signal no longer cuts the report short
     if reaches is not None and reaches.collector.errors:
         png = out.with_suffix(".reaches.png")
         extra = [(twin_reaches, "none (twin)")] if twin_reaches is not None else []
         reaches.write(png, label, scene.name, extra)
         print(f"reach learning curve: {png}")
     for message in session.messages:
-        print(f"note: {message}", file=sys.stderr)
-    if stop:
-        name = signal.Signals(stop[0]).name
-        print(f"interrupted after {done} steps to {out} ({name}; the file is closed)")
-        return 128 + int(stop[0])
-    print(f"wrote {done} steps to {out}")
+        print(f"note: {printable(message, visible=True)}", file=sys.stderr)
+    if signal_seen:
+        name = signal.Signals(stopped_signal()).name
+        said = f"interrupted after {done} steps to {out} ({name}; the file is closed)"
+        print(printable(said, visible=True))
+        return 128 + stopped_signal()
+    print(printable(f"wrote {done} steps to {out}", visible=True))
     return 0
 
 
-def _record_run(opts: RecordOptions, session, twin, out: Path, stop: list[int]) -> tuple:
+def _record_run(opts: RecordOptions, session, twin, out: Path) -> tuple:
     """Run the session (and its twin) into the recording at `out`, the file closed with its
     footer whatever happens; (steps done, the reach sinks or None)."""
+    steps = opts.steps or session.scene.run.steps
+    with between_steps():
+        return _record_steps(opts, session, twin, out, steps)
+
+
+def _record_steps(opts: RecordOptions, session, twin, out: Path, steps: int) -> tuple:
     from rwm_lab.sim.run import run, run_lockstep
     from rwm_lab.sinks.progress import ProgressBar
     from rwm_lab.sinks.record import RerunRecorder
 
-    steps = opts.steps or session.scene.run.steps
     recorder = bar = reaches = twin_reaches = None
     done, failure = 0, None
     try:
@@ -273,22 +281,22 @@ def _record_run(opts: RecordOptions, session, twin, out: Path, stop: list[int]) 
             theory = [TheorySink(session)]
         sinks = [*theory, recorder, *([reaches] if reaches else []), bar]
         if twin is None:
-            done = run(session, steps, sinks, stop=lambda: bool(stop))
+            done = run(session, steps, sinks, stop=stop_requested)
         else:
-            done = run_lockstep(session, twin, steps, sinks, twin_sinks, stop=lambda: bool(stop))
-    except KeyboardInterrupt:
-        stop.append(stop[0] if stop else signal.SIGINT)
+            done = run_lockstep(session, twin, steps, sinks, twin_sinks, stop=stop_requested)
+    except KeyboardInterrupt:  # a second signal: stop now (the file is still closed)
         done = recorder.steps_seen if recorder is not None else 0
     except OSError as exc:  # RecordingWriteError: a full disk, an I/O error
         failure = exc
         done = recorder.steps_written if recorder is not None else 0
     finally:
-        try:
-            if bar is not None:
-                bar.close()
-        finally:
-            if recorder is not None:
-                recorder.close()
+        with shielded():  # a further signal waits for the footer (the watchdog bounds it)
+            try:
+                if bar is not None:
+                    bar.close()
+            finally:
+                if recorder is not None:
+                    recorder.close()
     if failure is not None:
         raise failure
     return done, reaches, twin_reaches

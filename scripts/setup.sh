@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Set up rwm-lab on a fresh machine: a virtual environment in .venv with the package, its test
-# tools, the CPU build of torch, Debian's chromium for the real-browser test of the panel, and
-# Debian's Mesa EGL for `rwm-lab video` (MuJoCo's renderer on the CPU).
+# tools and the CPU build of torch, every one at the version requirements.lock pins; Debian's
+# chromium for the real-browser test of the panel, and Debian's Mesa EGL for `rwm-lab video`
+# (MuJoCo's renderer on the CPU).
 #
 # The browser is needed by one test only (tests/test_browser.py): if it cannot be installed
 # (no root, no network, apt busy beyond the wait below) the set-up still finishes, with a note.
@@ -42,12 +43,20 @@ install_browser
 
 echo "creating the virtual environment in .venv..."
 python3 -m venv .venv
-.venv/bin/pip install --upgrade pip
-# torch first, pinned: the CPU build lies on disk; a looser requirement pulls a multi-GB CUDA build.
-echo "installing torch 2.13.0 (CPU build)..."
-.venv/bin/pip install torch==2.13.0
-echo "installing rwm-lab and its test tools..."
-.venv/bin/pip install -e '.[test]'
+# Every package at the exact version and sha256 that requirements.lock names (scripts/update_lock.sh
+# makes it), wheels only: the set-up docs/results.md names under its tables. torch is the CPU build
+# from a local folder ($RWM_TORCH_WHEELS, default /opt/wheels) or else PyTorch's CPU index; a
+# looser requirement would pull a multi-GB CUDA build.
+wheels="${RWM_TORCH_WHEELS:-/opt/wheels}"
+torch_version="$(sed -n 's/^torch==\([^ ]*\).*/\1/p' requirements.lock)"
+torch_from=(--find-links "$wheels")
+if ! ls "$wheels"/torch-"$torch_version"-*.whl >/dev/null 2>&1; then
+  torch_from=(--extra-index-url https://download.pytorch.org/whl/cpu)
+fi
+echo "installing the locked packages (requirements.lock: torch $torch_version, rerun-sdk, the test tools)..."
+.venv/bin/pip install --require-hashes --only-binary :all: "${torch_from[@]}" -r requirements.lock
+echo "installing rwm-lab itself (editable, nothing more fetched)..."
+.venv/bin/pip install --no-deps --no-build-isolation -e .
 echo "rwm-lab is set up in .venv"
 if [ -n "$browser_note" ]; then
   echo "note: $browser_note; everything else works, tests/test_browser.py is skipped and rwm-lab video needs those packages" >&2

@@ -58,14 +58,14 @@ def _safetensors_with_meta() -> bytes:
 
 CASES = [
     # ---- option values ----------------------------------------------------------------------
-    Case("seed-negative", ["record", PM, "--seed", "-1"], 2, r"--seed.*-1.*0\.\.4294967295"),
-    Case("seed-64bit", ["record", PM, "--seed", str(2**64)], 2, r"--seed.*out of range"),
+    Case("seed-negative", ["record", PM, "--seed", "-1"], 2, r"--seed.*-1.*\[0, 4294967295\]"),
+    Case("seed-64bit", ["record", PM, "--seed", str(2**64)], 2, r"--seed.*in \[0, 4294967295\]"),
     Case("seed-text", ["record", PM, "--seed", "abc"], 2, r"'abc' is not an integer"),
-    Case("steps-zero", ["record", PM, "--steps", "0"], 2, r"--steps: 0 is below"),
+    Case("steps-zero", ["record", PM, "--steps", "0"], 2, r"--steps: 0: accepted: .* \[1, "),
     Case("unknown-command", ["fly"], 2, r"invalid choice: 'fly'"),
     Case("unknown-option", ["record", PM, "--wings"], 2, r"unrecognized arguments: --wings"),
-    Case("port-high", ["serve", "--port", "70000"], 2, r"--port: 70000 is out of range"),
-    Case("port-negative", ["serve", "--port", "-5"], 2, r"--port.*out of range"),
+    Case("port-high", ["serve", "--port", "70000"], 2, r"--port: 70000: accepted: .* \[0, 65535\]"),
+    Case("port-negative", ["serve", "--port", "-5"], 2, r"--port: -5: accepted: .* \[0, 65535\]"),
     Case("host-empty", ["serve", "--host", ""], 2, r"empty host"),
     Case("host-bad", ["serve", "--host", "not a host!", "--port", "0"], 2, r"cannot be resolved"),
     Case("seeds-bad", ["experiment", PM, "--seeds", "1,x"], 2, r"--seeds.*'x' is not an integer"),

@@ -154,7 +154,7 @@ def test_a_study_program_is_its_rwm_lab_subcommand():
     assert a.returncode == b.returncode == 0 and a.stdout == b.stdout
     assert a.stdout.startswith("usage: rwm-lab humanoid long")
     assert c.returncode == d.returncode == 2 and c.stderr == d.stderr
-    assert "argument --steps: 0 is below the accepted minimum 1" in c.stderr
+    assert "argument --steps: 0: accepted: an integer in [1, 1000000000]" in c.stderr
 
 
 def test_the_lr_range_is_declared_once():
@@ -172,7 +172,8 @@ def test_the_lr_range_is_declared_once():
 def _ranged_fields():
     for section, cls in SECTIONS.items():
         for f in dataclasses.fields(cls):
-            if "range" in f.metadata and f.metadata["range"][1] is not None:
+            scalar = f.default_factory is dataclasses.MISSING  # a tuple: each item checked
+            if "range" in f.metadata and f.metadata["range"][1] is not None and scalar:
                 yield section, f
     for f in dataclasses.fields(MPPIConfig):
         if f.metadata["range"][1] is not None:

@@ -159,9 +159,11 @@ def _plain_recording(path, identity: dict | None = None, state: bool = False, pu
     return path
 
 
-def _truncated(src, dst):
+def _damaged(src, dst):
+    """The file with 5,000 bytes in its middle overwritten by zeros (a bad disk, a bad copy)."""
     data = src.read_bytes()
-    dst.write_bytes(data[: len(data) * 6 // 10])
+    mid = len(data) // 2
+    dst.write_bytes(data[:mid] + bytes(5000) + data[mid + 5000 :])
     return dst
 
 
@@ -171,7 +173,7 @@ def _truncated(src, dst):
         (lambda d, pm: (d / "notes.rrd").write_text("hello") and d / "notes.rrd", "not a rerun"),
         (lambda d, pm: d / "absent.rrd", "no such file"),
         (lambda d, pm: d, "not a regular file"),
-        (lambda d, pm: _truncated(pm.path, d / "cut.rrd"), "truncated or damaged"),
+        (lambda d, pm: _damaged(pm.path, d / "damaged.rrd"), "truncated or damaged"),
         (lambda d, pm: _plain_recording(d / "old.rrd"), "replay/identity"),
         (
             lambda d, pm: _plain_recording(
@@ -208,12 +210,16 @@ def test_a_file_that_cannot_be_replayed_is_refused_in_one_line(tmp_path, pm, mak
     assert isinstance(err.value, ValueError)
 
 
-def test_a_file_without_its_footer_keeps_its_steps(tmp_path, pm):
+@pytest.mark.parametrize("keep", [1.0, 0.6], ids=["footer-cut", "mid-message"])
+def test_a_file_without_its_footer_keeps_its_steps(tmp_path, pm, keep):
+    """What SIGKILL leaves: no footer, and maybe half a message at the end; every whole message
+    before it reads back (the steps come before the closing blueprint and footer)."""
     data = pm.path.read_bytes()
-    cut = tmp_path / "killed.rrd"  # what SIGKILL leaves: whole messages, no footer
-    cut.write_bytes(data[:-10])
+    cut = tmp_path / "killed.rrd"
+    cut.write_bytes(data[: min(int(len(data) * keep), len(data) - 10)])
     rec = load_recording(cut)
     assert not rec.complete and len(rec) == len(pm)
+    np.testing.assert_array_equal(rec.state, pm.state)
     assert pm.complete
 
 

@@ -77,8 +77,8 @@ def _record(out: Path, *extra: str) -> subprocess.Popen:
     )
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
-def test_sigterm_and_sighup_during_record_close_the_file(tmp_path, sig):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT])
+def test_sigterm_sighup_and_sigquit_during_record_close_the_file(tmp_path, sig):
     out = tmp_path / "term.rrd"
     proc = _record(out)
     try:
@@ -93,6 +93,30 @@ def test_sigterm_and_sighup_during_record_close_the_file(tmp_path, sig):
     assert "Traceback" not in stderr
     done = int(stdout.split("interrupted after ")[1].split()[0])
     assert done > 0 and signal.Signals(sig).name in stdout
+    v = _verify(out)
+    assert v.returncode == 0, v.stdout + v.stderr
+    assert _rows(out, "/metrics/latent_error") == done
+
+
+def test_two_sigterms_10_ms_apart_exit_143_saying_sigterm(tmp_path):
+    """The second signal stops at once, and the exit status and the message still name the
+    first (not SIGINT, 130)."""
+    out = tmp_path / "twice.rrd"
+    proc = _record(out)
+    try:
+        _wait(lambda: out.exists() and out.stat().st_size > 40_000)
+        opened = out.stat().st_size
+        _wait(lambda: out.stat().st_size > opened)
+        proc.send_signal(signal.SIGTERM)
+        time.sleep(0.01)
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, stderr
+    assert "Traceback" not in stderr and "SIGINT" not in stdout + stderr
+    assert "(SIGTERM; the file is closed)" in stdout
+    done = int(stdout.split("interrupted after ")[1].split()[0])
     v = _verify(out)
     assert v.returncode == 0, v.stdout + v.stderr
     assert _rows(out, "/metrics/latent_error") == done
@@ -137,7 +161,9 @@ sys.exit(main(["serve", "--port", "0", "--set", "agent.fit_steps=1000",
 """
 
 
-def test_sigterm_during_serve_closes_the_open_recording(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_sigterm_or_ctrl_c_during_serve_closes_the_open_recording(tmp_path, sig):
+    """Exit 128 + the signal: 143 for SIGTERM, 130 for Ctrl-C (as the README says)."""
     proc = subprocess.Popen(
         [sys.executable, "-c", SERVE, str(tmp_path)],
         stdout=subprocess.PIPE,
@@ -150,11 +176,11 @@ def test_sigterm_during_serve_closes_the_open_recording(tmp_path):
             if "serving scene" in line:
                 break
         _wait(lambda: any(p.stat().st_size > 20_000 for p in tmp_path.glob("*.rrd")))
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)
         out = proc.communicate(timeout=60)[0]
     finally:
         proc.kill()
-    assert proc.returncode == 128 + signal.SIGTERM, out
+    assert proc.returncode == 128 + sig, out
     assert "Traceback" not in out
     (rrd,) = tmp_path.glob("pointmass-aftereffect-*.rrd")
     assert f"recording saved to {rrd}" in out
@@ -196,7 +222,9 @@ def test_full_disk_stops_the_run_and_leaves_a_readable_file(small_disk):
     assert "full.rrd" in line and "disk full" in line, stderr
     v = _verify(out)
     assert v.returncode == 0, v.stdout + v.stderr
-    assert _rows(out, "/metrics/latent_error") > 1000  # everything up to the failure
+    kept = int(line.split("stopped after ")[1].split()[0])
+    assert kept >= 512  # every flush up to the failure (256 steps each) ...
+    assert _rows(out, "/metrics/latent_error") == kept  # ... and the message says how many
 
 
 @pytest.fixture(scope="module")

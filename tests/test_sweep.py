@@ -82,20 +82,24 @@ def test_parse_seeds_and_grid():
     with pytest.raises(ValueError, match="section.key=v1,v2"):
         sweep.parse_grid(["lr=1"])
     paired = sweep.parse_grid(
-        ["perturbation.gain_low+perturbation.gain_high=-0.5:0.5,-0.9:-0.6", "run.seed=1,2"]
+        ["perturbation.gain_low+perturbation.gain_high=-0.5:0.5,-0.9:-0.6", "controller.leak=0,1"]
     )
     points = sweep.grid_points(paired)
-    assert len(points) == 4  # the paired axis is one axis of two points, times two seeds
+    assert len(points) == 4  # the paired axis is one axis of two points, times two leaks
     assert points[0] == {
         "perturbation.gain_low": "-0.5",
         "perturbation.gain_high": "0.5",
-        "run.seed": "1",
+        "controller.leak": "0",
     }
-    assert points[3]["perturbation.gain_low"] == "-0.9" and points[3]["run.seed"] == "2"
+    assert points[3]["perturbation.gain_low"] == "-0.9" and points[3]["controller.leak"] == "1"
     with pytest.raises(ValueError, match="joined by ':'"):
         sweep.parse_grid(["perturbation.gain_low+perturbation.gain_high=-0.5"])
     with pytest.raises(ValueError, match="already a grid axis"):
         sweep.parse_grid(["controller.lr=1", "controller.lr+controller.leak=1:2"])
+    with pytest.raises(ValueError, match=r"run.seed is set by the sweep itself \(from --seeds"):
+        sweep.parse_grid(["run.seed=1,2"])  # each task's seed would override it
+    with pytest.raises(ValueError, match="no value; accepted: one or more"):
+        sweep.parse_grid(["controller.lr=,"])
 
 
 def test_seed_bootstrap_resamples_seeds_not_values():

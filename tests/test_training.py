@@ -96,11 +96,11 @@ def test_defaults_are_the_dataclasses(trainer) -> None:
     assert walker.COMMAND.defaults == {"dtype": "bf16"}  # the walker trains in bf16 unless told
 
 
-def test_smoke_settings_yield_to_steps() -> None:
+def test_smoke_settings_yield_to_the_options_given() -> None:
     args = humanoid_walk.parser().parse_args(["--smoke", "--steps", "120", "--seed-steps", "7"])
     cfg, sac_cfg = humanoid_walk.COMMAND.settings(args)
-    assert (cfg.steps, cfg.seed_steps, sac_cfg.hidden_dim) == (120, 100, 32)
-    with pytest.raises(ValueError, match="must be >= 1"):
+    assert (cfg.steps, cfg.seed_steps, sac_cfg.hidden_dim) == (120, 7, 32)
+    with pytest.raises(ValueError, match=r"--batch-size: 0: accepted: an integer in \[1, 65536\]"):
         humanoid_walk.COMMAND.settings(humanoid_walk.parser().parse_args(["--batch-size", "0"]))
 
 

@@ -116,13 +116,14 @@ def test_bad_data_is_refused_naming_it(tmp_path, capsys) -> None:
     both = ["humanoid-stand", "--data", str(tmp_path), "--collect-only", "--no-collect"]
     assert fwm.cli([*both, *SMALL]) == 2
     assert "accepted: one of them" in capsys.readouterr().err
-    empty = ["humanoid-stand", "--data", str(tmp_path / "none"), "--no-collect", *SMALL]
+    out = ["--out", str(tmp_path / "wm.safetensors")]  # not the shipped default: refused first
+    empty = ["humanoid-stand", "--data", str(tmp_path / "none"), "--no-collect", *out, *SMALL]
     assert fwm.cli(empty) == 2
     assert "holds 0 episodes; accepted: at least 2" in capsys.readouterr().err
     bad = tmp_path / "bad" / "episodes" / "s0-e00000.npz"
     bad.parent.mkdir(parents=True)
     bad.write_bytes(b"not an npz")
-    assert fwm.cli(["humanoid-stand", "--data", str(tmp_path / "bad"), *SMALL]) == 2
+    assert fwm.cli(["humanoid-stand", "--data", str(tmp_path / "bad"), *out, *SMALL]) == 2
     err = capsys.readouterr().err
     assert "s0-e00000.npz" in err and "delete this one to go on" in err
     with pytest.raises(ValueError, match="branches with the state latent only"):
@@ -134,7 +135,8 @@ def test_bad_data_is_refused_naming_it(tmp_path, capsys) -> None:
 def test_a_signal_keeps_every_finished_episode(tmp_path) -> None:
     data = tmp_path / "data"
     cmd = [sys.executable, "-m", "rwm_lab.cli", "train", "world-model", "humanoid-stand",
-           "--data", str(data), "--steps", "100000", "--episode-steps", "5"]  # fmt: skip
+           "--data", str(data), "--steps", "100000", "--episode-steps", "5",
+           "--out", str(tmp_path / "wm.safetensors")]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     store = fwm.EpisodeStore(data)
     deadline = time.monotonic() + 120

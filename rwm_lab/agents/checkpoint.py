@@ -13,10 +13,19 @@ class CheckpointError(ValueError):
 
 
 def read_safetensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    """Tensors and metadata of a safetensors file."""
+    """Tensors and metadata of a safetensors file; CheckpointError naming the file and the
+    tensors if any holds NaN or inf (weights that would only drive the agent off a cliff)."""
     with safe_open(str(path), framework="pt") as f:
         names = list(f.keys())  # safe_open is not iterable
-        return {k: f.get_tensor(k) for k in names}, dict(f.metadata() or {})
+        tensors, meta = {k: f.get_tensor(k) for k in names}, dict(f.metadata() or {})
+    bad = [k for k, v in tensors.items() if v.is_floating_point() and not v.isfinite().all()]
+    if bad:
+        more = f" and {len(bad) - 4} more" if len(bad) > 4 else ""
+        raise CheckpointError(
+            f"{path}: tensors {', '.join(bad[:4])}{more} hold NaN or inf; accepted: finite "
+            "weights (train or export it again)"
+        )
+    return tensors, meta
 
 
 def load_checked_path(scene) -> Path:

@@ -61,6 +61,33 @@ def collect_transitions(
     return np.array(zs), np.array(acts), np.array(nexts)
 
 
+FIT_NOISE = 0.3
+"""Standard deviation of the exploration noise on the action in F's fitting rollouts."""
+
+
+@functools.lru_cache(maxsize=8)
+def _fit_rollouts(
+    kp: float,
+    kd: float,
+    steps: int,
+    seed: int,
+    trial_steps: int,
+    target_radius: float,
+    max_action: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The noisy PD rollouts F is fitted to (cached; callers must not modify them)."""
+    return collect_transitions(
+        kp,
+        kd,
+        steps,
+        noise=FIT_NOISE,
+        seed=seed,
+        max_action=max_action,
+        trial_steps=trial_steps,
+        target_radius=target_radius,
+    )
+
+
 @functools.lru_cache(maxsize=8)
 def fit_linear_dynamics(
     kp: float,
@@ -72,20 +99,27 @@ def fit_linear_dynamics(
     max_action: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Least-squares (A, B, c) of z' = A z + B a + c on noisy PD rollouts (cached)."""
-    z, a, z1 = collect_transitions(
-        kp,
-        kd,
-        steps,
-        noise=0.3,
-        seed=seed,
-        max_action=max_action,
-        trial_steps=trial_steps,
-        target_radius=target_radius,
-    )
+    z, a, z1 = _fit_rollouts(kp, kd, steps, seed, trial_steps, target_radius, max_action)
     X = np.concatenate([z, a, np.ones((len(z), 1))], axis=1).astype(np.float64)
     W, *_ = np.linalg.lstsq(X, z1.astype(np.float64), rcond=None)
     d = z.shape[1]
     return W[:d].T.copy(), W[d : d + 2].T.copy(), W[-1].copy()
+
+
+def latent_statistics(
+    kp: float,
+    kd: float,
+    steps: int,
+    seed: int,
+    trial_steps: int,
+    target_radius: float,
+    max_action: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dimension mean and standard deviation of z over F's fitting rollouts (the base
+    policy's unperturbed movements): what `controller.input_norm = "standardise"` uses."""
+    z = _fit_rollouts(kp, kd, steps, seed, trial_steps, target_radius, max_action)[0]
+    z = z.astype(np.float64)
+    return z.mean(axis=0), np.maximum(z.std(axis=0), 1e-8)
 
 
 class LinearDynamics(nn.Module):
@@ -122,6 +156,10 @@ class PointMassAgent(FrozenAgent):
         )
         self.dynamics = LinearDynamics(A, B, c)
         freeze(self.dynamics)
+        self.latent_stats = latent_statistics(
+            kp, kd, fit_steps, seed, trial_steps, target_radius, max_action
+        )
+        """(mean, std) of z over F's fitting rollouts: pi_c's input standardisation."""
 
     @property
     def action_jacobian(self) -> torch.Tensor:

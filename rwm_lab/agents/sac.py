@@ -23,6 +23,7 @@ from rwm_lab.agents.base import BasePolicy, FrozenAgent, freeze
 from rwm_lab.agents.checkpoint import CheckpointError, load_checked_path, read_safetensors
 from rwm_lab.agents.lqr import LQRStandController, compute_standing_lqr, lqr_world_model_agent
 from rwm_lab.agents.tdmpc2 import Precision
+from rwm_lab.config.check import check_fields, ranged
 from rwm_lab.envs.perturbed import PerturbedEnv
 
 
@@ -30,31 +31,37 @@ from rwm_lab.envs.perturbed import PerturbedEnv
 class SACConfig:
     """Sizes and hyper-parameters of the actor, the critics and the update."""
 
-    hidden_dim: int = 256
+    hidden_dim: int = ranged(256, 1, 8192)
     """Hidden units of every MLP (two hidden layers, ReLU)."""
-    lr: float = 3e-4
+    lr: float = ranged(3e-4, 0.0, 1.0, above=True)
     """Adam learning rate of the actor and the critics."""
-    alpha_lr: float = 3e-4
+    alpha_lr: float = ranged(3e-4, 0.0, 1.0, above=True)
     """Adam learning rate of log(alpha)."""
-    init_alpha: float = 0.1
+    init_alpha: float = ranged(0.1, 0.0, 1e3, above=True)
     """Initial entropy temperature."""
-    target_entropy_scale: float = 1.0
+    target_entropy_scale: float = ranged(1.0, 0.0, 10.0)
     """Target entropy = -scale * action_dim."""
-    gamma: float = 0.99
+    gamma: float = ranged(0.99, 0.0, 0.9999)
     """Discount per agent step (the trainer passes gamma * (1 - terminal))."""
-    tau: float = 0.005
+    tau: float = ranged(0.005, 0.0, 1.0, above=True)
     """Polyak rate of the target critics."""
-    log_std_min: float = -5.0
+    log_std_min: float = ranged(-5.0, -20.0, 5.0)
     """Lower bound of the actor's log standard deviation."""
-    log_std_max: float = 2.0
+    log_std_max: float = ranged(2.0, -20.0, 5.0)
     """Upper bound of the actor's log standard deviation."""
     dtype: Precision = "fp32"
     """Update precision: 'fp32', or 'bf16' (CPU autocast of the hidden layers, AMX; every
     network's output layer, the losses and the optimiser state stay fp32)."""
 
     def __post_init__(self):
+        check_fields(self)  # the ranges above: finite, typed, in range
         if self.dtype not in ("fp32", "bf16"):
             raise ValueError(f"dtype must be 'fp32' or 'bf16', got {self.dtype!r}")
+        if self.log_std_min >= self.log_std_max:
+            raise ValueError(
+                f"log_std_min={self.log_std_min}, log_std_max={self.log_std_max}: accepted: "
+                "log_std_min < log_std_max"
+            )
         if self.hidden_dim < 1 or not 0 < self.tau <= 1 or not 0 <= self.gamma < 1:
             raise ValueError(
                 f"need hidden_dim >= 1, 0 < tau <= 1, 0 <= gamma < 1; got {self.hidden_dim}, "

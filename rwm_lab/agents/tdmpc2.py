@@ -22,6 +22,7 @@ from torch import nn
 
 from rwm_lab.agents.base import FrozenAgent, freeze, mirror
 from rwm_lab.agents.checkpoint import read_safetensors
+from rwm_lab.config.check import MAX_STEPS, check_fields, ranged
 from rwm_lab.core.fastmlp import MLPMirror
 from rwm_lab.core.world_model import WorldModel, soft_ce
 
@@ -33,44 +34,45 @@ Activation = Literal["silu", "mish"]
 class TDMPC2Config:
     """Sizes and hyper-parameters of the world model and its update."""
 
-    latent_dim: int = 128
+    latent_dim: int = ranged(128, 8, 4096, multiple_of=8)
     """Latent size (a multiple of SimNorm's 8)."""
-    hidden_dim: int = 256
+    hidden_dim: int = ranged(256, 1, 8192)
     """Hidden units of the dynamics, reward, policy and Q MLPs (two layers each)."""
-    enc_dim: int = 256
+    enc_dim: int = ranged(256, 1, 8192)
     """Hidden units of the encoder."""
-    num_q: int = 2
+    num_q: int = ranged(2, 2, 16)
     """Q heads in the ensemble (TD-MPC2 uses 5; 2 on a CPU)."""
     act: Activation = "silu"
     """Hidden activation: 'mish' (TD-MPC2's) or 'silu' (cheaper)."""
-    dropout: float = 0.01
+    dropout: float = ranged(0.01, 0.0, 0.9)
     """Dropout on the first layer of each Q head."""
-    lr: float = 3e-4
+    lr: float = ranged(3e-4, 0.0, 1.0, above=True)
     """Adam learning rate."""
-    enc_lr_scale: float = 0.3
+    enc_lr_scale: float = ranged(0.3, 0.0, 10.0)
     """Encoder learning rate as a fraction of `lr`."""
-    grad_clip: float = 20.0
+    grad_clip: float = ranged(20.0, 0.0, 1e6, above=True)
     """Gradient-norm clip."""
-    horizon: int = 3
+    horizon: int = ranged(3, 1, 64)
     """Latent rollout length H of the consistency, reward and value losses."""
-    rho: float = 0.5
+    rho: float = ranged(0.5, 0.0, 1.0)
     """Temporal weight rho^t of the losses over the horizon."""
-    consistency_coef: float = 20.0
+    consistency_coef: float = ranged(20.0, 0.0, 1e6)
     """Weight of the latent consistency loss."""
-    reward_coef: float = 0.1
+    reward_coef: float = ranged(0.1, 0.0, 1e6)
     """Weight of the reward loss."""
-    value_coef: float = 0.1
+    value_coef: float = ranged(0.1, 0.0, 1e6)
     """Weight of the value loss."""
-    entropy_coef: float = 1e-4
+    entropy_coef: float = ranged(1e-4, 0.0, 1e3)
     """Entropy bonus of the policy prior."""
-    tau: float = 0.01
+    tau: float = ranged(0.01, 0.0, 1.0, above=True)
     """Polyak rate of the target Q heads."""
-    episode_length: int = 500
+    episode_length: int = ranged(500, 1, MAX_STEPS)
     """Agent steps per episode; sets the discount (TD-MPC2's heuristic)."""
     dtype: Precision = "fp32"
     """Update precision: 'fp32' or 'bf16' (CPU autocast, AMX)."""
 
     def __post_init__(self):
+        check_fields(self)  # the ranges above: finite, typed, in range
         if self.dtype not in get_args(Precision):
             raise ValueError(f"dtype must be 'fp32' or 'bf16', got {self.dtype!r}")
         if self.act not in get_args(Activation):

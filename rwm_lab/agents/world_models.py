@@ -15,7 +15,8 @@ from typing import Literal, get_args
 import torch
 from torch import nn
 
-from rwm_lab.agents.checkpoint import read_safetensors
+from rwm_lab.agents.checkpoint import CheckpointError, read_safetensors
+from rwm_lab.config.check import MAX_STEPS, SEED_MAX, check_fields, ranged
 from rwm_lab.core.simnorm import SimNorm
 from rwm_lab.core.world_model import NUM_BINS, mlp, weight_init
 
@@ -29,58 +30,59 @@ class FitConfig:
 
     latent: Latent = "state"
     """'state' (z = normalised state features) or 'learned' (TD-MPC2-style SimNorm encoder)."""
-    steps: int = 40_000
+    steps: int = ranged(40_000, 1, MAX_STEPS)
     """Agent steps of base-policy rollouts (10% of the episodes are held out for validation)."""
-    epochs: float = 30.0
+    epochs: float = ranged(30.0, 0.0, 1e4, above=True)
     """Passes over the training transitions (updates = epochs * transitions / batch_size)."""
-    noise_levels: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2, 0.3)
+    noise_levels: tuple[float, ...] = ranged((0.0, 0.05, 0.1, 0.2, 0.3), 0.0, 10.0)
     """Standard deviations of the Gaussian exploration noise on the action (one per episode)."""
-    noise_corr: tuple[float, ...] = (0.0, 0.9)
+    noise_corr: tuple[float, ...] = ranged((0.0, 0.9), 0.0, 0.999)
     """Per-step correlation of the noise (AR(1)); episodes cycle through levels x correlations."""
-    episode_steps: int = 0
+    episode_steps: int = ranged(0, 0, MAX_STEPS)
     """Agent steps per rollout episode at most; 0 = the task's (500) or a fall."""
-    gain_levels: tuple[float, ...] = (1.0,)
+    gain_levels: tuple[float, ...] = ranged((1.0,), 0.0, 1.0, above=True)
     """Episodes cycle through these too (after the levels and correlations): at a level g < 1
     each actuator's executed action is scaled by a gain drawn from U[g, 1] for the episode, as
     a weakened body's would be; the data record the executed action (1 = no scaling)."""
-    branches: int = 0
+    branches: int = ranged(0, 0, 1000)
     """State latent only: extra `horizon`-step segments per training transition, simulated on
     the nominal body from its recorded state with the recorded actions times per-actuator gains
     from U[`branch_gain_low`, 1] plus Gaussian noise `branch_noise` (cheap data around an
     expensive base policy's states)."""
-    branch_noise: float = 0.2
+    branch_noise: float = ranged(0.2, 0.0, 10.0)
     """Standard deviation of the branches' action noise."""
-    branch_gain_low: float = 0.3
+    branch_gain_low: float = ranged(0.3, 0.0, 1.0, above=True)
     """Lowest per-actuator gain of a branch's actions."""
-    hidden_dim: int = 256
+    hidden_dim: int = ranged(256, 1, 8192)
     """Hidden units of the dynamics (and reward) MLPs, two layers each."""
-    whiten: float = 0.01
+    whiten: float = ranged(0.01, 0.0, 1e3)
     """State latent only: > 0 stretches the weakly actuated directions of z (regulariser of
     `StateWorldModel.set_action_whitening`); 0 = plain normalised state."""
-    latent_dim: int = 64
+    latent_dim: int = ranged(64, 8, 4096, multiple_of=8)
     """Learned latent only: size (a multiple of SimNorm's 8)."""
-    enc_dim: int = 256
+    enc_dim: int = ranged(256, 1, 8192)
     """Learned latent only: hidden units of the encoder."""
-    horizon: int = 3
+    horizon: int = ranged(3, 1, 64)
     """Rollout length H of the training loss."""
-    rho: float = 0.5
+    rho: float = ranged(0.5, 0.0, 1.0)
     """Weight rho^t of the loss's t-th step."""
-    lr: float = 1e-3
+    lr: float = ranged(1e-3, 0.0, 1.0, above=True)
     """Adam learning rate."""
-    enc_lr_scale: float = 0.3
+    enc_lr_scale: float = ranged(0.3, 0.0, 10.0)
     """Learned latent only: encoder learning rate as a fraction of `lr` (TD-MPC2's)."""
-    consistency_coef: float = 20.0
+    consistency_coef: float = ranged(20.0, 0.0, 1e6)
     """Learned latent only: weight of the consistency loss (TD-MPC2's)."""
-    reward_coef: float = 0.1
+    reward_coef: float = ranged(0.1, 0.0, 1e6)
     """Learned latent only: weight of the reward loss (TD-MPC2's)."""
-    batch_size: int = 256
+    batch_size: int = ranged(256, 1, 65536)
     """Subsequences per update."""
-    grad_clip: float = 20.0
+    grad_clip: float = ranged(20.0, 0.0, 1e6, above=True)
     """Gradient-norm clip."""
-    seed: int = 0
+    seed: int = ranged(0, 0, SEED_MAX)
     """Seed of the rollouts (initial states, noise) and of the networks."""
 
     def __post_init__(self):
+        check_fields(self)  # the ranges above: finite, typed, in range
         if self.latent not in LATENTS:
             raise ValueError(f"latent={self.latent!r}; accepted: {', '.join(LATENTS)}")
         if self.latent_dim % 8:
@@ -229,4 +231,26 @@ def load_world_model(path: str | Path) -> tuple[nn.Module, dict]:
         if model.kind == "state" and key not in tensors:
             tensors[key] = torch.eye(model.feature_dim)
     model.load_state_dict(tensors)
-    return model.eval(), meta
+    model.eval()
+    check_predictions(model, path)
+    return model, meta
+
+
+@torch.no_grad()
+def check_predictions(model: nn.Module, path: str | Path = "the world model") -> None:
+    """CheckpointError naming `path` if `model` predicts NaN or inf one step from the fitted
+    data's mean state and a few states about it (0, +-1, +-3 std per feature), with a zero
+    and a unit action: finite weights that overflow would feed the controller NaN."""
+    scales = torch.tensor([0.0, 1.0, -1.0, 3.0, -3.0])[:, None]
+    feats = model.mean[None] + scales * model.std[None]
+    feats = torch.cat([feats, feats])
+    actions = torch.zeros(len(feats), model.action_dim)
+    actions[len(scales) :] = 1.0
+    z = model.encode(feats)
+    z_next = model.next(z, actions)
+    if not (bool(z.isfinite().all()) and bool(z_next.isfinite().all())):
+        raise CheckpointError(
+            f"{path}: the world model predicts NaN or inf from its data's mean state; "
+            "accepted: a world model whose predictions are finite (fit it again with "
+            "`rwm-lab train world-model`)"
+        )

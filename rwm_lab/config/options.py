@@ -7,11 +7,15 @@ parser from `add_options`; `Command` names the dataclass and the function that r
 `build_parser` turns a table of commands into one argparse parser with subcommands.
 
 Field metadata understood here (and by `config.check` for ranges):
-- `range`: (low, high), either None for no bound: an integer or number outside is refused with
-  a message naming the accepted range (the same metadata `check()` reads in a scene file);
+- `range`: (low, high), either None for no bound, with `above` (a strict low end) and
+  `multiple_of`: an integer or number outside is refused with a message naming what is accepted
+  (the same metadata `check()` reads in a scene file; `config.check.ranged` declares it); every
+  number option is finite, a tuple option's items are checked one by one;
 - `flag`: the option's name where it is not `--field-name` (`--set` for `overrides`);
 - `positional`: the field is a positional argument (`nargs="?"` where it has a default, `"+"`
-  for a tuple, `...` with `remainder`); `metavar`; `append`: a repeatable option (a tuple).
+  for a tuple, `...` with `remainder`); `metavar`; `append`: a repeatable option (a tuple);
+- `nonempty`: a path option that refuses an empty value;
+- `only`: the kinds of scene the option applies to (`refuse_unused` refuses it elsewhere).
 A field whose type has a `parse(text)` classmethod (`Seeds`, `Conditions`) is parsed by it.
 """
 
@@ -23,6 +27,7 @@ import dataclasses
 import functools
 import inspect
 import itertools
+import re
 import sys
 import textwrap
 import types
@@ -30,10 +35,12 @@ import typing
 from collections.abc import Callable
 from pathlib import Path
 
-SEED_MAX = 2**32 - 1
-"""Seeds are 0..2^32-1 (NumPy's and torch's seeding accept that range everywhere)."""
+from rwm_lab.config.check import SEED_MAX, accepted, value_problem
+
 MAX_RANGE_SEEDS = 10_000
 """The most seeds one range `low-high` of a seed list may name."""
+MAX_SEEDS = 10_000
+"""The most seeds a seed list may name in all (every command: one run per seed)."""
 
 
 class UsageError(ValueError):
@@ -104,7 +111,10 @@ def parse_seeds(text) -> list[int]:
         raise ValueError(
             f"{text!r}: accepted: comma-separated seeds or ranges, e.g. 0,1,2 or 100-107"
         )
-    return list(dict.fromkeys(seeds))
+    seeds = list(dict.fromkeys(seeds))
+    if len(seeds) > MAX_SEEDS:
+        raise ValueError(f"{len(seeds):,} seeds: accepted: at most {MAX_SEEDS:,} seeds in all")
+    return seeds
 
 
 class Seeds(tuple):
@@ -135,24 +145,39 @@ class Host(str):
 # ---- fields -> argparse -----------------------------------------------------------------------
 
 
-def _bounded(kind: type, bounds: tuple) -> Callable[[str], object]:
-    """An argparse type: `kind` within `bounds` (low, high; None: unbounded), refused (never
-    clipped) with a message naming the accepted range."""
-    low, high = bounds
+def _bounded(kind: type, meta: dict) -> Callable[[str], object]:
+    """An argparse type: a finite `kind` that meets the field metadata `meta` (its range, a
+    strict low end, a divisor), refused (never clipped) with a message naming what is
+    accepted; a float as this process computes with it (a subnormal one is flushed to 0)."""
     name = "an integer" if kind is int else "a number"
 
     def parse(text: str):
         try:
             value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not {name}") from None
-        if low is not None and high is not None and not low <= value <= high:
-            raise argparse.ArgumentTypeError(f"{value} is out of range; accepted: {low}..{high}")
-        if low is not None and value < low:
-            raise argparse.ArgumentTypeError(f"{value} is below the accepted minimum {low}")
-        if high is not None and value > high:
-            raise argparse.ArgumentTypeError(f"{value} is above the accepted maximum {high}")
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is not {name}; accepted: {accepted(meta, name)}"
+            ) from None
+        why = value_problem(value, meta, kind is int)
+        mantissa = text.lower().partition("e")[0]
+        if why and value == 0 and kind is float and any(c in mantissa for c in "123456789"):
+            why += " (it is below the smallest normal number 2.2e-308: read as 0)"
+        if why:
+            raise argparse.ArgumentTypeError(f"{text}: {why}")
         return value
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
+def _nonempty(kind: type) -> Callable[[str], object]:
+    """An argparse type: a path or name that is not empty (an empty path would be the current
+    folder)."""
+
+    def parse(text: str):
+        if not text.strip():
+            raise argparse.ArgumentTypeError("empty; accepted: a path")
+        return kind(text)
 
     parse.__name__ = kind.__name__
     return parse
@@ -169,9 +194,11 @@ def _parsed_by(kind: type) -> Callable[[str], object]:
     return parse
 
 
-def _tuple_of(item: type):
+def _tuple_of(item: type, meta: dict):
+    one = _bounded(item, meta) if item in (int, float) else item
+
     def parse(text: str) -> tuple:
-        return tuple(item(x) for x in text.split(","))
+        return tuple(one(x) for x in text.split(","))
 
     parse.__name__ = f"comma-separated {item.__name__}"  # argparse's "invalid ... value"
     return parse
@@ -196,6 +223,8 @@ def _unwrap(kind):
 def _argument(kind, default, meta) -> dict:
     """argparse keywords for a field of type `kind`."""
     kind = _unwrap(kind)
+    if meta.get("nonempty"):
+        return {"type": _nonempty(kind)}
     if isinstance(kind, type) and hasattr(kind, "parse"):
         return {"type": _parsed_by(kind), "metavar": getattr(kind, "METAVAR", None)}
     if kind is bool:
@@ -211,10 +240,10 @@ def _argument(kind, default, meta) -> dict:
             raise TypeError(f"only tuple[X, ...] fields become options, got {kind}")
         if meta.get("append") or meta.get("positional"):
             return {"type": item}
-        return {"type": _tuple_of(item), "metavar": f"{item.__name__.upper()},..."}
-    if kind in (int, float) and "range" in meta:
-        return {"type": _bounded(kind, meta["range"])}
-    if kind in (int, float, str, Path):
+        return {"type": _tuple_of(item, meta), "metavar": f"{item.__name__.upper()},..."}
+    if kind in (int, float):  # finite, and within the field's range where it declares one
+        return {"type": _bounded(kind, meta)}
+    if kind in (str, Path):
         return {"type": kind}
     raise TypeError(f"no command-line form for a field of type {kind}")
 
@@ -309,6 +338,35 @@ def given(args: argparse.Namespace, cls: type) -> dict:
     }
 
 
+def with_flags(message: str, *classes: type) -> str:
+    """A config's check message in the command line's words: each field name of `classes`
+    that has an underscore, or opens the message (`lr=inf: ...`), becomes its option."""
+    for cls in classes:
+        for f in dataclasses.fields(cls):
+            if "_" in f.name:
+                message = re.sub(rf"(?<![\w-]){f.name}\b", flag(f.name), message)
+            elif message.startswith(f"{f.name}="):
+                message = flag(f.name) + " " + message[len(f.name) + 1 :]
+    return message
+
+
+def refuse_unused(opts, kind: str, why: str) -> None:
+    """UsageError for the first option of `opts` given (not its default) whose field declares
+    `only` (the kinds of scene it applies to) without `kind`: the command would ignore it, so
+    it is refused, saying `why` and where it applies."""
+    for f in dataclasses.fields(opts):
+        only = f.metadata.get("only")
+        if only is None or kind in only:
+            continue
+        if getattr(opts, f.name) != _default_of(f):
+            shown = getattr(opts, f.name)
+            shown = ",".join(map(str, shown)) if isinstance(shown, tuple) else shown
+            raise UsageError(
+                f"{f.metadata.get('flag', flag(f.name))} {shown}: not used on {why}; accepted "
+                f"only on {' or '.join(only)} scenes"
+            )
+
+
 def options_of(cls: type, args: argparse.Namespace):
     """The dataclass `cls` from the parsed `args` (a list from a repeatable option becomes a
     tuple, as the field's type says)."""
@@ -344,7 +402,15 @@ class Command:
 
 
 class Parser(argparse.ArgumentParser):
-    """argparse with its errors as UsageError: one line through the error boundary."""
+    """argparse with its errors as UsageError: one line through the error boundary; a negative
+    number in any form (`-1e-3`, `-inf`) is a value, not an option, so that its check can name
+    what is accepted."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = re.compile(
+            r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE
+        )
 
     def error(self, message: str):
         raise UsageError(f"{message} (see `{self.prog} --help`)")

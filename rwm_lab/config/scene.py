@@ -35,6 +35,7 @@ from rwm_lab.config.sections import (  # noqa: F401 - the sections, where users 
     RunConfig,
     dmc_tasks,
 )
+from rwm_lab.config.text import printable
 
 SCENES_DIR = Path(__file__).resolve().parents[2] / "scenes"
 PROJECT_DIR = SCENES_DIR.parent
@@ -155,7 +156,7 @@ def _read_scene_file(path: Path) -> dict:
     if b"\0" in raw:
         raise SceneError(f"{path}: is a binary file, not a TOML scene file")
     try:
-        text = raw.decode("utf-8")
+        text = raw.decode("utf-8-sig")  # a byte-order mark (some editors write one) is dropped
     except UnicodeDecodeError:
         raise SceneError(
             f"{path}: is not UTF-8 text (a binary file?); accepted: a TOML file"
@@ -195,6 +196,7 @@ def scene_from_dict(data: dict, path: Path) -> Scene:
     check_scene_name(name, f"{path}: name")
     if len(description) > 10_000:
         raise SceneError(f"{path}: description: accepted: at most 10000 characters")
+    description = printable(description, keep_newlines=True)  # no terminal escapes
     return Scene(name=name, description=description, path=path, **sections)
 
 

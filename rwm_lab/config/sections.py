@@ -12,8 +12,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Literal
 
-from rwm_lab.config.check import MAX_STEPS, check_fields, ranged
-from rwm_lab.config.options import SEED_MAX
+from rwm_lab.config.check import MAX_STEPS, SEED_MAX, check_fields, ranged
 
 MAX_HIDDEN, MAX_LAYERS = 4096, 8
 """Bounds of the controller network (2 x 4096 is ~17M parameters, already slow per step)."""
@@ -235,6 +234,11 @@ class ControllerConfig:
     """RWM: clip each component of the gradient at a_c (after preconditioning and leak; in
     action units for Gauss-Newton) to [-max_step, max_step]: a trust region against the huge
     errors of a falling body, which no correction can cancel. 0 = off."""
+    input_norm: Literal["none", "standardise"] = "none"
+    """RWM: what pi_c sees of z. 'none': z as it is; 'standardise': (z - mean) / std with the
+    latent's statistics over the base policy's unperturbed rollouts that F was fitted to (the
+    point mass, whose z = s mixes metres and metres per second), so that every input dimension
+    has a comparable scale, as the paper's normalised latent has."""
     guard: float = ranged(5.0, 1.0)
     """Divergence guard (every controller): a raw |a_c| component beyond `guard` x the action
     bound, or a non-finite one, restores the last good controller state (counted as a reset)."""
@@ -297,12 +301,14 @@ class PerturbationConfig:
     """Drift: mean of p (e.g. -0.4: actuators weaker on average while they drift)."""
     drift_sigma: float = ranged(0.3, 0.0, 10.0)
     """Drift: stationary standard deviation of the filtered noise on p."""
-    drift_tau_steps: float = ranged(500.0, 0.0, 1e9, above=True)
-    """Drift: time constant of the noise's low-pass filter, agent steps."""
+    drift_tau_steps: float = ranged(500.0, 0.01, 1e9)
+    """Drift: time constant of the noise's low-pass filter, agent steps (at least 0.01: the
+    filter is then white noise already)."""
     drift_sin_amp: float = ranged(0.2, 0.0, 10.0)
     """Drift: amplitude of the sinusoid on p."""
-    drift_sin_period_steps: float = ranged(4000.0, 0.0, 1e9, above=True)
-    """Drift: period of the sinusoid, agent steps."""
+    drift_sin_period_steps: float = ranged(4000.0, 1.0, 1e9)
+    """Drift: period of the sinusoid, agent steps (at least one: the gains change once per
+    agent step)."""
     gain_min: float = ranged(0.05, 0.0, 1.0)
     """Gains are kept at or above this factor (never zero or negative unless mode allows)."""
 
@@ -326,7 +332,7 @@ class PerturbationConfig:
 class RunConfig:
     steps: int = ranged(10000, 1, MAX_STEPS)
     """Default number of agent steps for `record` and `experiment`."""
-    seed: int = 0
+    seed: int = ranged(0, 0, SEED_MAX)
     """Seed of the environment, the perturbation schedule and the controller's init."""
     theory: bool = False
     """Measure Theorem 1's constants every step (`theory/*` in recordings, a panel plot):
@@ -338,8 +344,9 @@ class RunConfig:
     empty: `obs[i]` (or the latent's principal components)."""
     density_bins: int = ranged(48, 4, 1024)
     """Bins per axis of the trajectory-density heatmap."""
-    density_extent: tuple[float, float, float, float] = (-1.0, 1.0, -1.0, 1.0)
-    """Heatmap range (x_min, x_max, y_min, y_max) of the two components."""
+    density_extent: tuple[float, float, float, float] = ranged((-1.0, 1.0, -1.0, 1.0), -1e6, 1e6)
+    """Heatmap range (x_min, x_max, y_min, y_max) of the two components (each within +-1e6:
+    the bins' width must stay a finite number)."""
     density_every: int = ranged(500, 1, MAX_STEPS)
     """Agent steps between heatmap updates in recordings."""
     density_axes: Literal["obs", "latent-pca"] = "obs"

@@ -260,6 +260,32 @@ class TrajectoryDensity:
         grid = self.counts.setdefault(condition, np.zeros((self.bins, self.bins), np.float32))
         grid[self.bins - 1 - j, i] += 1  # image rows run top to bottom
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Everything binned or waiting so far, as plain arrays (`restore` reads them back)."""
+        out = {f"counts/{c}": g for c, g in self.counts.items()}
+        out["extent"] = np.asarray(self.extent, np.float64)
+        if self._basis is not None:
+            out["pca_mean"], out["pca_basis"] = self._mean, self._basis
+            out["pca_explained"] = np.asarray(self.explained, np.float64)
+        if self._pending:
+            out["pending_z"] = np.stack([z for z, _ in self._pending])
+            out["pending_condition"] = np.array([c for _, c in self._pending], dtype=str)
+        return out
+
+    def restore(self, arrays: dict[str, np.ndarray]) -> None:
+        """Go on from `arrays()` of a density with the same settings."""
+        self.counts = {
+            k.split("/", 1)[1]: np.asarray(v, np.float32)
+            for k, v in arrays.items()
+            if k.startswith("counts/")
+        }
+        self.extent = tuple(float(x) for x in arrays["extent"])
+        if "pca_basis" in arrays:
+            self._mean, self._basis = arrays["pca_mean"], arrays["pca_basis"]
+            self.explained = tuple(float(x) for x in arrays["pca_explained"])
+        pending = zip(arrays.get("pending_z", ()), arrays.get("pending_condition", ()))
+        self._pending = [(np.asarray(z, np.float64), str(c)) for z, c in pending]
+
     def normalised(self, condition: str) -> np.ndarray:
         """(bins, bins) occupancy as a fraction of the condition's steps."""
         grid = self.counts[condition]

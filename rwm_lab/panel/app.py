@@ -30,7 +30,7 @@ from rwm_lab.panel.demo import AfterEffectDemo, demo_schedule
 from rwm_lab.panel.density import DensityView
 from rwm_lab.panel.gauge import TheoryGauge
 from rwm_lab.panel.geometry import geom_specs
-from rwm_lab.panel.page import Columns, Page, clamp
+from rwm_lab.panel.page import STATUS_MIN_EM, Columns, Page, clamp, steady_box
 from rwm_lab.panel.perturbation import PerturbationControls
 from rwm_lab.panel.plots import LivePlots
 from rwm_lab.panel.push import MousePush
@@ -259,7 +259,7 @@ class LabApp:
         if self.replay.active:  # the live loop is paused; the recording is drawn
             with self.server.atomic():
                 self.replay.draw(t0)
-                page.show(self.status, self.replay.status_text())
+                page.show(self.status, steady_box(self.replay.status_text(), STATUS_MIN_EM))
                 page.show(self.message_md, messages_text(runner.current_messages(), s.scene.name))
             self.server.flush()
             self.frames_with_news += page.changed
@@ -276,7 +276,7 @@ class LabApp:
                     self.simulation.set_speed_now("1x")
                     self.demo.finish(s.controller.name)
             self.view.draw_bodies(runner)
-            page.show(self.status, self._status_text(runner))
+            page.show(self.status, steady_box(self._status_text(runner), STATUS_MIN_EM))
             page.show(self.message_md, messages_text(runner.current_messages(), s.scene.name))
             if runner.frames % 10 == 0:
                 self.recorder.draw()
@@ -328,11 +328,13 @@ class LabApp:
         speed = speed_text(runner.speed, measured, runner.step_ms, s.env.control_dt)
         fps = f" | page {runner.fps:.0f} fps" if measured is not None else ""
         self.perturbation.show_in_force(s, in_force)
+        self.controller.show_paused(s)
+        paused = " | adaptation paused (guard storm)" if s.controller.paused else ""
         twin = runner.twin
         return (
             f"**{s.scene.name}** ({state}) | step {s.step_count} | episode {s.episode} | "
             f"return {s.episode_return:.1f} | controller {self.controller.condition} | "
-            f"perturbation {in_force} | {speed}{fps}"
+            f"perturbation {in_force}{paused} | {speed}{fps}"
             + (f" | No-Adaptation twin: return {twin.episode_return:.1f}" if twin else "")
         )
 

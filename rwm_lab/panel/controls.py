@@ -6,7 +6,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 from rwm_lab.config.scene import ControllerConfig, field_range
-from rwm_lab.panel.page import Page, clamp, user
+from rwm_lab.panel.page import CheckedNumber, Page, clamp, user
 from rwm_lab.panel.text import SPEED_CHOICES, SPEED_HINT, speed_from_choice
 from rwm_lab.sim.conditions import CONDITIONS, condition_names, condition_scene, parse_condition
 from rwm_lab.sim.session import CONTROLLERS, Session
@@ -23,6 +23,14 @@ CONTROLLER_HINT = (
     "1's law. identify: F's Jacobian identifies each actuator's gain and the correction "
     "cancels it. oracle: told the perturbation, the best any correction within the action "
     "bound can do. A condition with its own settings (rwm-paper, ...) restarts the scene."
+)
+
+
+LR_HINT = (
+    f"Adam's step size for pi_c, accepted: [{LR_RANGE[0]:g}, {LR_RANGE[1]:g}]; a value outside "
+    "is clamped (when the field loses focus) and said in the messages. Type a plain decimal "
+    "(0.0003): the field keeps only "
+    "digits, '.' and '-', so 3e-4 would read 34."
 )
 
 
@@ -105,14 +113,19 @@ class ControllerControls:
                 min=LR_RANGE[0],
                 max=LR_RANGE[1],
                 step=1e-6,
+                hint=LR_HINT,
             )
+            self.paused_md = gui.add_markdown("")
+            """Said while a guard storm has paused the adaptation (else empty)."""
             self.reset_ctrl_btn = gui.add_button("Reset controller")
         self.controller_dd.on_update(user(lambda _: self.set_condition(self.controller_dd.value)))
         self.condition_txt.on_update(user(lambda _: self.set_condition(self.condition_txt.value)))
         self.rwm_cb.on_update(
             user(lambda _: self.set_controller("rwm" if self.rwm_cb.value else "none"))
         )
-        self.lr.on_update(user(lambda _: self.set_lr()))
+        self.lr_field = CheckedNumber(
+            page, self.lr, *LR_RANGE, "RWM learning rate", lambda lr: page.submit("set_lr", lr=lr)
+        )
         self.reset_ctrl_btn.on_click(lambda _: page.submit("reset_controller"))
         self.twin_cb.on_update(user(lambda _: on_twin(bool(self.twin_cb.value))))
 
@@ -176,6 +189,19 @@ class ControllerControls:
             self.page.note(msg, warning=True)
             self.lr.value = lr
         self.page.submit("set_lr", lr=lr)
+
+    def show_paused(self, session: Session) -> None:
+        """A guard storm paused the adaptation: say why, and what resumes it (each frame)."""
+        c = session.controller
+        text = ""
+        if c.paused:
+            more = f", {c.paused_events} more since" if c.paused_events else ""
+            text = (
+                f"⚠ **adaptation paused**: {c.paused}{more}. The controller acts from its "
+                "last good state and learns nothing; `Reset controller`, or a lower RWM "
+                "learning rate, resumes it."
+            )
+        self.page.show(self.paused_md, text)
 
     def install(self, session: Session) -> None:
         """The conditions this scene can run (`online` needs a TD-MPC2 agent)."""

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from rwm_lab.config.scene import PerturbationConfig, Scene
-from rwm_lab.panel.page import Page, clamp, user
+from rwm_lab.panel.page import CheckedNumber, Page, clamp, user
 from rwm_lab.sim.commands import gain_span
 from rwm_lab.sim.session import PERTURBATION_MODES, Session
 
@@ -14,6 +14,12 @@ GAIN_RANGE = (0.0, 2.0)
 ROTATION_MAGNITUDE, GAIN_MAGNITUDE, CURL_MAGNITUDE = 45.0, 0.5, 10.0
 """Defaults of the magnitude field: degrees for a rotation, the spread p of the gains, the curl
 field's strength (N s/m)."""
+MAGNITUDE_HINT = (
+    "What `Inject perturbation` applies: degrees for a rotation ([-180, 180]), N s/m for a curl "
+    "([-100, 100]), the gains' spread p otherwise ([0, 1] or the scene's range). A value outside "
+    "is clamped and said in the messages. Type a plain decimal: the field keeps only digits, "
+    "'.' and '-'."
+)
 
 
 class PerturbationControls:
@@ -39,7 +45,9 @@ class PerturbationControls:
             )
             self.in_force_md = gui.add_markdown("")
             """In words: what acts on the body now, and whether the schedule runs."""
-            self.magnitude = gui.add_number("Magnitude", self.default_magnitude(mode), step=0.01)
+            self.magnitude = gui.add_number(
+                "Magnitude", self.default_magnitude(mode), step=0.01, hint=MAGNITUDE_HINT
+            )
             self.inject_btn = gui.add_button("Inject perturbation")
             self.remove_btn = gui.add_button("Remove perturbation")
             self.resume_btn = gui.add_button("Resume schedule", visible=False)
@@ -53,6 +61,9 @@ class PerturbationControls:
         self.remove_btn.on_click(lambda _: self.remove())
         self.resume_btn.on_click(lambda _: self.resume())
         self.drift_speed.on_update(user(lambda _: self.set_drift_speed()))
+        self.magnitude_field = CheckedNumber(
+            page, self.magnitude, *self._magnitude_range(mode)[:2], "Magnitude", lambda _: None
+        )
 
     def default_magnitude(self, mode: str) -> float:
         """Degrees for a rotation, N s/m for a curl; for gains the scene's own damaging range
@@ -86,6 +97,7 @@ class PerturbationControls:
         mode = session.scene.perturbation.mode
         self.mode_dd.value = mode
         self.schedule_mode = mode
+        self._range_for_mode()
         self.magnitude.value = self.default_magnitude(mode)
         self.drift_speed.value = 1.0
         self.resume_btn.visible = False
@@ -141,8 +153,24 @@ class PerturbationControls:
         if self.page.submit("set_perturbation_mode", mode=mode):
             self.schedule_mode = mode
             self.resume_btn.visible = mode == "off" and self.base.mode != "off"
+            self._range_for_mode()
             if unit_changed:
                 self.magnitude.value = self.default_magnitude(mode)
+
+    def _magnitude_range(self, mode: str) -> tuple[float, float, str]:
+        """(low, high, what) of `Magnitude` for a perturbation of kind `mode`."""
+        if mode == "rotation":
+            return -180.0, 180.0, "rotation magnitude (deg)"
+        if mode == "curl":
+            return -100.0, 100.0, "curl strength (N s/m)"
+        return 0.0, max(1.0, self.default_magnitude(mode)), "gain magnitude p"
+
+    def _range_for_mode(self) -> None:
+        """The Magnitude field's range: that of the kind `Inject` applies now."""
+        mode = self.schedule_mode
+        if mode == "off":
+            mode = self.removed_mode or self.base.mode
+        self.magnitude_field.set_range(*self._magnitude_range(mode)[:2])
 
     def _clamped_magnitude(self, low: float, high: float, what: str) -> float:
         value, msg = clamp(self.magnitude.value, low, high, what)
@@ -164,13 +192,7 @@ class PerturbationControls:
                     self.mode_dd.value = "rotation"  # the kind in force (the schedule stays off)
                 return
             mode = "off" if mode == "curl" else mode
-        if mode == "rotation":
-            low, high, what = -180.0, 180.0, "rotation magnitude (deg)"
-        elif mode == "curl":
-            low, high, what = -100.0, 100.0, "curl strength (N s/m)"
-        else:
-            low, high, what = 0.0, max(1.0, self.default_magnitude(mode)), "gain magnitude p"
-        value = self._clamped_magnitude(low, high, what)
+        value = self._clamped_magnitude(*self._magnitude_range(mode))
         if self.page.submit("inject_perturbation", magnitude=value) and mode != self.mode_dd.value:
             self.mode_dd.value = mode if mode != "off" else "step"  # the kind in force
 

@@ -1,5 +1,6 @@
 """The Recording folder: `Start recording` opens recordings/<scene>-<time>.rrd and feeds it every
-step's record until `Stop recording`, a scene switch, a failed write or the server's stop."""
+step's record until `Stop recording`, a scene switch, a failed write or the server's stop (a
+child process writes it: `rwm_lab.panel.recording_process`)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rwm_lab.panel.page import Page
+from rwm_lab.panel.recording_process import RecordingProcess
 from rwm_lab.sim.session import StepRecord
 
 
@@ -41,7 +43,7 @@ class RecordingControls:
 
     def start(self) -> None:
         """Loop thread: open recordings/<scene>-<time>.rrd and feed it every record."""
-        from rwm_lab.sinks.record import RerunRecorder, check_destination, default_recording_path
+        from rwm_lab.sinks.record import check_destination, default_recording_path
 
         runner = self.page.runner
         if self.recording is not None:
@@ -50,9 +52,7 @@ class RecordingControls:
         s = runner.session
         try:  # a sanitised scene name, always inside the recordings folder
             path = check_destination(default_recording_path(self.recordings_dir, s.scene.name))
-            recorder = RerunRecorder(
-                path, s.scene, s.env.actuator_names, env=s.env, condition=s.controller.name
-            )
+            recorder = RecordingProcess(path, s, s.controller.name)
         except (OSError, ValueError) as exc:
             self.page.note(f"recording refused: {exc}")
             return

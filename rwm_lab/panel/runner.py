@@ -27,6 +27,10 @@ from rwm_lab.sim.session import Session, StepRecord
 
 MIN_SPEED = 0.1
 """Slowest pace, times real time."""
+GUARD_STORM = (5, 200)
+"""A guard storm: this many divergence-guard events within this many steps pause the
+adaptation in the panel (said, with `Reset controller` to resume it); recordings and studies
+keep adapting, as the scene says."""
 SPEED_WINDOW_S = 3.0
 """Wall seconds over which the speed and frame rate are measured: long enough to hold several
 steps of a scene that takes hundreds of milliseconds per step (the planner's)."""
@@ -50,6 +54,7 @@ class LabRunner:
         speed: float = 1.0,
         playing: bool = True,
     ):
+        session.set_guard_storm(GUARD_STORM)
         self.session = session
         self.twin: Session | None = None
         """The No-Adaptation twin stepped in lockstep, or None."""
@@ -64,8 +69,9 @@ class LabRunner:
         self.messages: deque[str] = deque(maxlen=50)
         """What was done, clamped or went wrong, newest last (panel actions, session messages),
         each `HH:MM:SS [scene] text`, tagged with the scene that produced it."""
-        self._scoped: deque[tuple[int, str, str, bool]] = deque(maxlen=200)
-        """(epoch, scene, `HH:MM:SS text`, warning) per message."""
+        self._scoped: deque[tuple[int, str, str, bool, str, int]] = deque(maxlen=200)
+        """(epoch, scene, `HH:MM:SS text`, warning, text, repeats) per message (a message said
+        again at once is counted on its line, not repeated)."""
         self.epoch = 0
         """Counts session swaps: the panel shows the messages of the running session only."""
         self.frames = 0
@@ -129,17 +135,23 @@ class LabRunner:
         deque appends are atomic)."""
         scene = self.session.scene.name if scene is None else scene
         stamp = time.strftime("%H:%M:%S")
-        self._scoped.append((self.epoch, scene, f"{stamp} {message}", warning))
+        last = self._scoped[-1] if self._scoped else None
+        if last is not None and last[:2] == (self.epoch, scene) and last[4] == message:
+            # the same again (a double click): one line, counted
+            n = last[5] + 1
+            self._scoped[-1] = (*last[:2], f"{stamp} {message} (x{n})", warning, message, n)
+            return
+        self._scoped.append((self.epoch, scene, f"{stamp} {message}", warning, message, 1))
         self.messages.append(f"{stamp} [{scene}] {message}")
 
     def messages_for(self, scene: str) -> list[str]:
         """The messages `scene` produced, oldest first."""
-        return [f"[{s}] {text}" for _, s, text, _ in list(self._scoped) if s == scene]
+        return [f"[{s}] {text}" for _, s, text, *_ in list(self._scoped) if s == scene]
 
     def current_messages(self) -> list[tuple[str, bool]]:
         """(text, warning) of the running session's messages, oldest first: none from another
         scene, nor from this scene's earlier runs."""
-        return [(t, w) for e, _, t, w in list(self._scoped) if e == self.epoch]
+        return [(t, w) for e, _, t, w, *_ in list(self._scoped) if e == self.epoch]
 
     # ---- lifecycle ---------------------------------------------------------------------------
     def start(self) -> LabRunner:
@@ -172,6 +184,7 @@ class LabRunner:
         """Swap in another session and its twin, if any (loop thread only: call it from a
         `call` function). The measured speeds restart: the old session's clock is not the
         new one's, so speeds measured across the swap would be meaningless (negative)."""
+        session.set_guard_storm(GUARD_STORM)
         self.session = session
         self.twin = twin
         self.epoch += 1

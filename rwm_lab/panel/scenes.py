@@ -42,7 +42,11 @@ class SceneSwitcher:
         self.sources = sources
         self.seed = seed
         self.loading = threading.Lock()
-        """Held while a scene is being built and swapped in (a second switch is refused)."""
+        """Held while a scene is being built and swapped in (a switch asked for meanwhile is
+        queued: the newest one loads next)."""
+        self.queued: Switch | None = None
+        """The switch asked for while another loads (the newest wins), or None."""
+        self._queue_lock = threading.Lock()
 
     def scene_file(self, name: str) -> Scene:
         """Scene `name` as its file says (the scene served first: with its overrides)."""
@@ -50,17 +54,24 @@ class SceneSwitcher:
 
     def switch(self, switch: Switch) -> None:
         """Build the scene in a worker thread; the loop swaps it in, or the old one stays."""
-        app, name = self.app, switch.name
+        name = switch.name
         if name not in self.sources:
             self.page.note(
                 f"refused: unknown scene {name!r}; accepted: {', '.join(self.sources)}",
                 warning=True,
             )
             return
-        if not self.loading.acquire(blocking=False):
-            self.page.note(f"still loading a scene; {name!r} ignored", warning=True)
-            app.simulation.scene_dd.value = app.session.scene.name
-            return
+        with self._queue_lock:
+            if not self.loading.acquire(blocking=False):
+                # the newest request waits for the load in progress (the dropdown keeps showing
+                # it; nothing is written back to a widget the user may be clicking)
+                replaced = self.queued is not None
+                self.queued = switch
+                self.page.note(
+                    f"a scene is loading; {name} loads next"
+                    + (" (instead of the one asked for before)" if replaced else "")
+                )
+                return
         threading.Thread(
             target=self._build, args=(switch,), daemon=True, name=f"rwm-lab-build-{name}"
         ).start()
@@ -95,7 +106,11 @@ class SceneSwitcher:
             self.page.runner.call(lambda r: self._swap(session, specs, switch, done, twin, label))
             done.wait(SWAP_TIMEOUT_S)
         finally:
-            self.loading.release()
+            with self._queue_lock:
+                self.loading.release()
+                queued, self.queued = self.queued, None
+            if queued is not None:
+                self.switch(queued)
 
     def _swap(self, session: Session, specs, switch: Switch, done, twin, label: str) -> None:
         """Loop thread: put the built session in place, or keep the old one if it cannot be

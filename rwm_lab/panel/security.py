@@ -62,27 +62,56 @@ def check_bind(host: str, port: int) -> None:
                 ) from None
 
 
-def origin_allowed(origin: str | None, request_host: str | None, bound_host: str) -> bool:
-    """A WebSocket handshake's Origin must be the panel's own page: same host and port as the
-    request's Host header, and (unless the panel is bound to every interface or to a name) a
-    host that is this panel's address, so a page of another site - or one that rebinds its
-    name to 127.0.0.1 - cannot drive the lab. No Origin (not a browser) is allowed."""
+def origin_allowed(
+    origin: str | None, request_host: str | None, bound_host: str, bound_port: int
+) -> bool:
+    """Whether a WebSocket handshake comes from the panel's own page: the Origin's scheme, host
+    and port are the server's own (http, a host name this server answers to, the port it is
+    bound to) and so is the Host header's; a page of another site, port or scheme - or one
+    that rebinds its name to 127.0.0.1 - cannot drive the lab.
+
+    The names this server answers to: the host it was bound to, 127.0.0.1, localhost, ::1 and
+    this machine's name; bound to every interface (0.0.0.0, ::, on purpose), any name, as long
+    as the Origin and the Host header name the same one. No Origin at all (not a browser:
+    every browser sends one with a WebSocket handshake, so no page can leave it out) is
+    allowed when the Host header is the server's own."""
+    host = _host_and_port(request_host)
+    if host is None or host[1] != bound_port:
+        return False
     if origin is None:
-        return True
+        return bound_host in ANY_HOSTS or _answers_to(host[0], bound_host)
     try:
         o = urlsplit(origin)
-    except ValueError:
+        o_port = o.port or 80
+    except ValueError:  # e.g. a port that is not a number
         return False
-    if o.scheme not in ("http", "https") or not o.hostname or not request_host:
+    if o.scheme != "http" or not o.hostname or o_port != bound_port:
         return False
-    own = f"{o.hostname}:{o.port or (443 if o.scheme == 'https' else 80)}"
-    req = urlsplit(f"//{request_host}")
-    if not req.hostname or own.lower() != f"{req.hostname}:{req.port or 80}".lower():
-        return False
+    if o.username is not None or o.path or o.query or o.fragment:
+        return False  # a browser sends scheme://host[:port] and nothing else
     if bound_host in ANY_HOSTS:
-        return True
+        return o.hostname == host[0]
+    return _answers_to(o.hostname, bound_host) and _answers_to(host[0], bound_host)
+
+
+def _host_and_port(header: str | None) -> tuple[str, int] | None:
+    """(host name, port) of a Host header (port 80 if none), or None if it is not one."""
+    if not header:
+        return None
+    try:
+        req = urlsplit(f"//{header}")
+        port = req.port or 80
+    except ValueError:
+        return None
+    if not req.hostname or req.username is not None or req.path or req.query or req.fragment:
+        return None
+    return req.hostname, port
+
+
+def _answers_to(hostname: str, bound_host: str) -> bool:
+    """Whether `hostname` (lower case) names this server bound to `bound_host`."""
     allowed = {bound_host.strip("[]").lower(), "localhost", "127.0.0.1", "::1"}
-    return o.hostname.lower() in allowed or _is_this_machine(o.hostname, bound_host)
+    return hostname in allowed or _is_this_machine(hostname, bound_host)
 
 
 def _is_this_machine(hostname: str, bound_host: str) -> bool:
@@ -127,11 +156,12 @@ def guard_origin(server: viser.ViserServer, host: str) -> None:
 
     ws = viser_websockets_server(server)
     viser_handler = ws.process_request
+    port = server.get_port()
 
     def check(connection, request):
         headers = request.headers
         if headers.get("Upgrade", "").lower() == "websocket" and not origin_allowed(
-            headers.get("Origin"), headers.get("Host"), host
+            headers.get("Origin"), headers.get("Host"), host, port
         ):
             return Response(403, "Forbidden", Headers(), REFUSED_BODY)
         return viser_handler(connection, request) if viser_handler is not None else None
@@ -139,7 +169,7 @@ def guard_origin(server: viser.ViserServer, host: str) -> None:
     ws.process_request = check
     for conn in list(ws.connections):  # opened in the moment before the guard
         headers = conn.request.headers if conn.request is not None else {}
-        if not origin_allowed(headers.get("Origin"), headers.get("Host"), host):
+        if not origin_allowed(headers.get("Origin"), headers.get("Host"), host, port):
             asyncio.run_coroutine_threadsafe(conn.close(1008, "cross-origin"), ws.loop)
 
 

@@ -16,10 +16,19 @@ from __future__ import annotations
 import dataclasses
 import re
 import tomllib
+import typing
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
-from rwm_lab.config.scene import SECTIONS, ControllerConfig, Scene, SceneError, scene_from_dict
+from rwm_lab.config.check import check_value
+from rwm_lab.config.scene import (
+    SECTIONS,
+    ControllerConfig,
+    Scene,
+    SceneError,
+    _coerce,
+    scene_from_dict,
+)
 
 if TYPE_CHECKING:
     from rwm_lab.sim.session import Session
@@ -33,6 +42,7 @@ PAPER = {
     "update_every": 1,
     "init_gain": 1e-3,
     "precondition": "none",
+    "input_norm": "none",  # z as it is: the paper's own latent is normalised already
 }
 """The paper's controller (appendix A), with algorithm 1's per-step update (H = 1)."""
 
@@ -112,6 +122,13 @@ FIELDS: tuple[str, ...] = tuple(
     f.name for f in dataclasses.fields(ControllerConfig) if f.name != "name"
 )
 """The controller fields a condition may set (`[controller]` of a scene file)."""
+_FIELDS = {f.name: f for f in dataclasses.fields(ControllerConfig)}
+_HINTS = typing.get_type_hints(ControllerConfig)
+
+
+def _default(key: str):
+    return getattr(ControllerConfig(), key)
+
 
 FORM = "name or name[field=value;...]"
 
@@ -163,17 +180,33 @@ def parse_condition(text: str, scene: Scene | None = None) -> tuple[Condition, s
             raise ConditionError(
                 f"condition {label!r}: unknown field {key!r}; accepted: {', '.join(FIELDS)}"
             )
-        try:
-            v = tomllib.loads(f"v = {value}")["v"] if eq else None
-        except tomllib.TOMLDecodeError:
-            v = None
-        if v is None:
-            raise ConditionError(
-                f"condition {label!r}: {key} = {value!r} is not a value; accepted: a number, "
-                "true/false, a quoted string or a list, e.g. lr=1e-3 or hidden=[64,64]"
-            )
-        fields[key] = tuple(v) if isinstance(v, list) else v
+        fields[key] = _field_value(label, key, value if eq else None)
     return Condition(cond.controller, fields, cond.help), label
+
+
+def _field_value(label: str, key: str, text: str | None):
+    """A condition field's value, typed and ranged against `ControllerConfig`'s field `key`
+    (its type hint and its range metadata, as a scene file's `[controller]` is): a bare word
+    is a choice of a `Literal` field (`optimizer=sgd`). ConditionError naming the condition,
+    the field and what is accepted otherwise."""
+    hint = _HINTS[key]
+    try:
+        v = tomllib.loads(f"v = {text}")["v"] if text is not None else None
+    except tomllib.TOMLDecodeError:
+        v = text.strip() if typing.get_origin(hint) is typing.Literal and text.strip() else None
+    if v is None:
+        raise ConditionError(
+            f"condition {label!r}: {key} = {text!r} is not a value; accepted: a number, "
+            "true/false, a quoted string or a list, e.g. lr=1e-3 or hidden=[64,64]"
+        )
+    try:
+        v = _coerce(v, hint, key)
+        meta = _FIELDS[key].metadata
+        if "range" in meta:
+            check_value(key, v, meta, isinstance(_default(key), int))
+    except (SceneError, ValueError) as exc:
+        raise ConditionError(f"condition {label!r}: [controller] {exc}") from None
+    return v
 
 
 def split_conditions(text: str) -> list[str]:
@@ -222,6 +255,11 @@ def check_conditions(text: str, scene: Scene | None = None) -> list[str]:
     labels = split_conditions(text)
     if not labels:
         raise ConditionError(f"no condition in {text!r}; {accepted(scene)}")
+    twice = [label for i, label in enumerate(labels) if label in labels[:i]]
+    if twice:
+        raise ConditionError(
+            f"condition {twice[0]!r} is named twice in {text!r}; accepted: each condition once"
+        )
     for label in labels:
         check_condition(label, scene)
     return labels

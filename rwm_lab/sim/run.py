@@ -7,9 +7,11 @@ through `run`, so the twin meets exactly what the adapted body meets, step for s
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable, Iterable
 from typing import Protocol
 
+from rwm_lab.config.program import between_steps, stop_requested
 from rwm_lab.sim.commands import CommandQueue
 from rwm_lab.sim.session import Session, StepRecord
 
@@ -32,18 +34,23 @@ def run(
 
     Before each step the queued `commands` are applied (each inside `guard`, by default run as
     is) and `stop()` is asked; True ends the run between two steps, so every record a sink
-    received is whole. Returns the number of steps made.
+    received is whole. Returns the number of steps made. A stop signal (`config.program`)
+    raises KeyboardInterrupt between two steps as well (the caller keeps what it finished).
     """
     sinks = tuple(sinks)
     call = guard or (lambda fn: fn())
-    for done in range(steps):
-        if commands is not None:
-            commands.drain(call)
-        if stop is not None and stop():
-            return done
-        record = session.step()
-        for sink in sinks:
-            sink(record)
+    main = threading.current_thread() is threading.main_thread()  # the panel's loop is not
+    with between_steps():
+        for done in range(steps):
+            if commands is not None:
+                commands.drain(call)
+            if stop is not None and stop():
+                return done
+            if main and stop_requested():
+                raise KeyboardInterrupt
+            record = session.step()
+            for sink in sinks:
+                sink(record)
     return steps
 
 

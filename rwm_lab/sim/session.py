@@ -130,7 +130,8 @@ def _inner_controller(
             agent.action_dim, cfg.eta, cfg.jacobian_mode, cfg.jacobian_leak, cfg.damping
         )
     if name == "rwm":
-        return RWMController(rwm_config(cfg, agent.latent_dim, agent.action_dim, seed), agent.next)
+        rwm = rwm_config(cfg, agent.latent_dim, agent.action_dim, seed)
+        return RWMController(rwm_input_norm(rwm, cfg, agent), agent.next)
     raise ValueError(f"unknown controller {name!r}; accepted: {', '.join(CONTROLLERS)}")
 
 
@@ -141,6 +142,21 @@ def rwm_config(cfg: ControllerConfig, latent_dim: int, action_dim: int, seed: in
     }
     values = {k: getattr(cfg, k) for k in shared if k not in ("latent_dim", "action_dim", "seed")}
     return RWMConfig(latent_dim=latent_dim, action_dim=action_dim, seed=seed, **values)
+
+
+def rwm_input_norm(rwm: RWMConfig, cfg: ControllerConfig, agent) -> RWMConfig:
+    """`rwm` with pi_c's input standardised by the agent's latent statistics when the scene's
+    `controller.input_norm` is "standardise" (an agent without them: a one-line error)."""
+    if cfg.input_norm == "none":
+        return rwm
+    stats = getattr(agent, "latent_stats", None)
+    if stats is None:
+        raise ValueError(
+            f"controller.input_norm={cfg.input_norm!r} needs the agent's latent statistics, "
+            f"which {type(agent).__name__} does not keep; accepted here: 'none'"
+        )
+    mean, std = (tuple(float(x) for x in v) for v in stats)
+    return dataclasses.replace(rwm, input_mean=mean, input_std=std)
 
 
 class Session:
@@ -175,6 +191,8 @@ class Session:
             scene.perturbation.drift_sin_period_steps,
         )
         self._controllers: dict[str, BoundedController] = {}
+        self.guard_storm: tuple[int, int] | None = None
+        """(events, steps) that pause adaptation (`BoundedController.storm`); the panel's."""
         self.controller = self._get_controller(controller or scene.controller.name)
         self.rng = np.random.default_rng([self.seed, 99])
         """Draws of the panel's injected perturbations."""
@@ -211,6 +229,7 @@ class Session:
                 self.env.action_bound,
                 lambda: self._pert,
             )
+            self._controllers[name].storm = self.guard_storm
         return self._controllers[name]
 
     @property
@@ -225,6 +244,12 @@ class Session:
     def reset_controller(self) -> None:
         for c in self._controllers.values():
             c.reset()
+
+    def set_guard_storm(self, storm: tuple[int, int] | None) -> None:
+        """Pause adaptation after `storm` = (events, steps) guard events (None: never)."""
+        self.guard_storm = storm
+        for c in self._controllers.values():
+            c.storm = storm
 
     def set_lr(self, lr: float) -> None:
         rwm = self._get_controller("rwm")
@@ -402,13 +427,22 @@ class Session:
     def _guard_event(self, reason: str, events: list[str], restore: bool = True) -> None:
         """A divergence-guard event: said, marked on the step, the last good state restored
         (`restore=False`: the controller's own guard did that already)."""
+        c = self.controller
         if restore:
-            self.controller.restore(reason)
+            c.restore(reason)
+        events.append("controller_reset")
+        if c.paused and c.paused_events:  # paused already: counted in `resets`, not said again
+            return
         self.messages.append(
-            f"{self.controller.name}: {reason}; divergence guard restored the last good "
+            f"{c.name}: {reason}; divergence guard restored the last good "
             f"controller state (event {self.resets})"
         )
-        events.append("controller_reset")
+        if c.paused:
+            self.messages.append(
+                f"{c.name}: {c.paused}: adaptation paused, the controller acts from its last "
+                "good state and learns nothing (Reset controller, or a lower RWM learning "
+                "rate, resumes it)"
+            )
 
     def _after_step(self, record: StepRecord, info: dict) -> None:
         self.step_count += 1

@@ -11,12 +11,36 @@ import uuid
 from pathlib import Path
 
 RESERVE_BYTES = 384 * 1024
-"""Free space kept on the recording's file system for the last buffer and the footer, per
-session recorded (a twin doubles the buffer): ~200 kB measured at a full disk, with margin."""
+"""The first guess of one flush's size per session recorded (a twin doubles it), until two
+flushes are measured (a walker's 256 steps: ~270 kB; a point mass's: ~130 kB)."""
+FOOTER_BYTES = 192 * 1024
+"""Free space kept for the footer `close` writes: ~140-155 kB measured after 40 flushes
+(point mass, walker), with margin; plus `FOOTER_BYTES_PER_FLUSH` for each flush written."""
+FOOTER_BYTES_PER_FLUSH = 1024
 
 
 class RecordingWriteError(OSError):
     """The recording could not be written (full disk, I/O error); the run must stop."""
+
+
+class WriteFailed(OSError):
+    """A result (a trace, a checkpoint, a summary) could not be written: the message names the
+    file, why, and what was kept."""
+
+
+def write_failed(exc: BaseException, path: str | Path, kept: str) -> WriteFailed:
+    """The one-line error for a failed write of `path` (`exc`: the OSError, or the
+    RuntimeError torch's zip writer raises on a full disk), saying what was kept."""
+    code = getattr(exc, "errno", None)
+    try:
+        full = os.statvfs(Path(path).parent).f_bavail == 0
+    except OSError:
+        full = False
+    if code in (errno.ENOSPC, errno.EDQUOT) or full:
+        why = "disk full"
+    else:
+        why = getattr(exc, "strerror", None) or f"{type(exc).__name__}: {exc}"
+    return WriteFailed(code or errno.EIO, f"{why} while writing it; kept: {kept}", str(path))
 
 
 def check_destination(path: str | Path, overwrite: bool = False) -> Path:
@@ -74,3 +98,58 @@ def default_recording_path(
     if path.resolve().parent != base:  # cannot happen with a safe stem; kept as the rule
         raise ValueError(f"recording name {path.name!r} would leave {base}")
     return path
+
+
+def claim(path: str | Path) -> Path:
+    """Claim `path` for this process until it exits: `<path>.lock`, made with O_EXCL and holding
+    the process id, so that a second writer to the same path is refused at once
+    (FileExistsError naming the other process); a lock whose process is gone is taken over.
+    The lock goes with the process (`atexit`); returns the lock's path."""
+    import atexit
+
+    lock = Path(path).with_name(Path(path).name + ".lock")
+    mine = os.getpid()
+    tmp = lock.with_name(f".{lock.name}.{mine}.{uuid.uuid4().hex[:8]}")
+    tmp.write_text(str(mine))  # linked into place whole: a reader never sees an empty lock
+    try:
+        for _ in range(2):
+            try:
+                os.link(tmp, lock)
+            except FileExistsError:
+                other = _lock_owner(lock)
+                if other is not None and other != mine:
+                    raise FileExistsError(
+                        errno.EEXIST,
+                        f"another rwm-lab (process {other}) is writing it now; wait for it to "
+                        "end or choose another --out",
+                        str(path),
+                    ) from None
+                lock.unlink(missing_ok=True)  # its process is gone: take it over
+                continue
+            atexit.register(_release, lock, mine)
+            return lock
+    finally:
+        tmp.unlink(missing_ok=True)
+    raise FileExistsError(errno.EEXIST, "is claimed by another writer", str(path))
+
+
+def _release(lock: Path, pid: int) -> None:
+    if _lock_owner(lock) == pid:
+        lock.unlink(missing_ok=True)
+
+
+def _lock_owner(lock: Path) -> int | None:
+    """The live process holding `lock`, or None (no lock, unreadable, or its process gone)."""
+    try:
+        pid = int(lock.read_text().strip() or "0")
+    except (OSError, ValueError):
+        return None
+    if pid <= 0:
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:
+        return pid
+    return pid

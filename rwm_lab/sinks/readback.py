@@ -22,13 +22,13 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from rwm_lab.config.scene import PROJECT_DIR, Scene, SceneError, scene_from_dict
+from rwm_lab.sinks.rrd import MAGIC, RrdReadError, read_rrd
 
 __all__ = [
     "EVENT_KINDS",
@@ -209,26 +209,16 @@ def _read_chunks(path: Path) -> dict:
         raise _fail(path, "is not a regular file; accepted: an .rrd recording")
     with path.open("rb") as f:
         head = f.read(4)
-    if head != b"RRF2":  # rerun's file magic: anything else is not a rerun recording at all
+    if head != MAGIC:  # anything else is not a rerun recording at all
         raise _fail(
             path, "is not a rerun recording (.rrd); accepted: a file `rwm-lab record` wrote"
         )
-    from rerun.chunk import RrdReader
-
     try:
-        with warnings.catch_warnings(record=True) as seen:
-            warnings.simplefilter("always")
-            chunks = RrdReader(str(path)).stream().to_chunks()
-    except Exception as exc:  # noqa: BLE001 - rerun raises its own types for a damaged file
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        first = first.split(": ", 1)[-1] if first.startswith("Failed to read RRD file") else first
-        raise _fail(path, f"is truncated or damaged, not a whole recording ({first})") from None
+        contents = read_rrd(path)
+    except RrdReadError as exc:
+        raise _fail(path, f"is truncated or damaged, not a whole recording ({exc})") from None
     # a file without its footer (a run killed before `close`) keeps every whole step it wrote
-    footer = not any("no footer" in str(w.message) for w in seen)
-    out: dict[str, list] = {"": footer}
-    for c in chunks:
-        out.setdefault(str(c.entity_path).strip("/"), []).append(c)
-    return out
+    return {"": contents.footer, **contents.entities}
 
 
 def _first_value(chunks: list, column: str):

@@ -43,9 +43,10 @@ keeps an index entry per chunk in memory until the file is closed, ~+17% RSS ove
 Files: `check_destination` refuses a place that cannot be written before a run starts;
 `default_recording_path` keeps default names (from a sanitised scene name) inside the
 recordings folder. While recording, every flush checks that the file grew and that the file
-system keeps a reserve for the rest of the buffer and the footer: a full disk (or any write
-failure) raises `RecordingWriteError` at once, and `close()` still ends the file with its footer
-where the reserve allows, so the file stays readable with every step up to the failure.
+system keeps a reserve for the next flush (the largest one seen, with a margin) and the footer:
+a full disk (or any write failure) raises `RecordingWriteError` at once, and `close()` ends the
+file with its footer, with the buffered steps too where they still fit, so the file stays
+readable with every step its message counts (`{steps}`, filled in once the file is closed).
 """
 
 from __future__ import annotations
@@ -69,6 +70,8 @@ from rwm_lab.sim.families import TRAIL_S as DMC_TRAIL_S
 from rwm_lab.sim.session import StepRecord
 from rwm_lab.sinks.blueprint import COLOURS, TWIN_COLOUR, Layout, blueprint
 from rwm_lab.sinks.files import (
+    FOOTER_BYTES,
+    FOOTER_BYTES_PER_FLUSH,
     RESERVE_BYTES,
     RecordingWriteError,
     check_destination,
@@ -151,16 +154,21 @@ class RerunRecorder:
         condition: str | None = None,
         env=None,
         state: bool = True,
+        run_identity: dict | None = None,
     ):
         """`condition`: the condition's label (default: the scene's controller); `env`: the
         session's environment, whose state layout the identity names; `state=False` leaves
-        out `replay/state` (what it costs: README, "Recordings")."""
+        out `replay/state` (what it costs: README, "Recordings"); `run_identity`: the identity
+        already made (`readback.identity`), e.g. by a process that holds the env."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.failed: RecordingWriteError | None = None
         """The write failure that stopped this recording, if any."""
         self._low_space = False
         self._size = -1
+        self._flushes = 0
+        self._growth = 0
+        """The most one flush grew the file so far, bytes."""
         self.scene = scene
         self.actuator_names = actuator_names
         self.planar = family_of(scene).reaching
@@ -183,7 +191,9 @@ class RerunRecorder:
         self._state_width = 0
         self.keep_state = state
         log_static(self.rec, scene, layout(scene), actuator_names, self._prefixes)
-        ident = identity(scene, condition or scene.controller.name, env, actuator_names)
+        ident = run_identity or identity(
+            scene, condition or scene.controller.name, env, actuator_names
+        )
         self.rec.log(IDENTITY_ENTITY, rr.AnyValues(identity=json.dumps(ident)), static=True)
 
     @property
@@ -352,22 +362,37 @@ class RerunRecorder:
         self._check_written()
 
     def _fail(self, message: str, code: int = errno.EIO) -> None:
-        self.failed = RecordingWriteError(code, message, str(self.path))
+        """Raise the failure; `{steps}` in `message` becomes the steps the file keeps, counted
+        again when `close` has ended it."""
+        self._message = message
+        self.failed = RecordingWriteError(
+            code, message.replace("{steps}", str(self.steps_written)), str(self.path)
+        )
         raise self.failed
 
-    def _check_space(self) -> None:
+    def _reserve(self, margin: float = 1.25) -> int:
+        """Free bytes a flush needs: the flush (the largest seen, or twice the buffered values'
+        raw size: measured 0.7-1.1 times a flush) and the footer `close` writes."""
+        raw = sum(len(v) * max(np.asarray(v[-1], dtype=object).size, 1) * 8
+                  for b in self._bufs.values() for v in b.values() if v)  # fmt: skip
+        flush = max(self._growth, 2 * raw)
+        return int(FOOTER_BYTES + FOOTER_BYTES_PER_FLUSH * self._flushes + margin * flush)
+
+    def _free(self) -> int | None:
         try:
             st = os.statvfs(self.path.parent)
         except OSError:
-            return
-        free = st.f_bavail * st.f_frsize
-        reserve = RESERVE_BYTES * len(self._prefixes)
-        if free < reserve:
+            return None
+        return st.f_bavail * st.f_frsize
+
+    def _check_space(self) -> None:
+        free, reserve = self._free(), self._reserve()
+        if free is not None and free < reserve:
             self._low_space = True
             self._fail(
                 f"disk full: {free // 1024} kB left on the file system (the recording keeps "
-                f"{reserve // 1024} kB for its end); stopped after {self.steps_written} "
-                "steps, the file is closed and readable",
+                f"{reserve // 1024} kB for its end); stopped after {{steps}} steps, the file "
+                "is closed and readable",
                 errno.ENOSPC,
             )
 
@@ -380,8 +405,12 @@ class RerunRecorder:
         if size <= self._size:
             self._fail(
                 f"writing the recording failed: the file stopped growing at {size} bytes "
-                f"(disk full or I/O error); stopped after {self.steps_written} steps"
+                "(disk full or I/O error); stopped after {steps} steps"
             )
+        if self._size >= 0:  # the first flush also carries the static part: not counted
+            grew = size - self._size
+            self._growth = max(self._growth, grew)
+        self._flushes += 1
         self._size = size
 
     def _send(self) -> None:
@@ -449,7 +478,7 @@ class RerunRecorder:
         rec = self.rec
         try:
             if self.failed is None or self._low_space:
-                if any(b["step"] for b in self._bufs.values()):
+                if any(b["step"] for b in self._bufs.values()) and self._fits_at_close():
                     self._send()
                 if self.density.counts and self.failed is None:
                     self._log_density(self.steps_written - 1)
@@ -461,3 +490,11 @@ class RerunRecorder:
         finally:
             rec.disconnect()
             self.rec = None
+            if self.failed is not None:  # the message says what the file keeps
+                self.failed.strerror = self._message.replace("{steps}", str(self.steps_written))
+
+    def _fits_at_close(self) -> bool:
+        """Whether the buffered steps and the footer fit (else the file ends at the last flush,
+        every message whole, rather than with half a message)."""
+        free = self._free()
+        return self.failed is None or (free is not None and free >= self._reserve(1.1))

@@ -26,6 +26,15 @@ from rwm_lab.sinks.reaches import (
     reach_phase,
     summarise,
 )
+from rwm_lab.studies.partial import (
+    atomic_write_bytes,
+    atomic_write_text,
+    disk_full,
+    partial_path,
+    report_partial,
+    resuming,
+    write_partial,
+)
 
 __all__ = [
     "ReachCollector",
@@ -250,9 +259,9 @@ def run_experiment(
     (`<scene>-summary.json`: the after-effect numbers, `two_state`, `savings`, `retention`),
     the learning-curve PNG with the fits, the table printed."""
     t0 = time.perf_counter()
-    series = [run_aftereffect(scene, c, seed=seed) for c in controllers]
-    summary = {s.controller: motor_summary(s, n_boot=n_boot) for s in series}
     out_dir.mkdir(parents=True, exist_ok=True)
+    series = _all_series(scene, controllers, seed, out_dir)
+    summary = {s.controller: motor_summary(s, n_boot=n_boot) for s in series}
     png = out_dir / f"{scene.name}-learning-curve.png"
     fits = {c: m["two_state"] for c, m in summary.items()}
     plot_learning_curves(
@@ -263,8 +272,68 @@ def run_experiment(
         fits,
     )
     summary_path = out_dir / f"{scene.name}-summary.json"
-    summary_path.write_text(json.dumps(summary, indent=2))
+    atomic_write_text(summary_path, json.dumps(summary, indent=2))
+    partial_path(out_dir, f"{scene.name}-aftereffect").unlink(missing_ok=True)
     print(format_table(summary))
     print(format_legend(summary))
     print(f"figure: {png}\nsummary: {summary_path}\n({time.perf_counter() - t0:.1f} s)")
     return summary
+
+
+def series_path(out_dir: Path, scene: Scene, seed: int, controller: str) -> Path:
+    """Where one condition's reaches are kept as soon as its run finishes."""
+    return out_dir / f"{scene.name}-seed{seed}-{controller}-reaches.npz"
+
+
+def _save_series(path: Path, s: ReachSeries) -> None:
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            np.savez(f, errors=s.errors, phases=s.phases.astype(str), cycles=s.cycles)
+
+    atomic_write_bytes(path, write)
+
+
+def _load_series(path: Path, controller: str) -> ReachSeries:
+    with np.load(path, allow_pickle=False) as f:
+        return ReachSeries(controller, f["errors"], f["phases"], f["cycles"])
+
+
+def _all_series(
+    scene: Scene, controllers: list[str], seed: int | None, out_dir: Path
+) -> list[ReachSeries]:
+    """Every condition's reaches, each kept in `out_dir` as it finishes; when stopped, the
+    partial summary says which are done and the same command goes on from them."""
+    seed = scene.run.seed if seed is None else seed
+    partial = partial_path(out_dir, f"{scene.name}-aftereffect")
+    resume = resuming(partial, f"experiment on {scene.name}")
+    done: dict[str, ReachSeries] = {}
+
+    def mark() -> int:
+        write_partial(
+            partial,
+            "experiment",
+            [{"condition": c, "reaches": str(series_path(out_dir, scene, seed, c))} for c in done],
+            [{"condition": c} for c in controllers if c not in done],
+            scene=scene.name,
+            seed=seed,
+        )
+        return len(done)
+
+    try:
+        mark()
+        for c in controllers:
+            path = series_path(out_dir, scene, seed, c)
+            if resume and path.is_file():
+                done[c] = _load_series(path, c)
+                print(f"{c}: reused {path}", flush=True)
+                continue
+            done[c] = run_aftereffect(scene, c, seed=seed)
+            try:
+                _save_series(path, done[c])
+            except OSError as exc:
+                raise disk_full(exc, path, f"{len(done) - 1} finished conditions") from exc
+            mark()
+    except KeyboardInterrupt:
+        report_partial(partial, mark(), len(controllers), "conditions")
+        raise
+    return [done[c] for c in controllers]

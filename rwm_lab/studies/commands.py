@@ -10,7 +10,7 @@ import json
 import tempfile
 from pathlib import Path
 
-from rwm_lab.config.options import UsageError, parse_seeds
+from rwm_lab.config.options import UsageError, parse_seeds, refuse_unused
 from rwm_lab.config.process import configure_process
 from rwm_lab.config.program import os_message
 from rwm_lab.config.scene import available_scenes, check_seed, load_scene
@@ -58,17 +58,70 @@ def _seeds(opts, scene) -> list[int]:
     return [opts.seed if opts.seed is not None else scene.run.seed]
 
 
+def protocol_steps(scene) -> int:
+    """The fewest agent steps in which the step protocol sees one complete cycle: the offset,
+    the longest ON period and the 51 OFF steps a cycle needs (`studies.experiment`)."""
+    p = scene.perturbation
+    return p.offset_steps + max(p.on_steps, p.on_steps_max) + 51
+
+
+def check_protocol(scene, steps: int) -> None:
+    """UsageError unless `steps` runs at least one complete cycle of the step protocol (a
+    shorter run has no cycle to normalise: a table of NaN)."""
+    p = scene.perturbation
+    if p.mode == "drift":
+        return
+    off = p.off_steps or p.on_steps
+    if p.mode == "off" or off <= 50:
+        raise UsageError(
+            f"scene {scene.name!r}: perturbation.mode = {p.mode!r}, off_steps = {p.off_steps}: "
+            "the step protocol needs ON periods and OFF periods of more than 50 steps; accepted: "
+            "a scene with a step schedule (e.g. walker-step)"
+        )
+    need = protocol_steps(scene)
+    if steps < need:
+        raise UsageError(
+            f"--steps {steps}: one complete ON/OFF cycle of {scene.name!r} needs {need} steps "
+            f"(offset {p.offset_steps} + ON {max(p.on_steps, p.on_steps_max)} + 51 OFF); "
+            f"accepted: --steps >= {need}"
+        )
+
+
+def check_density_steps(scene, steps: int) -> None:
+    """UsageError unless `steps` holds an ON and an OFF step of the scene's schedule (the
+    density compares the two; drift is ON throughout)."""
+    p = scene.perturbation
+    if p.mode == "drift":
+        return
+    if p.mode == "off":
+        raise UsageError(
+            f"scene {scene.name!r}: perturbation.mode = 'off' has no perturbed steps; accepted: "
+            "a scene with a perturbation schedule (or --set perturbation.mode=step)"
+        )
+    need = p.offset_steps + 1 if p.offset_steps else max(p.on_steps, p.on_steps_max) + 1
+    if steps < need:
+        raise UsageError(
+            f"--steps {steps} would hold no OFF or no ON period of {scene.name!r} (OFF for its "
+            f"first {p.offset_steps} steps, then ON for {max(p.on_steps, p.on_steps_max)}); "
+            f"accepted: --steps >= {need}"
+        )
+
+
 def experiment(opts) -> int:
     scene = load(opts)
     family = family_of(scene)
+    refuse_unused(opts, family.name, f"{scene.name!r}, a {family.name} scene (its after-effect "
+                  "protocol runs fixed trials on one --seed)")  # fmt: skip
+    if not family.reaching:
+        check_protocol(scene, opts.steps or scene.run.steps)
     if opts.controllers is not None:
         conditions = on_scene(scene, opts.controllers)
     else:
         runnable = condition_names(scene)
         conditions = [c for c in family.experiment_conditions if c in runnable]
-    check_out_dir(opts.out_dir)
     seeds = _seeds(opts, scene)
-    preflight(scene, seeds)
+    preflight(scene, seeds)  # every check first: the out-dir's check makes the folder
+    check_out_dir(opts.out_dir)
     if not family.reaching:
         from rwm_lab.studies.protocol import run_step_protocol
 
@@ -86,8 +139,9 @@ def density(opts) -> int:
     from rwm_lab.studies.density import run_density
 
     seed = opts.seed if opts.seed is not None else scene.run.seed
+    check_density_steps(scene, opts.steps or scene.run.steps)
+    preflight(scene, [seed])  # every check first: the out-dir's check makes the folder
     check_out_dir(opts.out_dir)
-    preflight(scene, [seed])
     try:
         run_density(scene, conditions, opts.steps or scene.run.steps, seed, opts.out_dir)
     except ValueError as exc:
@@ -98,8 +152,17 @@ def density(opts) -> int:
 def sweep(opts) -> int:
     from rwm_lab.studies.sweep import run_sweep
 
+    if opts.address:  # before anything is built: Ray itself would retry for minutes
+        from rwm_lab.studies.ray_pool import check_address
+
+        try:
+            check_address(opts.address)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
     scene = load(opts)
     conditions = on_scene(scene, opts.controllers or family_of(scene).default_conditions)
+    if not family_of(scene).reaching:  # the step protocol's table needs a complete cycle
+        check_protocol(scene, opts.steps or scene.run.steps)
     try:
         return run_sweep(opts.scene, list(opts.overrides), conditions, _seeds(opts, scene),
                          list(opts.grid), opts.steps, opts.out_dir, address=opts.address,

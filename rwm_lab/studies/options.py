@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from rwm_lab.config.options import SEED_MAX, Command, Seeds
+from rwm_lab.config.check import MAX_STEPS, SEED, STEPS
+from rwm_lab.config.options import Command, Seeds
 from rwm_lab.config.scene import PROJECT_DIR
 from rwm_lab.sim.conditions import HELP, Conditions
 
@@ -32,8 +33,9 @@ DENSITY_CONDITIONS = Conditions("rwm")
 HUMANOID_CONDITIONS = Conditions("none,rwm,jacobian")
 HUMANOID_SEEDS = Seeds(range(20))
 
-STEPS = {"range": (1, None)}
-SEED = {"range": (0, SEED_MAX)}
+WORKERS = {"range": (1, 1024)}
+LOCOMOTION = {"only": ("locomotion",)}
+"""An option of the dm_control scenes' step protocol only (`config.options.refuse_unused`)."""
 SET = {"flag": "--set", "append": True, "metavar": "KEY=VALUE"}
 
 
@@ -55,17 +57,18 @@ class ExperimentOptions(SceneOptions):
     controllers: Conditions | None = None
     """comma-separated conditions to compare: {registry}. {form}. Default: rwm,none,jacobian
     (point mass) or none,rwm,rwm-paper,online (online only with a TD-MPC2 agent)"""
-    steps: int | None = field(default=None, metadata=STEPS)
-    """agent steps per condition (default: the scene's run.steps)"""
-    reuse: Literal["no", "yes", "only"] = "no"
+    steps: int | None = field(default=None, metadata={**STEPS, **LOCOMOTION})
+    """dm_control scenes: agent steps per condition, at least one complete ON/OFF cycle
+    (default: the scene's run.steps)"""
+    reuse: Literal["no", "yes", "only"] = field(default="no", metadata=LOCOMOTION)
     """dm_control scenes: reuse traces already in --out-dir (yes: run the missing ones; only:
     report what exists, e.g. runs of several processes)"""
-    unperturbed_steps: int = field(default=0, metadata={"range": (0, None)})
+    unperturbed_steps: int = field(default=0, metadata={"range": (0, MAX_STEPS), **LOCOMOTION})
     """dm_control scenes: also run each condition this many agent steps with the perturbation
     off and report its reward relative to none (default 0: no)"""
-    seeds: Seeds | None = None
-    """comma-separated seeds or ranges (0-3,7); cycles of all seeds are pooled (default: --seed
-    or the scene's)"""
+    seeds: Seeds | None = field(default=None, metadata=LOCOMOTION)
+    """dm_control scenes: comma-separated seeds or ranges (0-3,7); cycles of all seeds are
+    pooled (default: --seed or the scene's)"""
     out_dir: Path = RECORDINGS_DIR
     """where the figure and summary go (default: recordings/)"""
 
@@ -100,7 +103,7 @@ class SweepOptions(SceneOptions):
     address: str | None = None
     """an existing Ray cluster, e.g. 10.0.0.5:6379 (default: a local Ray on 127.0.0.1 for this
     run)"""
-    workers: int | None = field(default=None, metadata=STEPS)
+    workers: int | None = field(default=None, metadata=WORKERS)
     """local Ray only: worker processes (default: one per core)"""
     ray_temp_dir: Path | None = None
     """local Ray only: its session folder (default: a fresh temporary one, removed)"""
@@ -202,7 +205,7 @@ class StrengthOptions:
     """comma-separated conditions (default: {strength_controllers})"""
     steps: int | None = field(default=None, metadata=STEPS)
     """agent steps per run (default: the scene's)"""
-    workers: int | None = field(default=None, metadata=STEPS)
+    workers: int | None = field(default=None, metadata=WORKERS)
     """local Ray workers (default: one per core)"""
     figure: Path | None = None
     """the figure (default: OUT_DIR/walker-strength.png)"""
@@ -270,6 +273,11 @@ class PanelBenchOptions:
     """with --demo: also time RWM with its twin ticked"""
     max: bool = False
     """only compare Speed max with the loop alone (rwm-lab bench) on each scene"""
+    memory: bool = False
+    """only measure the server's memory over --cycles recordings, scene switches and tab
+    connects (each flat within 5%: studies/panel_memory.py)"""
+    cycles: int = field(default=100, metadata={"range": (1, 100_000)})
+    """with --memory: repetitions of each"""
 
 
 @dataclass(frozen=True)

@@ -26,18 +26,15 @@ from __future__ import annotations
 import math
 import statistics
 import tempfile
-import threading
 import time
 from pathlib import Path
 
-import msgspec
 import numpy as np
 import viser
-import websockets.sync.client
-from viser import _messages
 
 from rwm_lab.config.scene import Scene, available_scenes, load_scene, scene_from_dict
 from rwm_lab.panel.app import LabApp
+from rwm_lab.studies.raw_client import RawClient
 
 UNTRAINED = {"walker-untrained": ("walker", "walk"), "humanoid-untrained": ("humanoid", "stand")}
 
@@ -105,55 +102,6 @@ def default_scenes() -> list[str]:
         if scene.env.kind == "dmc" and runnable:
             covered.add(scene.env.domain)
     return names + [n for n, (d, _) in UNTRAINED.items() if d not in covered]
-
-
-class RawClient:
-    """A websocket client of the viser server that counts the messages it receives."""
-
-    def __init__(self, port: int):
-        self.ws = websockets.sync.client.connect(
-            f"ws://127.0.0.1:{port}",
-            subprotocols=[f"viser-v{viser.__version__}"],
-            max_size=None,
-            open_timeout=10,
-        )
-        self.times: list[float] = []
-        # A browser announces its camera first; only then does viser count it as a client.
-        self._send(
-            _messages.ViewerCameraMessage(
-                wxyz=(1.0, 0.0, 0.0, 0.0),
-                position=(0.0, -1.0, 1.0),
-                fov=1.0,
-                near=0.01,
-                far=100.0,
-                image_height=720,
-                image_width=1280,
-                look_at=(0.0, 0.0, 0.0),
-                up_direction=(0.0, 0.0, 1.0),
-            )
-        )
-        self._thread = threading.Thread(target=self._recv, daemon=True)
-        self._thread.start()
-
-    def _recv(self) -> None:
-        try:
-            while True:
-                self.ws.recv()
-                self.times.append(time.perf_counter())
-        except websockets.exceptions.ConnectionClosed:
-            return
-
-    def rate(self, t0: float, t1: float) -> float:
-        return sum(t0 <= t < t1 for t in self.times) / (t1 - t0)
-
-    def send_gui_value(self, uuid: str, value) -> None:
-        self._send(_messages.GuiUpdateMessage(uuid, {"value": value}))
-
-    def _send(self, msg) -> None:
-        self.ws.send(msgspec.msgpack.encode(msg.as_serializable_dict()))
-
-    def close(self) -> None:
-        self.ws.close()
 
 
 def _measure(app: LabApp, clients: list[RawClient], seconds: float) -> dict:
@@ -417,6 +365,13 @@ def main(argv: list[str] | None = None) -> int:
 
 def run(args) -> int:
     """`rwm-lab panel-bench` with its options (`studies.options.PanelBenchOptions`)."""
+    if args.memory:
+        from rwm_lab.studies.panel_memory import measure, report
+
+        results = [measure(kind, args.cycles) for kind in ("recordings", "switches", "connects")]
+        for r in results:
+            print(report(r), flush=True)
+        return 0 if all(r["flat"] for r in results) else 1
     if args.max:
         names = [n.strip() for n in args.scenes.split(",")] if args.scenes else default_scenes()
         for name in names:

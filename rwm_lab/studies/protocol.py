@@ -17,6 +17,14 @@ from rwm_lab.core.metrics import BOOTSTRAP_STAGES
 from rwm_lab.sim.conditions import condition_session
 from rwm_lab.sinks.progress import ProgressBar
 from rwm_lab.studies.experiment import half_recovery_steps, normalised_table
+from rwm_lab.studies.partial import (
+    atomic_write_text,
+    disk_full,
+    partial_path,
+    report_partial,
+    resuming,
+    write_partial,
+)
 from rwm_lab.studies.traces import Trace, as_trace, fingerprint, load_trace, save_trace
 
 
@@ -115,27 +123,76 @@ def pooled_table(per_seed: dict[int, dict[str, Trace]], min_drop: float = MIN_DR
 
 
 def _traces(
-    scene: Scene, conditions: list[str], seed: int, steps: int, out_dir: Path, reuse: str
+    scene: Scene,
+    conditions: list[str],
+    seed: int,
+    steps: int,
+    out_dir: Path,
+    reuse: str,
+    out: dict[str, Trace],
 ) -> dict[str, Trace]:
-    """One seed's trace of each condition: stored ones reused (`reuse` "yes" or "only") under
-    the same fingerprint (`rwm_lab.studies.traces`), the others run and stored."""
-    out: dict[str, Trace] = {}
+    """One seed's trace of each condition into `out` (filled as each finishes, so a stopped
+    run knows what it finished): stored ones reused (`reuse` "yes" or "only") under the same
+    fingerprint (`rwm_lab.studies.traces`), the others run and stored at once."""
     for cond in conditions:
-        saved = out_dir / f"{scene.name}-seed{seed}-{cond}.npz"
+        saved = trace_path(out_dir, scene, seed, cond)
         key = fingerprint(scene, cond, seed, steps)
         if reuse != "no" and saved.exists():
             stored = load_trace(saved, key)
             if stored is not None:
                 out[cond] = as_trace(stored)
+                print(f"seed {seed} {cond}: reused {saved}")
                 continue
         if reuse == "only":
             continue
         session = condition_session(scene, cond, seed)
         with ProgressBar(steps, f"seed {seed} {cond}", mininterval=2) as bar:
-            out[cond] = Trace.collect(session, steps, [bar])
+            trace = Trace.collect(session, steps, [bar])
         settings = {"scene": scene.name, "condition": cond, "seed": seed, "steps": steps}
-        save_trace(saved, out[cond].arrays(), key, settings)
+        try:
+            save_trace(saved, trace.arrays(), key, settings)
+        except OSError as exc:
+            kept = len(list(out_dir.glob(f"{scene.name}-seed*.npz")))
+            raise disk_full(exc, saved, f"the {kept} finished trace(s) in {out_dir}") from None
+        out[cond] = trace
     return out
+
+
+def trace_path(out_dir: Path, scene: Scene, seed: int, cond: str) -> Path:
+    """Where the trace of one (seed, condition) is kept."""
+    return out_dir / f"{scene.name}-seed{seed}-{cond}.npz"
+
+
+def _all_traces(
+    scene: Scene, conditions: list[str], seeds: list[int], steps: int, out_dir: Path, reuse: str
+) -> dict[int, dict[str, Trace]]:
+    """Every (seed, condition)'s trace; when stopped, the partial summary (what is done, what
+    is missing) is written before the KeyboardInterrupt goes on up."""
+    partial = partial_path(out_dir, f"{scene.name}-protocol")
+    if reuse == "no" and resuming(partial, f"experiment on {scene.name}"):
+        reuse = "yes"
+    per_seed: dict[int, dict[str, Trace]] = {}
+    units = [{"seed": s, "condition": c} for s in seeds for c in conditions]
+
+    def mark() -> int:  # written first too: a run killed outright is also gone on from
+        done = [
+            {**u, "trace": str(trace_path(out_dir, scene, u["seed"], u["condition"]))}
+            for u in units
+            if u["condition"] in per_seed.get(u["seed"], {})
+        ]
+        missing = [u for u in units if u["condition"] not in per_seed.get(u["seed"], {})]
+        write_partial(partial, "experiment", done, missing, scene=scene.name, seeds=seeds,
+                      steps=steps, conditions=conditions)  # fmt: skip
+        return len(done)
+
+    try:
+        mark()
+        for s in seeds:
+            _traces(scene, conditions, s, steps, out_dir, reuse, per_seed.setdefault(s, {}))
+    except KeyboardInterrupt:
+        report_partial(partial, mark(), len(units), "runs (seed x condition)")
+        raise
+    return per_seed
 
 
 def run_step_protocol(
@@ -147,31 +204,21 @@ def run_step_protocol(
     reuse: str = "no",
     unperturbed_steps: int = 0,
 ) -> int:
-    """Run every (seed, condition) and report; `reuse`: "no" (run all), "yes" (load traces
-    already in out_dir, run the rest) or "only" (load what exists, skip what is missing:
-    pools runs made by several processes)."""
+    """Run every (seed, condition) and report; `reuse`: "no" (run all, unless an earlier run
+    of the same study stopped in out_dir: then go on from it), "yes" (load traces already in
+    out_dir, run the rest) or "only" (load what exists, skip what is missing: pools runs made
+    by several processes)."""
     if "none" not in conditions:
         conditions = ["none", *conditions]  # the normalisation needs it
     out_dir.mkdir(parents=True, exist_ok=True)
-    per_seed = {s: _traces(scene, conditions, s, steps, out_dir, reuse) for s in seeds}
+    per_seed = _all_traces(scene, conditions, seeds, steps, out_dir, reuse)
     if unperturbed_steps:
         unperturbed_check(scene, conditions, seeds[0], unperturbed_steps, out_dir)
     if scene.perturbation.mode == "drift":
         return _report_drift(scene, per_seed, seeds, steps, out_dir)
     table = pooled_table(per_seed)
     path = out_dir / f"{scene.name}-protocol.json"
-    path.write_text(
-        json.dumps(
-            {
-                "scene": scene.name,
-                "seeds": seeds,
-                "steps": steps,
-                "interval": BOOTSTRAP_STAGES[2],
-                "conditions": table,
-            },
-            indent=2,
-        )
-    )
+    _write_summary(path, scene, seeds, steps, table)
     print(
         f"\n{scene.name}: {len(table['none']['cycles'])} cycles over seeds {seeds}; "
         "normalised ON medians [95% CI: seeds resampled, then cycles] (n = cycles)"
@@ -209,6 +256,17 @@ def run_step_protocol(
     plot_protocol(table, per_seed[seeds[0]], out_dir / f"{scene.name}-protocol.png", scene.name)
     print(f"summary: {path}")
     return 0
+
+
+def _write_summary(path: Path, scene: Scene, seeds: list[int], steps: int, table: dict) -> None:
+    """The summary JSON (atomically); the partial summary of an earlier stop is then void."""
+    summary = {"scene": scene.name, "seeds": seeds, "steps": steps,
+               "interval": BOOTSTRAP_STAGES[2], "conditions": table}  # fmt: skip
+    try:
+        atomic_write_text(path, json.dumps(summary, indent=2))
+    except OSError as exc:
+        raise disk_full(exc, path, f"every trace in {path.parent}; the table is printed") from None
+    partial_path(path.parent, f"{scene.name}-protocol").unlink(missing_ok=True)
 
 
 def plot_protocol(table: dict, traces: dict[str, Trace], path: Path, title: str) -> None:
@@ -286,18 +344,7 @@ def _report_drift(
                 for s in seeds
             }
     path = out_dir / f"{scene.name}-protocol.json"
-    path.write_text(
-        json.dumps(
-            {
-                "scene": scene.name,
-                "seeds": seeds,
-                "steps": steps,
-                "interval": BOOTSTRAP_STAGES[2],
-                "conditions": table,
-            },
-            indent=2,
-        )
-    )
+    _write_summary(path, scene, seeds, steps, table)
     print(
         f"\n{scene.name}: drifting gains; medians over {table['none']['episodes']} episodes "
         "[95% CI: seeds resampled, then episodes]"

@@ -15,6 +15,13 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from rwm_lab.config.program import (
+    between_steps,
+    reinstall_stop_signals,
+    shielded,
+    stop_requested,
+)
+from rwm_lab.studies.partial import disk_full
 from rwm_lab.studies.traces import save_trace
 
 
@@ -62,12 +69,39 @@ def ray_local_only() -> None:
     ray_constants.ENABLE_RAY_CLUSTER = False
 
 
+ADDRESS_TIMEOUT_S = 10.0
+"""How long `--address` may take to answer a TCP connection (Ray itself retries for minutes)."""
+
+
+def check_address(address: str, timeout: float = ADDRESS_TIMEOUT_S) -> None:
+    """ValueError, naming the address, unless something listens at `address` (host:port or
+    ray://host:port); "auto" and "local" are Ray's own and pass."""
+    import socket
+
+    if address in ("auto", "local"):
+        return
+    hostport = address.split("://", 1)[-1]
+    host, sep, port = hostport.rpartition(":")
+    accepted = "accepted: host:port of a running Ray head (`ray start --head` prints it)"
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"--address {address!r}: not host:port; {accepted}")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            pass
+    except OSError as exc:
+        why = f"no answer in {timeout:g} s" if isinstance(exc, TimeoutError) else exc.strerror
+        raise ValueError(
+            f"--address {address}: nothing listens there ({why or exc}); {accepted}"
+        ) from None
+
+
 def _start_ray(address: str | None, workers: int | None, temp_dir: Path | None):
     """Connect to `address`, or start a local Ray listening on 127.0.0.1 only, `workers` CPUs."""
     import logging
 
     common = {"log_to_driver": False, "logging_level": logging.WARNING}
     if address:
+        check_address(address)
         import ray
 
         host = address.removeprefix("ray://").rsplit(":", 1)[0]
@@ -95,6 +129,13 @@ def _error_text(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text[0] if text else ''}"
 
 
+def _store(path: Path, result: dict, spec, points: list, kept: int) -> None:
+    try:
+        save_trace(path, result, spec.key, spec.settings(points))
+    except OSError as exc:
+        raise disk_full(exc, path, f"the {kept} trace(s) stored before it in {path.parent}")
+
+
 def run_on_ray(
     run_task: Callable,
     todo: list,
@@ -104,9 +145,12 @@ def run_on_ray(
     workers: int | None,
     ray_temp_dir: Path | None,
     progress: bool,
+    on_stop: Callable[[], None] | None = None,
 ) -> tuple[dict[str, dict], list[dict]]:
     """Run `run_task(spec, progress_actor)` for each of `todo` (a sweep's `TaskSpec`s) on Ray, storing each trace as
-    it arrives; (results by key, failures)."""
+    it arrives; (results by key, failures). A stop signal ends the wait between two arrivals:
+    the unfinished tasks are cancelled, `on_stop()` says what is kept, KeyboardInterrupt goes
+    on up."""
     import ray
     from ray.exceptions import RayError
     from tqdm import tqdm
@@ -114,9 +158,13 @@ def run_on_ray(
     own_temp = None
     if not address and ray_temp_dir is None:  # a fresh folder, never /tmp/ray of someone else
         own_temp = Path(tempfile.mkdtemp(prefix="rwm-ray-"))
-    _start_ray(address, workers, ray_temp_dir or own_temp)
+    try:
+        _start_ray(address, workers, ray_temp_dir or own_temp)
+    finally:  # Ray's init puts in its own SIGTERM handler (exit at once): the lab's again
+        reinstall_stop_signals()
     results: dict[str, dict] = {}
     failures: list[dict] = []
+    pending: list = []
     try:
         actor = ray.remote(num_cpus=0)(_Progress).remote()
         task = ray.remote(num_cpus=1, max_retries=1, retry_exceptions=False)(run_task)
@@ -126,7 +174,10 @@ def run_on_ray(
         finished: dict[str, int] = {}
         pending = list(refs)
         while pending:
-            ready, pending = ray.wait(pending, num_returns=len(pending), timeout=0.5)
+            with between_steps():  # a stop signal ends the wait between two arrivals
+                ready, pending = ray.wait(pending, num_returns=len(pending), timeout=0.5)
+            if stop_requested():
+                raise KeyboardInterrupt
             for ref in ready:
                 spec = refs[ref]
                 try:
@@ -135,9 +186,7 @@ def run_on_ray(
                     failures.append({**spec.settings(points), "error": _error_text(exc)})
                     bar.write(f"task failed: {spec.settings(points)}: {_error_text(exc)}")
                 else:
-                    save_trace(
-                        traces_dir / f"{spec.key}.npz", result, spec.key, spec.settings(points)
-                    )
+                    _store(traces_dir / f"{spec.key}.npz", result, spec, points, len(results))
                     results[spec.key] = result
                 finished[spec.key] = spec.steps
             try:
@@ -149,8 +198,15 @@ def run_on_ray(
             bar.set_postfix(done=len(finished), failed=len(failures), refresh=False)
             bar.refresh()
         bar.close()
+    except KeyboardInterrupt:
+        for ref in pending:  # the unfinished tasks end with the workers
+            ray.cancel(ref, force=True)
+        if on_stop is not None:  # what the caller keeps, said before Ray shuts down
+            on_stop()
+        raise
     finally:
-        ray.shutdown()
+        with shielded():
+            ray.shutdown()
         if own_temp is not None:
             shutil.rmtree(own_temp, ignore_errors=True)
     return results, failures

@@ -2,7 +2,7 @@
 
 Per scene, a recording (`DIR/<scene>.rrd`, written with `rwm-lab record SCENE --steps N` when
 it is not there) is opened in the real LabApp's Replay folder on 127.0.0.1 and played at 1x from
-its first step, with 1 and then 3 raw websocket clients connected (`panel_bench.RawClient`: a
+its first step, with 1 and then 3 raw websocket clients connected (`raw_client.RawClient`: a
 client speaking viser's protocol without a browser, so what is measured is the server): frames
 drawn per second with something new, frames delivered per second to each client, the replay's
 pace in x real time (recorded simulated seconds per wall second) and the Python-side cost of a
@@ -22,7 +22,7 @@ import viser
 
 from rwm_lab.config.scene import available_scenes, load_scene
 from rwm_lab.panel.app import LabApp
-from rwm_lab.studies.panel_bench import RawClient
+from rwm_lab.studies.raw_client import RawClient
 
 STEPS = {"humanoid-walk-mppi": 200}
 """Agent steps recorded per scene where not the default (the planner is ~14x slower than real

@@ -54,6 +54,12 @@ def parse_grid(items: Sequence[str]) -> list[tuple[str, list[str]]]:
     grid: list[tuple[str, list[str]]] = []
     seen: set[str] = set()
     for item in items:
+        own = [k.strip() for k in item.partition("=")[0].split("+") if k.strip() in SET_BY_SWEEP]
+        if own:
+            raise ValueError(
+                f"--grid {item!r}: {own[0]} is set by the sweep itself (from "
+                f"{SET_BY_SWEEP[own[0]]}); accepted: a grid over any other scene key"
+            )
         key, sep, values = item.partition("=")
         key = key.strip()
         keys = [k.strip() for k in key.split("+")]
@@ -68,6 +74,11 @@ def parse_grid(items: Sequence[str]) -> list[tuple[str, list[str]]]:
                 raise ValueError(f"--grid {item!r}: {k} is already a grid axis")
             seen.add(k)
         vals = [v.strip() for v in re.split(r",(?![^\[]*\])", values) if v.strip()]
+        if not vals:
+            raise ValueError(
+                f"--grid {item!r}: no value; accepted: one or more comma-separated values, "
+                "e.g. controller.lr=1e-3,3e-4"
+            )
         if len(keys) > 1:
             bad = [v for v in vals if len(v.split(":")) != len(keys)]
             if bad:
@@ -77,6 +88,23 @@ def parse_grid(items: Sequence[str]) -> list[tuple[str, list[str]]]:
                 )
         grid.append(("+".join(keys), vals))
     return grid
+
+
+SET_BY_SWEEP = {"run.seed": "--seeds or --seed", "run.steps": "--steps"}
+"""Scene keys each task's settings set: a grid over them would be overridden."""
+
+
+def check_grid_values(points: list[dict[str, str]], failures: list[dict]) -> None:
+    """ValueError naming a grid value that every grid point holding it refuses (a value that
+    is wrong whatever the other axes say), before any task runs; a point refused only in
+    combination stays a reported failure of that point."""
+    refused = {json.dumps(f["grid"], sort_keys=True): f["error"] for f in failures}
+    for key in dict.fromkeys(k for p in points for k in p):
+        for value in dict.fromkeys(p[key] for p in points if key in p):
+            holding = [json.dumps(p, sort_keys=True) for p in points if p.get(key) == value]
+            if all(h in refused for h in holding):
+                why = refused[holding[0]].split(": ", 1)[-1]
+                raise ValueError(f"--grid {key}={value}: {why}")
 
 
 def grid_points(grid: list[tuple[str, list[str]]]) -> list[dict[str, str]]:
@@ -198,9 +226,9 @@ def run_sweep(
     ray_s = 0.0
     if todo:
         t_ray = time.perf_counter()
-        ran, failed = run_on_ray(
-            run_task, todo, points, traces_dir, address, workers, ray_temp_dir, progress
-        )
+        stopped = lambda: _stopped(base.name, specs, points, traces_dir, Path(out_dir))
+        ran, failed = run_on_ray(run_task, todo, points, traces_dir, address, workers,
+                                 ray_temp_dir, progress, on_stop=stopped)  # fmt: skip
         ray_s = time.perf_counter() - t_ray
         results.update(ran)
         failures += failed
@@ -239,7 +267,7 @@ def _grid_scenes(
     seeds: Sequence[int],
 ) -> tuple[list[Scene | None], list[dict]]:
     """Each grid point's scene, validated like --set (None where refused), and the failures of
-    the refused points' tasks."""
+    the refused points' tasks; ValueError for a value that every point holding it refuses."""
     scenes: list[Scene | None] = []
     failures: list[dict] = []
     for point in points:
@@ -253,6 +281,7 @@ def _grid_scenes(
                 for c in controllers
                 for s in seeds
             ]
+    check_grid_values(points, failures)  # a value wrong in every point: before any worker
     return scenes, failures
 
 
@@ -294,11 +323,31 @@ def _points(
     return out
 
 
+def _stopped(name: str, specs: list, points: list, traces_dir: Path, out_dir: Path) -> None:
+    """A stopped sweep: the partial summary (tasks done, tasks missing) and one line."""
+    from rwm_lab.studies.partial import partial_path, report_partial, write_partial
+
+    tasks = list({s.key: s for s in specs}.values())
+    done = [s for s in tasks if (traces_dir / f"{s.key}.npz").is_file()]
+    keys = {s.key for s in done}
+    partial = partial_path(out_dir, f"{name}-sweep")
+    write_partial(partial, "sweep", [{**s.settings(points), "trace": s.key} for s in done],
+                  [s.settings(points) for s in tasks if s.key not in keys],
+                  scene=name, traces=str(traces_dir))  # fmt: skip
+    report_partial(partial, len(done), len(tasks), "tasks")
+
+
 def _write(summary: dict, out_dir: Path, failures: list[dict]) -> int:
     """The summary's JSON and figure, the table printed, the failures on stderr: 0, or 1."""
+    from rwm_lab.studies.partial import atomic_write_text, disk_full, partial_path
+
     out_dir.mkdir(parents=True, exist_ok=True)
     json_path = out_dir / f"{summary['scene']}-sweep.json"
-    json_path.write_text(json.dumps(summary, indent=2))
+    try:
+        atomic_write_text(json_path, json.dumps(summary, indent=2))
+    except OSError as exc:
+        raise disk_full(exc, json_path, f"every trace in {out_dir / 'traces'}") from None
+    partial_path(out_dir, f"{summary['scene']}-sweep").unlink(missing_ok=True)
     png = out_dir / f"{summary['scene']}-sweep.png"
     plot_sweep(summary, png)
     _print_summary(summary)

@@ -115,8 +115,12 @@ def save_trace(path: Path, result: dict, key: str, settings: dict) -> None:
     `settings` it was run with, atomically."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
-    np.savez(tmp, settings=json.dumps(settings), fingerprint=key, **result)
-    os.replace(tmp, path)
+    try:
+        np.savez(tmp, settings=json.dumps(settings), fingerprint=key, **result)
+        os.replace(tmp, path)
+    except BaseException:  # a full disk, a signal: no half file left behind
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def load_trace(path: Path, key: str | None = None) -> dict | None:

@@ -35,16 +35,17 @@ from tqdm import tqdm
 from rwm_lab.agents.bc import BCPolicy
 from rwm_lab.agents.lqr import compute_standing_lqr
 from rwm_lab.agents.mppi import MPPIPlanner
+from rwm_lab.config.check import MAX_STEPS, SEED_MAX, SceneError, check_fields, ranged
 from rwm_lab.config.scene import load_scene
 from rwm_lab.envs import SimulationDiverged
 from rwm_lab.envs.perturbed import PerturbedEnv
 from rwm_lab.envs.registry import build_env
 from rwm_lab.envs.seeds import episode_seed, evaluation_env_seed
+from rwm_lab.training.artefacts import check_return, export_checked
 from rwm_lab.training.options import TrainerCommand
 from rwm_lab.training.runfolder import (
     Loop,
     RunFolder,
-    atomic_write,
     new_state,
     run_manifest,
     write_manifest,
@@ -68,11 +69,11 @@ class DaggerConfig:
 
     scene: str = "humanoid-walk-mppi"
     """The scene whose planner teaches (`agent.kind = "mppi"`) and whose env is used."""
-    steps: int = 20_000
+    steps: int = ranged(20_000, 1, MAX_STEPS)
     """Labelled agent steps in total."""
-    iteration_steps: int = 2_000
+    iteration_steps: int = ranged(2_000, 1, MAX_STEPS)
     """Labelled agent steps per DAgger iteration (a fit and an evaluation after each)."""
-    beta: float = 0.5
+    beta: float = ranged(0.5, 0.0, 1.0)
     """Iteration k executes the planner's action with probability `beta` ** k (else the
     learner's)."""
     warm_start: str = "planner"
@@ -80,26 +81,27 @@ class DaggerConfig:
     shifted (the scene's planner); "learner", once a policy is fitted, the policy's own plan
     from the labelled state (`MPPIPlanner.policy_knots`), so that a label is a function of the
     state and the learner, not of the planner's history."""
-    episode_steps: int = 500
+    episode_steps: int = ranged(500, 1, MAX_STEPS)
     """Agent steps per rollout episode at most (a fall ends it sooner)."""
-    hidden: tuple[int, ...] = (256, 256)
+    hidden: tuple[int, ...] = ranged((256, 256), 1, 4096)
     """The policy's hidden layer widths."""
-    epochs: int = 40
+    epochs: int = ranged(40, 1, 10_000)
     """Passes over all labels per fit."""
-    batch_size: int = 256
+    batch_size: int = ranged(256, 1, 65536)
     """Labels per gradient step."""
-    lr: float = 1e-3
+    lr: float = ranged(1e-3, 0.0, 1.0, above=True)
     """Adam's learning rate."""
-    eval_episodes: int = 3
+    eval_episodes: int = ranged(3, 1, 1000)
     """Evaluation episodes after each fit (the policy alone)."""
-    eval_steps: int = 500
+    eval_steps: int = ranged(500, 1, MAX_STEPS)
     """Agent steps per evaluation episode."""
-    max_wall_s: float = 0.0
+    max_wall_s: float = ranged(0.0, 0.0, 1e7)
     """Stop (checkpointed, resumable) after this much wall time in all (0: no cap)."""
-    seed: int = 0
+    seed: int = ranged(0, 0, SEED_MAX)
     """Seed of the planner, the rollouts' starts and mixing, and the fits."""
 
     def __post_init__(self):
+        check_fields(self)  # the ranges above: finite, typed, in range
         counts = ("steps", "iteration_steps", "episode_steps", "epochs", "batch_size",
                   "eval_episodes", "eval_steps")  # fmt: skip
         low = [f"{name}={getattr(self, name)}" for name in counts if getattr(self, name) < 1]
@@ -222,7 +224,10 @@ def train(run: Path, cfg: DaggerConfig, resume: bool, command: list[str]) -> dic
     """The DAgger loop; returns the final loop state."""
     scene = load_scene(cfg.scene, ["perturbation.mode=off"])
     if scene.agent.kind != "mppi":
-        raise ValueError(f"--scene {cfg.scene}: agent.kind is {scene.agent.kind!r}, not 'mppi'")
+        raise SceneError(
+            f"--scene {cfg.scene}: agent.kind is {scene.agent.kind!r}; accepted: a scene with "
+            "agent.kind = 'mppi' (e.g. humanoid-walk-mppi)"
+        )
     folder = RunFolder(run)
     env = PerturbedEnv(build_env(scene, cfg.seed))
     eval_env = PerturbedEnv(build_env(scene, evaluation_env_seed(cfg.seed)))
@@ -304,7 +309,8 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
         learner.load_state_dict(lstate)
         policy, ev = learner.policy, (state["evals"][-1] if state["evals"] else {})
     base = run_manifest(state, ev, "humanoid-walk", state.get("action_repeat", 1))
-    atomic_write(dest, lambda tmp: policy.export(tmp, {"teacher_scene": cfg.scene}))
+    check_return(ev, None, "", run)
+    export_checked(dest, lambda tmp: policy.export(tmp, {"teacher_scene": cfg.scene}))
     goal = ev.get("mean_upright_frac", 0) >= 0.95 and ev.get("mean_forward_speed", 0) >= 0.5
     manifest = {
         **base,
@@ -367,7 +373,7 @@ COMMAND = TrainerCommand(
     prog="rwm-lab train humanoid-walk --dagger",
     description=__doc__.split("\n")[0],
     out="runs/humanoid-walk-dagger",
-    export_to="checkpoints/humanoid-walk-bc.safetensors",
+    export_to="humanoid-walk-bc.safetensors",
     configs={"train_config": DaggerConfig},
     resumable=("steps", "max_wall_s", "eval_episodes", "beta", "warm_start"),
     smoke={

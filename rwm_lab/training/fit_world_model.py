@@ -51,8 +51,14 @@ from rwm_lab.core.world_model import soft_ce, two_hot_inv
 from rwm_lab.envs.perturbed import PerturbedEnv
 from rwm_lab.envs.registry import build_env
 from rwm_lab.envs.seeds import stream
+from rwm_lab.training.artefacts import (
+    ExportRefused,
+    check_destination,
+    check_world_model_fit,
+    export_checked,
+)
 from rwm_lab.training.options import add_options, build
-from rwm_lab.training.runfolder import atomic_write, git_commit, write_manifest
+from rwm_lab.training.runfolder import git_commit, write_manifest
 from rwm_lab.training.world_model_data import (  # noqa: F401 (the trainer's names, kept here)
     EpisodeInterrupted,
     EpisodeStore,
@@ -205,7 +211,7 @@ def save_world_model(path: Path, model: nn.Module, cfg: FitConfig, q_ref: np.nda
         "q_ref": json.dumps([float(x) for x in q_ref]),
     }
     tensors = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
-    atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
+    export_checked(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
 
 
 # ---- the command ------------------------------------------------------------------------------
@@ -226,9 +232,12 @@ class FitOptions:
     )
     """override a scene value, e.g. --set agent.checkpoint=runs/x.safetensors (repeatable;
     validated like the scene file)"""
-    out: Path | None = None
+    out: Path | None = dataclasses.field(default=None, metadata={"nonempty": True})
     """weights path (default: the scene's agent.checkpoint for lqr, agent.world_model for
-    sac); the manifest goes to the same path with .json"""
+    sac, unless that lies in the lab's checkpoints/ folder: name those with --out); the
+    manifest goes to the same path with .json"""
+    overwrite: bool = False
+    """replace a weights file (and its manifest) that exists"""
     data: Path | None = dataclasses.field(default=None, metadata={"metavar": "DIR"})
     """keep the rollouts in DIR/episodes, one file per episode as it ends: a collection stopped
     (Ctrl-C; SIGTERM or SIGHUP through rwm-lab) keeps every episode, and one run again with the
@@ -237,7 +246,7 @@ class FitOptions:
     """with --data: collect, do not fit"""
     no_collect: bool = False
     """with --data: fit on the episodes already in DIR, collect nothing"""
-    threads: int = dataclasses.field(default=1, metadata={"range": (1, None)})
+    threads: int = dataclasses.field(default=1, metadata={"range": (1, 1024)})
     """torch intra-op threads"""
     quiet: bool = False
     """no progress output"""
@@ -276,7 +285,7 @@ def _inputs(args) -> tuple:
     try:
         cfg = build(FitConfig, args)
     except ValueError as exc:
-        raise UsageError(str(exc)) from None
+        raise UsageError(options.with_flags(str(exc), FitConfig)) from None
     if scene.agent.kind not in ("lqr", "sac", "mppi", "bc") or scene.env.obs_mode != "state":
         raise UsageError(
             f"scene {scene.name!r} has agent.kind={scene.agent.kind!r}, env.obs_mode="
@@ -289,6 +298,8 @@ def _inputs(args) -> tuple:
     )
     if not args.out and not getattr(scene.agent, wm_key):
         out = PROJECT_DIR / "checkpoints" / f"{scene.name}-wm.safetensors"
+    if not args.collect_only:  # checked first: a refused file costs no rollouts
+        check_destination(out, args.overwrite, bool(args.out), "--out")
     return scene, cfg, Path(out)
 
 
@@ -400,6 +411,10 @@ def _fit_and_save(env, controller, data, cfg, out: Path, say) -> dict:
         f"fit: {history[-1]['update'] + 1} updates in {t_fit:.0f} s; validation "
         + ", ".join(f"{k} {v:.3g}" for k, v in metrics.items())
     )
+    try:  # the sanity floor (training.artefacts): nothing written below it
+        check_world_model_fit(history, metrics, model.state_dict(), cfg.horizon)
+    except ExportRefused as exc:
+        raise ExportRefused(f"{out}: {exc}") from None
     save_world_model(out, model, cfg, controller.q_ref)
     return {
         "branch_segments": n_branch,

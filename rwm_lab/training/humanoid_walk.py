@@ -44,17 +44,18 @@ from tqdm import tqdm
 from rwm_lab.agents.checkpoint import read_safetensors
 from rwm_lab.agents.lqr import compute_standing_lqr
 from rwm_lab.agents.sac import ResidualLQR, ResidualLQREnv, SACConfig
+from rwm_lab.config.check import MAX_STEPS, SEED_MAX, check_fields, ranged
 from rwm_lab.core.replay import action_cost
 from rwm_lab.envs import SimulationDiverged
 from rwm_lab.envs.dmc import DMCEnv
 from rwm_lab.envs.perturbed import PerturbedEnv
 from rwm_lab.envs.seeds import episode_seed, evaluation_env_seed
 from rwm_lab.envs.standing import set_standing_state
+from rwm_lab.training.artefacts import check_return, export_checked
 from rwm_lab.training.options import TrainerCommand
 from rwm_lab.training.runfolder import (
     Loop,
     RunFolder,
-    atomic_write,
     new_state,
     run_manifest,
     write_manifest,
@@ -72,57 +73,61 @@ WALK_SPEED = 1.0
 class TrainConfig:
     """The trainer's settings (the learner's are a `SACConfig`)."""
 
-    steps: int = 1_000_000
+    steps: int = ranged(1_000_000, 1, MAX_STEPS)
     """Agent steps in total (2 env steps each)."""
-    max_wall_s: float = 0.0
+    max_wall_s: float = ranged(0.0, 0.0, 1e7)
     """Stop (checkpointed, resumable) after this much training wall time in all (0: no cap)."""
-    seed_steps: int = 5_000
+    seed_steps: int = ranged(5_000, 0, MAX_STEPS)
     """Uniform random agent steps in [-1, 1] before updates start."""
-    critic_warmup: int = 0
+    critic_warmup: int = ranged(0, 0, MAX_STEPS)
     """Agent steps after `seed_steps` in which only the critics learn (the policy acts as it
     started: with `residual_lqr`, the LQR stand plus exploration noise)."""
-    batch_size: int = 256
+    batch_size: int = ranged(256, 1, 65536)
     """Transitions per update."""
-    updates_per_step: int = 1
+    updates_per_step: int = ranged(1, 1, 1000)
     """Gradient updates per agent step (UTD ratio)."""
-    eval_every: int = 10_000
+    eval_every: int = ranged(10_000, 1, MAX_STEPS)
     """Agent steps between evaluations (at episode ends)."""
-    eval_episodes: int = 5
+    eval_episodes: int = ranged(5, 1, 1000)
     """Episodes per evaluation (seeds fixed across evaluations)."""
-    checkpoint_every: int = 5_000
+    checkpoint_every: int = ranged(5_000, 1, MAX_STEPS)
     """Agent steps between resumable checkpoints (at episode ends)."""
-    seed: int = 0
+    seed: int = ranged(0, 0, SEED_MAX)
     """Seed of the networks, exploration, replay sampling and episodes."""
-    fall_height: float = 1.0
+    fall_height: float = ranged(1.0, 0.0, 3.0)
     """Training episodes end when the head drops below this height (m)."""
-    alive_bonus: float = 1.0
+    alive_bonus: float = ranged(1.0, 0.0, 1e3)
     """Reward per agent step while the head is at or above `fall_height`."""
-    speed_weight: float = 1.0
+    speed_weight: float = ranged(1.0, 0.0, 1e3)
     """Weight of the walk speed term clip(v_x / 1 m/s, 0, 1)."""
-    action_cost: float = 0.2
+    action_cost: float = ranged(0.2, 0.0, 1e3)
     """lambda of the thresholded action cost."""
-    action_threshold: float = 0.5
+    action_threshold: float = ranged(0.5, 0.0, 10.0)
     """c of the thresholded action cost."""
-    pose_noise: float = 0.05
+    pose_noise: float = ranged(0.05, 0.0, 3.0)
     """Standard deviation of the initial joint and root-tilt noise (rad)."""
-    velocity_noise: float = 0.1
+    velocity_noise: float = ranged(0.1, 0.0, 10.0)
     """Standard deviation of the initial velocity noise."""
     residual_lqr: bool = False
     """pi0 = LQR stand + residual_scale * the actor's action, on the state obs (module doc)."""
-    residual_scale: float = 0.5
+    residual_scale: float = ranged(0.5, 0.0, 10.0)
     """The residual's largest contribution per actuator (a quarter of the bound). Larger makes
     exploration fall: white noise of std 0.22 (SAC's initial std at scale 1) topples the stand
     within 30-80 agent steps, 0.1 rarely. The LQR is stiff (a 0.3 rad hip error or 0.5 m/s of
     v_x asks for ~2.6, saturated), so this leaves the residual little authority to walk."""
 
     def __post_init__(self):
+        check_fields(self)  # the ranges above: finite, typed, in range
         if self.steps < 1 or self.batch_size < 1 or self.updates_per_step < 1:
             raise ValueError(
                 f"steps, batch_size and updates_per_step must be >= 1; got {self.steps}, "
                 f"{self.batch_size}, {self.updates_per_step}"
             )
         if self.residual_lqr and not self.residual_scale > 0:
-            raise ValueError(f"residual_scale must be > 0, got {self.residual_scale!r}")
+            raise ValueError(
+                f"residual_scale={self.residual_scale!r} with residual_lqr: accepted: a number "
+                "> 0 (the residual's authority)"
+            )
 
     def policy_metadata(self) -> dict[str, str]:
         """Exported weights' metadata that rebuilds pi0 (`HumanoidWalkAgent.load`)."""
@@ -322,7 +327,8 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
         ev = state["evals"][-1] if state["evals"] else {}
     base = run_manifest(state, ev, "humanoid-walk")
     steps_meta = {"agent_steps": str(base["agent_steps"])}
-    atomic_write(dest, lambda tmp: learner.export(tmp, {**cfg.policy_metadata(), **steps_meta}))
+    check_return(ev, None, "", run)
+    export_checked(dest, lambda tmp: learner.export(tmp, {**cfg.policy_metadata(), **steps_meta}))
     goal = ev.get("mean_upright_frac", 0) >= 0.999 and ev.get("mean_forward_speed", 0) >= 0.5
     # The actor is first updated after the random steps and the critic warm-up.
     trained = base["agent_steps"] > cfg.seed_steps + cfg.critic_warmup
@@ -421,7 +427,7 @@ COMMAND = TrainerCommand(
     prog="rwm-lab train humanoid-walk",
     description=__doc__.split("\n")[0],
     out="runs/humanoid-walk",
-    export_to="checkpoints/humanoid-walk.safetensors",
+    export_to="humanoid-walk.safetensors",
     configs={"train_config": TrainConfig, "sac_config": SACConfig},
     resumable=("steps", "max_wall_s"),
     smoke={

@@ -22,6 +22,7 @@ import torch
 from rwm_lab.config import options
 from rwm_lab.config.options import field_docs, flag, given, show  # noqa: F401 - the trainers' names
 from rwm_lab.config.program import guarded
+from rwm_lab.training.artefacts import check_destination, export_destination
 from rwm_lab.training.runfolder import RunFolder
 
 
@@ -59,21 +60,23 @@ def resumed(stored, args: argparse.Namespace, changeable: Iterable[str], command
 class RunOptions:
     """The options of a trainer's run folder (not config fields)."""
 
-    out: str = ""
+    out: str = dataclasses.field(default="", metadata={"nonempty": True})
     """run folder (checkpoints, logs) (default: {out})"""
     resume: bool = False
     """continue from the run folder's latest checkpoint with its stored settings ({resumable}
     may change)"""
-    threads: int = dataclasses.field(default=1, metadata={"range": (1, None)})
+    threads: int = dataclasses.field(default=1, metadata={"range": (1, 1024)})
     """torch CPU threads (default 1: on 2 shared cores, 2 threads ran 10x slower whenever
     another job was busy)"""
     export_only: bool = False
     """export from the run folder, no training"""
-    export_to: str | None = None
-    """write weights + manifest here after training or with --export-only (default {export_to}
-    with --export-only)"""
+    export_to: str | None = dataclasses.field(default=None, metadata={"nonempty": True})
+    """write weights + manifest here after training or with --export-only (default with
+    --export-only: {export_to} inside the run folder)"""
     export_which: typing.Literal["best", "latest"] = "best"
     """which weights to export"""
+    overwrite: bool = False
+    """replace an export file (and its manifest) that exists"""
     smoke: bool = False
     """{smoke}"""
 
@@ -98,14 +101,14 @@ class TrainerCommand:
     out: str
     """The default run folder."""
     export_to: str
-    """Where `--export-only` writes without `--export-to`."""
+    """The file name `--export-only` writes inside the run folder without `--export-to`."""
     configs: dict[str, type]
     """The config dataclasses, by their key in the run's `state.json`; `train` takes them in
     this order."""
     resumable: tuple[str, ...]
     """The settings that `--resume` may change; the others are the run's."""
     smoke: dict[type, dict]
-    """`--smoke`'s settings (a test); `--steps` still applies."""
+    """`--smoke`'s settings (a test); an option given on the command line still applies."""
     smoke_help: str
     defaults: dict = dataclasses.field(default_factory=dict)
     """The trainer's defaults where they differ from the dataclasses'."""
@@ -119,20 +122,17 @@ class TrainerCommand:
 
     def settings(self, args: argparse.Namespace, stored: dict | None = None) -> tuple:
         """The run's configs: with `stored` (a resumed run's state), its settings with the
-        `resumable` options given; else the options given (`--smoke`'s first), else the
-        defaults."""
+        `resumable` options given; else the options given, else `--smoke`'s settings, else
+        the defaults."""
         if stored is not None:
             return tuple(
                 resumed(cls(**stored[key]), args, self.resumable, self.prog)
                 for key, cls in self.configs.items()
             )
-        steps = {"steps": args.steps} if getattr(args, "steps", None) else {}
         out = []
-        for cls in self.configs.values():
-            fixed = self.smoke.get(cls, {}) if args.smoke else {}
-            if "steps" in {f.name for f in dataclasses.fields(cls)}:
-                fixed = {**fixed, **steps}
-            out.append(build(cls, args, self.defaults, **fixed))
+        for cls in self.configs.values():  # an option given wins over --smoke's, as over defaults
+            smoke = self.smoke.get(cls, {}) if args.smoke else {}
+            out.append(build(cls, args, {**self.defaults, **smoke}))
         return tuple(out)
 
     def main(self, argv: list[str] | None, train, export, exported) -> int:
@@ -151,17 +151,24 @@ class TrainerCommand:
         torch.set_num_threads(args.threads)
         torch.set_flush_denormal(True)
         run = Path(args.out)
-        if args.export_only:
-            dest = Path(args.export_to or self.export_to)
+        if args.export_only:  # checked first: a refused file costs no work (training.artefacts)
+            dest = export_destination(run, args.export_to, self.export_to, args.overwrite)
             print(f"exported {dest} ({exported(export(run, dest, args.export_which))})")
             return 0
+        if args.export_to:
+            check_destination(args.export_to, args.overwrite, named=True)
         stored = RunFolder(run).stored_state() if args.resume else None
         try:
             configs = self.settings(args, stored)
         except ValueError as exc:  # a config's own check of its values: a usage error
-            raise options.UsageError(f"{self.prog}: {exc}") from None
+            message = options.with_flags(str(exc), *self.configs.values())
+            raise options.UsageError(f"{self.prog}: {message}") from None
         command = [*self.prog.split(), *argv]
-        state = train(run, *configs, args.resume, command)
+        try:
+            state = train(run, *configs, args.resume, command)
+        except KeyboardInterrupt:  # stopped at a step boundary: say what the folder keeps
+            print(f"interrupted: kept {RunFolder(run).kept()}", flush=True)
+            raise
         if args.export_to:
             export(run, Path(args.export_to), args.export_which)
         print(f"done: {state['step']} agent steps, best eval {state['best_return']:.1f}")

@@ -29,6 +29,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from rwm_lab.config.program import between_steps, shielded, stop_requested
+from rwm_lab.sinks.files import write_failed
+
 
 def atomic_write_json(path: Path, obj) -> None:
     """Write JSON so that a reader (or a crash) never sees half a file."""
@@ -40,8 +43,15 @@ def atomic_write(path: Path, write: Callable[[Path], object]) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except (OSError, RuntimeError) as exc:  # torch's and safetensors' writers: RuntimeError
+        tmp.unlink(missing_ok=True)
+        failed = write_failed(exc, path, f"{path} as it was before")
+        if isinstance(exc, OSError) or failed.strerror.startswith("disk full"):
+            raise failed from None
+        raise
 
 
 def write_manifest(weights: Path, manifest: dict) -> Path:
@@ -136,11 +146,17 @@ class RunFolder:
         ckpt = self.path / "ckpt"
         tmp, final = ckpt / (name + ".tmp"), ckpt / name
         shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        torch.save({**learner.state_dict(), "torch_rng": torch.get_rng_state()}, tmp / "learner.pt")
-        save_replay(tmp)
         full = {**state, "numpy_rng": rng.bit_generator.state}
-        (tmp / "state.json").write_text(json.dumps(full, indent=1))
+        try:
+            with shielded():  # a signal waits for the checkpoint (the watchdog bounds it)
+                tmp.mkdir(parents=True)
+                learner_state = {**learner.state_dict(), "torch_rng": torch.get_rng_state()}
+                torch.save(learner_state, tmp / "learner.pt")
+                save_replay(tmp)
+                (tmp / "state.json").write_text(json.dumps(full, indent=1))
+        except (OSError, RuntimeError) as exc:  # torch's zip writer: "unexpected pos ..."
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise write_failed(exc, tmp, self.kept()) from None
         shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
         atomic_write_json(self.path / "latest.json", {"dir": f"ckpt/{name}"})
@@ -148,6 +164,19 @@ class RunFolder:
             if old.name != name:
                 shutil.rmtree(old, ignore_errors=True)
         return final
+
+    def kept(self) -> str:
+        """What the folder keeps, in words: its newest checkpoint and best weights."""
+        parts = []
+        try:
+            step = self.stored_state()["step"]
+            parts.append(f"checkpoint {self.latest()} (agent step {step}; go on with --resume)")
+        except (OSError, ValueError, KeyError):
+            parts.append(f"no checkpoint in {self.path}")
+        best = self.best() if (self.path / "best.json").is_file() else None
+        if best is not None:
+            parts.append(f"{self.best_weights} (evaluation return {best['mean_return']:.1f})")
+        return ", ".join(parts)
 
     def latest(self) -> Path:
         """The folder of the newest checkpoint."""
@@ -203,6 +232,7 @@ class Loop:
         self._t0, self._c0 = time.perf_counter(), time.process_time()
         self._wall0, self._cpu0 = state["wall_time_s"], state.get("cpu_time_s", 0.0)
         self.bar = tqdm(total=total_steps, initial=state["step"], unit="step", **bar)
+        self._steps = None  # while an episode steps: a stop signal ends it at a step boundary
 
     def wall_time(self) -> float:
         """Training wall time of the run so far, resumes included (s)."""
@@ -213,13 +243,28 @@ class Loop:
         return 1000 * self.state["update_time_s"] / max(self.state["updates"], 1)
 
     def step(self) -> None:
-        """One agent step done."""
+        """One agent step done; a stop signal raises KeyboardInterrupt here (what the folder
+        keeps: `RunFolder.kept`)."""
         self.state["step"] += 1
         self.bar.update(1)
+        if self._steps is None:
+            self._steps = between_steps()
+            self._steps.__enter__()
+        if stop_requested():
+            self._between_episodes()
+            raise KeyboardInterrupt
+
+    def _between_episodes(self) -> None:
+        """Evaluations and checkpoints: a stop signal interrupts them at once (a checkpoint
+        being written is finished first)."""
+        if self._steps is not None:
+            self._steps.__exit__(None, None, None)
+            self._steps = None
 
     def end_episode(self, metrics: dict, **row) -> float:
         """Count the episode, update the clocks and log `row` (then `metrics`); returns the
         mean update time (ms)."""
+        self._between_episodes()
         s = self.state
         s["episode"] += 1
         s["wall_time_s"] = self.wall_time()
@@ -227,9 +272,15 @@ class Loop:
         ms = self.update_ms()
         entry = {"kind": "episode", "step": s["step"], "episode": s["episode"], **row}
         entry.update(update_ms=ms, wall_time_s=s["wall_time_s"], **metrics)
-        self.log.write(json.dumps(entry) + "\n")
-        self.log.flush()
+        self._log(entry)
         return ms
+
+    def _log(self, entry: dict) -> None:
+        try:
+            self.log.write(json.dumps(entry) + "\n")
+            self.log.flush()
+        except OSError as exc:
+            raise write_failed(exc, self.run.path / "metrics.jsonl", self.run.kept()) from None
 
     def due(self, last: str, every: int, final: bool) -> bool:
         """Whether `every` steps have passed since `state[last]` (or the run ends)."""
@@ -242,8 +293,7 @@ class Loop:
         ev.update(step=s["step"], wall_time_s=s["wall_time_s"])
         s["evals"].append(ev)
         s["last_eval"] = s["step"]
-        self.log.write(json.dumps({"kind": "eval", **ev}) + "\n")
-        self.log.flush()
+        self._log({"kind": "eval", **ev})
         if ev["mean_return"] > s["best_return"]:
             s["best_return"] = ev["mean_return"]
             self.run.save_best(export, ev, s["updates"])
@@ -256,6 +306,7 @@ class Loop:
 
     def close(self, learner, rng: np.random.Generator, save_replay) -> dict:
         """The final checkpoint; returns the loop state."""
+        self._between_episodes()
         self.bar.close()
         self.run.save_checkpoint(learner, self.state, rng, save_replay)
         self.log.close()

@@ -23,15 +23,16 @@ from tqdm import tqdm
 
 from rwm_lab.agents.checkpoint import read_safetensors
 from rwm_lab.agents.tdmpc2 import TDMPC2, TDMPC2Config
+from rwm_lab.config.check import MAX_STEPS, SEED_MAX, check_fields, ranged
 from rwm_lab.core.replay import Replay, action_cost
 from rwm_lab.envs.dmc import DMCEnv
 from rwm_lab.envs.perturbed import PerturbedEnv
 from rwm_lab.envs.seeds import episode_seed, evaluation_env_seed, stream
+from rwm_lab.training.artefacts import check_return, export_checked
 from rwm_lab.training.options import TrainerCommand
 from rwm_lab.training.runfolder import (
     Loop,
     RunFolder,
-    atomic_write,
     new_state,
     run_manifest,
     write_manifest,
@@ -42,35 +43,36 @@ from rwm_lab.training.runfolder import (
 class TrainConfig:
     """The trainer's settings (the model's are a `TDMPC2Config`)."""
 
-    steps: int = 80_000
+    steps: int = ranged(80_000, 1, MAX_STEPS)
     """Agent steps in total (2 env steps each)."""
-    seed_steps: int = 2_500
+    seed_steps: int = ranged(2_500, 0, MAX_STEPS)
     """Uniform random agent steps before updates start."""
-    batch_size: int = 128
+    batch_size: int = ranged(128, 1, 65536)
     """Subsequences per update."""
-    eval_every: int = 5_000
+    eval_every: int = ranged(5_000, 1, MAX_STEPS)
     """Agent steps between evaluations (at episode ends)."""
-    eval_episodes: int = 5
+    eval_episodes: int = ranged(5, 1, 1000)
     """Episodes per evaluation (mean action, no perturbation, no cost)."""
-    checkpoint_every: int = 2_500
+    checkpoint_every: int = ranged(2_500, 1, MAX_STEPS)
     """Agent steps between resumable checkpoints (at episode ends)."""
-    seed: int = 0
+    seed: int = ranged(0, 0, SEED_MAX)
     """Seed of the networks, exploration, replay sampling and episodes."""
-    action_cost: float = 0.2
+    action_cost: float = ranged(0.2, 0.0, 1e3)
     """lambda of the thresholded action cost."""
-    action_threshold: float = 0.5
+    action_threshold: float = ranged(0.5, 0.0, 10.0)
     """c of the thresholded action cost."""
-    target_return: float = 0.0
+    target_return: float = ranged(0.0, 0.0, 1e4)
     """Stop once `target_count` evaluations in a row reach this return (0: never)."""
-    target_count: int = 3
+    target_count: int = ranged(3, 1, 1000)
     """Consecutive evaluations at `target_return` that end the run."""
-    gain_low: float = 0.0
+    gain_low: float = ranged(0.0, -1.0, 1.0)
     """Domain randomisation: each training episode's actuator gains are 1 + p, p ~ U[gain_low,
     gain_high] per actuator, drawn from (seed, episode) (0 and 0: none, the shipped agent)."""
-    gain_high: float = 0.0
+    gain_high: float = ranged(0.0, -1.0, 1.0)
     """The upper end of the randomised gains' p (see `gain_low`)."""
 
     def __post_init__(self):
+        check_fields(self)  # the ranges above: finite, typed, in range
         if not -1.0 < self.gain_low <= self.gain_high <= 1.0:
             raise ValueError(
                 f"gain_low {self.gain_low}, gain_high {self.gain_high}: accepted "
@@ -177,8 +179,26 @@ def train(run: Path, cfg: TrainConfig, model_cfg: TDMPC2Config, resume: bool, co
     return loop.close(learner, rng, save_replay)
 
 
+def untrained_return(state: dict) -> float:
+    """The mean evaluation return of the run's initial weights (its seed, before any update) on
+    the run's evaluation episodes: the floor an exported policy must reach."""
+    cfg = TrainConfig(**state["train_config"])
+    eval_env = PerturbedEnv(
+        DMCEnv("walker", "walk", action_repeat=2, seed=evaluation_env_seed(cfg.seed))
+    )
+    with torch.random.fork_rng():
+        torch.manual_seed(cfg.seed)  # as `train` draws the initial weights
+        learner = TDMPC2(
+            eval_env.obs_dim, eval_env.action_dim, TDMPC2Config(**state["model_config"])
+        )
+    first = episode_seed(cfg.seed, 0, "evaluation")
+    return evaluate(learner, eval_env, cfg.eval_episodes, first)["mean_return"]
+
+
 def export(run: Path, dest: Path, which: str = "best") -> dict:
-    """Copy the best (or latest) weights to `dest` and write the manifest `dest.json`."""
+    """Copy the best (or latest) weights to `dest` and write the manifest `dest.json`;
+    ExportRefused (nothing written) if the evaluation return is not finite or below the
+    untrained policy's, or a weight is not finite."""
     folder = RunFolder(run)
     lstate, _, state = folder.load_checkpoint()
     ev = folder.best() if which == "best" else None
@@ -192,9 +212,12 @@ def export(run: Path, dest: Path, which: str = "best") -> dict:
             {"config": json.dumps(state["model_config"]), "obs_dim": "24", "action_dim": "6"},
         )
         ev = state["evals"][-1] if state["evals"] else {}
-    atomic_write(dest, lambda tmp: save_file(weights, str(tmp), metadata=meta))
+    floor = untrained_return(state)
+    check_return(ev, floor, "the untrained policy's", run)
+    export_checked(dest, lambda tmp: save_file(weights, str(tmp), metadata=meta))
     manifest = {
         **run_manifest(state, ev, "walker-walk"),
+        "untrained_return": floor,
         "model_config": state["model_config"],
         "evaluations": [
             {"step": e["step"], "mean_return": e["mean_return"]} for e in state["evals"]
@@ -208,7 +231,7 @@ COMMAND = TrainerCommand(
     prog="rwm-lab train walker",
     description=__doc__.split("\n")[0],
     out="runs/walker",
-    export_to="checkpoints/walker.safetensors",
+    export_to="walker.safetensors",
     configs={"train_config": TrainConfig, "model_config": TDMPC2Config},
     resumable=("steps", "target_return", "target_count", "dtype"),
     smoke={

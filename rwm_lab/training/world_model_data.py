@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -185,6 +186,26 @@ def collect_rollouts(
     return Rollouts.join(parts)
 
 
+def episode_problem(r: Rollouts) -> str | None:
+    """What is wrong with an episode file's arrays (lengths >= 1 that match the rows of the
+    features and actions, every number finite), or None: a fit never reads a lying file."""
+    lengths = np.asarray(r.lengths)
+    if lengths.ndim != 1 or not lengths.size or not np.issubdtype(lengths.dtype, np.integer):
+        return f"has lengths of shape {lengths.shape}, {lengths.dtype}; accepted: integers"
+    if (lengths < 1).any():
+        return f"has an episode length {int(lengths.min())}; accepted: lengths >= 1"
+    steps = int(lengths.sum())
+    rows = {"features": (len(r.features), steps + len(lengths)), "actions": (len(r.actions), steps)}
+    for name, (got, want) in rows.items():
+        if got != want:
+            return f"has {got} rows of {name} for lengths summing to {steps}; accepted: {want}"
+    for name in ("features", "actions", "rewards", "states"):
+        values = np.asarray(getattr(r, name))
+        if np.issubdtype(values.dtype, np.number) and not np.isfinite(values).all():
+            return f"holds a non-finite value in {name}; accepted: finite numbers"
+    return None
+
+
 class EpisodeStore:
     """Rollout episodes kept one file each in a folder (`--data DIR`): `DIR/episodes/
     s{seed}-e{episode}.npz`, each written whole (atomically) as it ends, so that a collection
@@ -225,21 +246,23 @@ class EpisodeStore:
         for path in self.files(seed):
             try:
                 with np.load(path, allow_pickle=False) as f:
-                    parts.append(
-                        Rollouts(
-                            f["features"],
-                            f["actions"],
-                            f["rewards"],
-                            f["lengths"],
-                            f["fell"],
-                            f["states"],
-                        )
+                    part = Rollouts(
+                        f["features"],
+                        f["actions"],
+                        f["rewards"],
+                        f["lengths"],
+                        f["fell"],
+                        f["states"],
                     )
-            except (OSError, KeyError, ValueError) as exc:
+                why = episode_problem(part)
+            except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+                why = f"is unreadable ({type(exc).__name__}: {exc})"
+            if why:
                 raise ValueError(
-                    f"episode file {str(path)!r} is unreadable ({exc}); accepted: files that "
+                    f"episode file {str(path)!r} {why}; accepted: files that "
                     "`rwm-lab train world-model --data` wrote (delete this one to go on)"
-                ) from exc
+                )
+            parts.append(part)
         return Rollouts.join(parts) if parts else None
 
     def collect(self, env, controller, policy, cfg: FitConfig, say, reset=None, base=None) -> None:

@@ -38,6 +38,16 @@ class BoundedController:
         self._low = self._high = None
         self._zero = inner.act(None) if isinstance(inner, NoController) else None
         """No Adaptation's a_c (a constant zero: nothing to bound, nothing to guard)."""
+        self.storm: tuple[int, int] | None = None
+        """(events, updates): that many guard events within that many updates pause the
+        adaptation (None: never; the panel sets it, see `paused`)."""
+        self.paused: str | None = None
+        """Why adaptation is paused (a guard storm), else None: the controller then acts from
+        its last good state and learns nothing until `reset` or `set_lr`."""
+        self.paused_events = 0
+        """Guard events since the adaptation was paused (counted, not said again)."""
+        self._updates = 0
+        self._event_updates: list[int] = []
 
     def __getattr__(self, name: str):  # the inner controller's own attributes (net, set_lr, ...)
         if name == "inner":
@@ -81,6 +91,9 @@ class BoundedController:
         return torch.from_numpy(ac)
 
     def update(self, tr: Transition) -> None:
+        self._updates += 1
+        if self.paused:
+            return
         if self._low is not None:
             tr.low, tr.high = self._low, self._high
         self.inner.update(tr)
@@ -94,9 +107,29 @@ class BoundedController:
         self._candidate, self._clean = self._good, 0
         self.resets += 1
         self.event = reason
+        if self.paused:
+            self.paused_events += 1
+        elif self.storm is not None:
+            n, within = self.storm
+            recent = [u for u in self._event_updates if u > self._updates - within]
+            self._event_updates = recent + [self._updates]
+            if len(self._event_updates) >= n:
+                span = self._updates - self._event_updates[0] + 1
+                self.paused = f"{n} divergence-guard events in {span} steps"
+
+    def resume(self) -> None:
+        """Adaptation on again after a guard storm (`reset` and `set_lr` call it)."""
+        self.paused = None
+        self.paused_events = 0
+        self._event_updates = []
+
+    def set_lr(self, lr: float) -> None:
+        self.resume()
+        self.inner.set_lr(lr)
 
     def reset(self) -> None:
         """Back to the initial state (a user's reset: not a guard event)."""
+        self.resume()
         self.inner.reset()
         self._good = self._candidate = self.inner.state()
         self._clean = 0

@@ -63,8 +63,22 @@ class RWMConfig:
     """A trust region on the gradient at a_c (0: none)."""
     fast: bool = True
     """H = 1 per-step updates through `rwm_lab.core.fast_update` (False: autograd only)."""
+    input_mean: tuple[float, ...] = ()
+    """Subtracted from z before pi_c sees it (empty: nothing)."""
+    input_std: tuple[float, ...] = ()
+    """z divided by this (after `input_mean`) before pi_c sees it (empty: z as it is). With the
+    latent's own statistics every input dimension has a comparable scale, as the paper's
+    normalised latent has (see `controller.input_norm`)."""
 
     def __post_init__(self):
+        for name in ("input_mean", "input_std"):
+            v = getattr(self, name)
+            if v and len(v) != self.latent_dim:
+                raise ValueError(
+                    f"{name} has {len(v)} values; accepted: none or latent_dim = {self.latent_dim}"
+                )
+        if any(not (x > 0 and math.isfinite(x)) for x in self.input_std):
+            raise ValueError(f"input_std={self.input_std}; accepted: positive finite values")
         if self.precondition not in ("none", "gauss-newton"):
             raise ValueError(
                 f"precondition={self.precondition!r}; accepted: 'none', 'gauss-newton'"
@@ -119,6 +133,9 @@ class RWMController:
         self.net = controller_mlp(cfg.latent_dim, cfg.hidden, cfg.action_dim, cfg.init_gain, gen)
         self._initial = {k: v.clone() for k, v in self.net.state_dict().items()}
         self.lr = cfg.lr
+        self._shift = torch.tensor(cfg.input_mean or [0.0] * cfg.latent_dim)
+        self._scale = torch.tensor([1.0 / s for s in cfg.input_std] or [1.0] * cfg.latent_dim)
+        self._normalise = bool(cfg.input_mean or cfg.input_std)
         self.needs_grad = cfg.horizon == 1
         self.needs_jacobian = cfg.precondition == "gauss-newton"
         self._window: deque[Transition] = deque(maxlen=max(cfg.horizon, cfg.update_every))
@@ -138,7 +155,14 @@ class RWMController:
         for group in self.opt.param_groups:
             group["lr"] = lr
 
+    def inputs(self, z: torch.Tensor) -> torch.Tensor:
+        """What pi_c sees of z (one latent or a batch): `(z - input_mean) / input_std`."""
+        if not self._normalise:
+            return z
+        return ((z - self._shift) * self._scale).to(z.dtype)
+
     def act(self, z: torch.Tensor) -> torch.Tensor:
+        z = self.inputs(z)
         if self.fast_mlp is None:
             with torch.no_grad():
                 out = self.net(z)
@@ -208,7 +232,7 @@ class RWMController:
         return torch.from_numpy(np.ascontiguousarray(out, dtype=np.float32))
 
     def _step_batch(self, trs: list[Transition]) -> None:
-        z = torch.stack([t.z for t in trs])
+        z = self.inputs(torch.stack([t.z for t in trs]))
         g = torch.stack([t.grad for t in trs])
         ac = self.net(z)
         self.opt.zero_grad(set_to_none=True)
@@ -225,7 +249,7 @@ class RWMController:
                 zhat = self.dynamics(zhat, a0[i])
                 loss = loss + self.cfg.rho**i * ((zhat - targets[i]) ** 2).sum()
             (g,) = torch.autograd.grad(loss / len(trs), a0)
-        z = torch.stack([t.z for t in trs])
+        z = self.inputs(torch.stack([t.z for t in trs]))
         ac = self.net(z)
         self.opt.zero_grad(set_to_none=True)
         ac.backward(gradient=self._ac_gradient(g, ac.detach(), trs))
