@@ -13,6 +13,7 @@ SIGQUIT).
 
 from __future__ import annotations
 
+import errno
 import signal
 import sys
 from dataclasses import dataclass, field
@@ -201,12 +202,17 @@ def _destination(opts: RecordOptions, scene) -> Path:
     from rwm_lab.sinks.record import check_destination, default_recording_path
 
     try:
-        if opts.out is None:
-            out = default_recording_path(RECORDINGS_DIR, scene.name)
-            claim(out)  # this process's alone until it exits: a second writer is refused
-            return check_destination(out)
-        claim(opts.out)
+        if opts.out is None:  # a default name another run claimed meanwhile: the next one
+            for _ in range(100):
+                out = check_destination(default_recording_path(RECORDINGS_DIR, scene.name))
+                try:
+                    claim(out)  # this process's alone until it exits
+                    return out
+                except FileExistsError:
+                    continue
+            raise FileExistsError(errno.EEXIST, "every default name is taken", str(out))
         out = check_destination(opts.out, overwrite=opts.overwrite)
+        claim(out)  # a second writer to the same file is refused at once
         if family_of(scene).reaching:
             check_destination(out.with_suffix(".reaches.png"), overwrite=opts.overwrite)
         return out

@@ -92,7 +92,7 @@ def default_recording_path(
     stamp = stamp or time.strftime("%Y%m%d-%H%M%S")
     stem = f"{safe_file_stem(scene_name)}-{stamp}"
     path, k = base / f"{stem}.rrd", 1
-    while path.exists():
+    while path.exists() or path.with_name(path.name + ".lock").exists():  # or being written
         k += 1
         path = base / f"{stem}-{k}.rrd"
     if path.resolve().parent != base:  # cannot happen with a safe stem; kept as the rule
