@@ -89,7 +89,7 @@ def test_ctrl_c_closes_the_file_cleanly(tmp_path):
     def steps_on_disk() -> int:  # the file's static part (models, blueprint) comes first
         try:
             return rows(out, "/metrics/latent_error") if out.exists() else 0
-        except RuntimeError:  # a chunk half written: not yet
+        except (RuntimeError, ValueError):  # a chunk half written, no store yet: not yet
             return 0
 
     deadline = time.monotonic() + 90
