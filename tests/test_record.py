@@ -92,12 +92,15 @@ def test_ctrl_c_closes_the_file_cleanly(tmp_path):
         except (RuntimeError, ValueError):  # a chunk half written, no store yet: not yet
             return 0
 
-    deadline = time.monotonic() + 90
-    while time.monotonic() < deadline and steps_on_disk() == 0:
-        time.sleep(0.5)
-    assert out.exists(), "the recording never started"
-    proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=30)
+    try:  # the record process never outlives the test
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and steps_on_disk() == 0:
+            time.sleep(0.5)
+        assert out.exists(), "the recording never started"
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
     assert proc.returncode == 130, stderr
     done = int(stdout.split("interrupted after ")[1].split()[0])
     assert done > 0
